@@ -1,0 +1,68 @@
+"""The ``testbed`` command: one verb per stage of the pipeline.
+
+    testbed fly [MANEUVER] -o truth.nc      JSBSim flies a maneuver, truth per the contract
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from testbed import __version__
+from testbed.config import ConfigError
+from testbed.errors import FlightDataError
+
+
+def _add_fly(sub) -> None:
+    p = sub.add_parser("fly", help="fly a maneuver in JSBSim and write its truth file",
+                       description="Fly MANEUVER (a maneuver file, or the name of a shipped one; default "
+                                   "rising_turn_180) under the testbed's pilot and write the truth file.")
+    p.add_argument("maneuver", nargs="?", default=None, help="maneuver TOML file or shipped name")
+    p.add_argument("-o", "--output", type=Path, default=Path("truth.nc"), help="truth file to write (NetCDF)")
+    p.add_argument("--no-cache", action="store_true", help="fly even if the truth cache has this maneuver")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="truth cache (default $TESTBED_CACHE or ~/.cache/testbed/truth)")
+    p.set_defaults(run=_run_fly)
+
+
+def _run_fly(args) -> int:
+    from testbed.io import write_flight_data
+    from testbed.sim.fly import fly, fly_cached
+
+    if args.no_cache:
+        ds = fly(args.maneuver, progress=True)
+    else:
+        ds = fly_cached(args.maneuver, cache_dir=args.cache_dir, progress=True)
+    path = write_flight_data(ds, args.output)
+    print(f"wrote {path}: {ds.attrs['aircraft']}, {ds.sizes['time']} samples over "
+          f"{float(ds['time'][-1]):.0f} s at {ds.attrs['output_rate_hz']:g} Hz")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="testbed", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"testbed {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_fly(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``testbed`` command; returns the exit code."""
+    from testbed.sim.fly import FlightError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except (ConfigError, FlightDataError, FlightError) as exc:
+        print(f"testbed {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"testbed {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,255 @@
+"""Front door of the estimator: ``estimate()`` (scipy ``solve_ivp``-like), METHODS, the CLI verb.
+
+    result = estimate(meas, example=1)                  # paper example 1 (Table 1)
+    result = estimate(meas, "my_case.toml")            # any measurement set
+    result.dataset.to_netcdf(...); result.success; result.message; result.cost_history
+
+``METHODS`` maps a method name to a callable ``method(problem, x0, d) -> solution`` where the
+solution has ``x0, d, X, cost_history, converged, message, iterations`` (and optionally
+``covariance`` (N, n, n) and ``unresolved``); another engineer registers ``"ekf-rts"``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from testbed.config import ConfigError
+from testbed.errors import FlightDataError
+
+from .config import EstimationConfig, EstimationConfigError, load_config
+from .examples import example_config
+from .init import initial_guess
+from .observability import check_observability
+from .output import estimate_dataset
+from .problem import build_problem
+from . import smack
+
+__all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_singularity",
+           "add_parser", "run", "main", "EULER_PITCH_LIMIT"]
+
+#: Above this |theta| the Euler-angle state model is declared invalid (Eq. 15 degenerates at
+#: 90 deg: psi_dot and phi_dot grow as 1/cos(theta)). 85 deg leaves a margin of ~11x in
+#: 1/cos; the quaternion attitude model has no such limit.
+EULER_PITCH_LIMIT = np.radians(85.0)
+
+
+def _smack_method(problem, x0, d, check=None):
+    return smack.solve(problem, x0, d, max_iterations=problem.config.max_iterations,
+                       rel_tol=problem.config.rel_tol, check=check)
+
+
+METHODS = {"smack": _smack_method}
+
+
+@dataclass
+class EstimateResult:
+    """What :func:`estimate` returns.
+
+    Attributes
+    ----------
+    dataset : xarray.Dataset or None
+        Estimate per the file contract (None if the problem could not be solved at all).
+    success : bool
+        Converged (every run, for a multi-run record).
+    message : str
+    iterations : int or list of int
+    cost_history : list of float (or list of lists, per run)
+    config : EstimationConfig
+    problem : Problem or None
+        The discretized problem (single record), e.g. for a reference solver.
+    solution : object or None
+    wall_time_s : float
+    """
+
+    dataset: xr.Dataset | None
+    success: bool
+    message: str
+    iterations: object
+    cost_history: list
+    config: EstimationConfig
+    problem: object = None
+    solution: object = None
+    wall_time_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def resolve_config(config=None, *, example=None, attitude=None, method=None) -> EstimationConfig:
+    """The :class:`EstimationConfig` of a path, a config, or an example number."""
+    if (config is None) == (example is None):
+        raise EstimationConfigError("<estimate>", "config", "give exactly one of an estimation config "
+                                    "(--config) and a paper example (--example N)")
+    if example is not None:
+        cfg = example_config(int(example))
+    elif isinstance(config, EstimationConfig):
+        cfg = config
+    else:
+        cfg = load_config(config)
+    if attitude is not None:
+        cfg = cfg.with_(attitude=attitude)
+    if method is not None:
+        cfg = cfg.with_(method=method)
+    return cfg
+
+
+def euler_singularity(problem):
+    """A check of a nominal solution: message if pitch comes within 5 deg of +-90 deg."""
+    if not problem.model.has("theta"):
+        return None
+    i = problem.model.index("theta")
+
+    def check(X):
+        th = np.abs(X[:, i])
+        k = int(np.argmax(th))
+        if th[k] > EULER_PITCH_LIMIT:
+            return (f"not converged: the Euler-angle attitude model is singular here -- pitch reaches "
+                    f"{np.degrees(X[k, i]):.1f} deg at t = {problem.t[k]:.2f} s (limit +-"
+                    f"{np.degrees(EULER_PITCH_LIMIT):.0f} deg); use --attitude quaternion")
+        return None
+    return check
+
+
+def _estimate_one(meas, cfg, source, check_only=False):
+    t0 = time.perf_counter()
+    if cfg.attitude == "quaternion":
+        from . import quaternion
+        return quaternion.estimate_quaternion(meas, cfg, source)
+    if cfg.method not in METHODS:
+        raise EstimationConfigError(cfg.source, "method", f"unknown method {cfg.method!r}; available: "
+                                    f"{sorted(METHODS)}")
+    pb = build_problem(meas, cfg, source)
+    x0, d, Xg = initial_guess(pb)
+    check = euler_singularity(pb)
+    if check_only:
+        rep = check_observability(pb, pb.propagate(x0, d), d)
+        return EstimateResult(None, rep.full_rank, str(rep), 0, [], cfg, pb, rep)
+    msg = check(Xg) if check else None
+    if msg:
+        J = pb.cost(x0, d)
+        return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
+    sol = METHODS[cfg.method](pb, x0, d, check=check) if cfg.method == "smack" else METHODS[cfg.method](pb, x0, d)
+    wall = time.perf_counter() - t0
+    sol.wall_time_s = wall
+    ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,
+                          covariance=getattr(sol, "covariance", None))
+    ds.attrs["wall_time_s"] = time.perf_counter() - t0
+    return EstimateResult(ds, bool(sol.converged), sol.message, sol.iterations, list(sol.cost_history),
+                          cfg, pb, sol, time.perf_counter() - t0)
+
+
+def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitude=None,
+             check_only=False, source=None) -> EstimateResult:
+    """Estimate states, forcing functions and constant instrument errors from a record.
+
+    Parameters
+    ----------
+    meas : xarray.Dataset
+        Measurements per the file contract, SI or any known units; NaN where no sample. A
+        ``run`` dim in front of ``time`` is estimated run by run.
+    config : str, Path or EstimationConfig, optional
+        Estimation file / config (exclusive with ``example``).
+    example : int, optional
+        Paper example 1..5 (Table 1).
+    method : {"smack", "ekf-rts"}, optional
+        Overrides the config's method.
+    attitude : {"euler", "quaternion"}, optional
+        Overrides the config's attitude model.
+    check_only : bool
+        Only build the problem and report observability (``result.message``).
+    source : str, optional
+        Name of the record for messages.
+
+    Returns
+    -------
+    EstimateResult
+    """
+    cfg = resolve_config(config, example=example, attitude=attitude, method=method)
+    source = source or str(meas.encoding.get("source", meas.attrs.get("title", "<dataset>")))
+    if "run" in meas.dims:
+        results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {i}]", check_only)
+                   for i in range(meas.sizes["run"])]
+        if check_only:
+            return results[0]
+        ok = all(r.success for r in results)
+        dsets = [r.dataset for r in results]
+        ds = None
+        if all(d is not None for d in dsets):
+            nit = max(d.sizes["iteration"] for d in dsets)
+            dsets = [d.reindex(iteration=np.arange(nit)) for d in dsets]
+            ds = xr.concat(dsets, dim="run", data_vars="all", coords="minimal", compat="override",
+                           combine_attrs="override")
+            ds = ds.assign_coords(run=np.arange(len(dsets)))
+            ds.attrs["converged"] = int(ok)
+            ds.attrs["iterations"] = " ".join(str(r.iterations) for r in results)
+            ds.attrs["message"] = " | ".join(r.message for r in results)
+        msg = "all runs converged" if ok else "; ".join(f"run {i}: {r.message}" for i, r in enumerate(results)
+                                                        if not r.success)
+        return EstimateResult(ds, ok, msg, [r.iterations for r in results],
+                              [r.cost_history for r in results], cfg, None, None,
+                              sum(r.wall_time_s for r in results), {"results": results})
+    return _estimate_one(meas, cfg, source, check_only)
+
+
+# -- CLI ----------------------------------------------------------------------------------
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``estimate`` verb to an argparse subparsers object (sets ``run``)."""
+    p = subparsers.add_parser(
+        "estimate", help="estimate states, winds and instrument errors from a measurement file",
+        description="Estimate states, forcing functions and constant instrument errors (SMACK, Bach & "
+                    "Wingrove 1985) from a measurement file of the flight-data contract.")
+    p.add_argument("measurements", type=Path, help="measurement file (NetCDF, flight-data contract)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--example", type=int, choices=range(1, 6), metavar="N",
+                   help="paper example N (Table 1): fit its measured channels, estimate the rest")
+    g.add_argument("--config", type=Path, metavar="EST.toml", help="estimation file (see docs/estimation.md)")
+    p.add_argument("-o", "--output", type=Path, default=None, help="estimate file to write (NetCDF)")
+    p.add_argument("--method", choices=sorted(set(METHODS) | {"ekf-rts"}), default=None)
+    p.add_argument("--attitude", choices=["euler", "quaternion"], default=None)
+    p.add_argument("--check", action="store_true",
+                   help="report which states/parameters the data determine, then stop (no iteration)")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the ``estimate`` verb. Exit codes: 0 converged (or --check), 2 not converged."""
+    from testbed.io import read_flight_data, write_flight_data
+
+    meas = read_flight_data(args.measurements)
+    res = estimate(meas, args.config, example=args.example, method=args.method, attitude=args.attitude,
+                   check_only=args.check, source=str(args.measurements))
+    if args.check:
+        print(res.message)
+        return 0
+    hist = res.cost_history if res.cost_history and not isinstance(res.cost_history[0], list) else None
+    if hist is not None:
+        print("J' per iteration: " + ", ".join(f"{c:.6g}" for c in hist))
+    print(f"{'converged' if res.success else 'NOT converged'} ({res.iterations} iterations): {res.message}")
+    if res.dataset is not None and args.output is not None:
+        path = write_flight_data(res.dataset, args.output)
+        print(f"wrote {path}")
+    elif args.output is None:
+        print("no output file given (-o); nothing written")
+    return 0 if res.success else 2
+
+
+def main(argv=None) -> int:
+    """``python -m testbed.estimation.api meas.nc --example 1 -o est.nc``."""
+    parser = argparse.ArgumentParser(prog="testbed-estimate")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["estimate", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.run(args)
+    except (ConfigError, FlightDataError) as exc:
+        print(f"testbed estimate: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

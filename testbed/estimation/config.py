@@ -1,0 +1,265 @@
+"""Estimation configuration: what is fitted, what is known, what is estimated, and how.
+
+An estimation file (TOML) states, for any measurement set::
+
+    attitude = "euler"            # or "quaternion"
+    method = "smack"              # or "ekf-rts"
+
+    [channels]
+    fit = ["ax", "ay", "az", "phi", "theta", "psi", "range", "bearing", "h"]
+    known_inputs = ["wind_n", "wind_e", "wind_d"]   # measured winds taken as known
+
+    [parameters]                  # constant instrument errors appended to the state
+    bias = ["alpha", "beta"]
+    scale_factor = ["tas"]
+    delay = []
+
+    [forcing]                     # Q: spectral density of each unknown forcing function
+    attitude = 1e-6               # (rad s-3)^2 s, all three Euler axes (or phi = ..., ...)
+    position = 1e-2               # (m s-3)^2 s, north, east, h (or north = ...)
+    wind = 1e-2                   # (m s-2)^2 s, wind_n, wind_e, wind_d (or wind_n = ...)
+
+    [prior]                       # P0: a-priori 1-sigma of initial states; absent = none
+    sigma = { psi = 0.5 }
+    mean = { psi = 0.0 }
+
+    [measurement_sigma]           # used where a file variable has no `sigma` attribute
+    tas = 0.5
+
+    [geometry]                    # sensor positions from the c.g., body axes, m
+    air_data_position = [0.0, 0.0, 0.0]
+    accelerometer_position = [0.0, 0.0, 0.0]
+
+    [stopping]
+    max_iterations = 50
+    rel_tol = 1e-9                # stop when J' falls by less than rel_tol * J'
+
+All values SI. Errors are :class:`EstimationConfigError` naming the file and the key.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from testbed.config import ConfigError, Table, load_toml
+
+from .measurement import CHANNELS
+from .state_models import ATTITUDE_AXES, POSITION_AXES, WIND_STATES
+
+__all__ = ["EstimationConfigError", "EstimationConfig", "load_config", "config_from_dict",
+           "config_to_toml", "DEFAULT_FORCING"]
+
+#: Default forcing weights (spectral densities) per chain head; see docs/estimation.md for
+#: the rule that produced them (maximum marginal likelihood on the tuning maneuver).
+DEFAULT_FORCING = {
+    "phi": 7e-5, "theta": 4e-9, "psi": 3e-7,          # (rad s-3)^2 s
+    "north": 4e-2, "east": 2e-2, "h": 2e-3,           # (m s-3)^2 s
+    "wind_n": 7e-2, "wind_e": 4e-2, "wind_d": 6e-4,   # (m s-2)^2 s
+}
+KNOWN_INPUTS = frozenset(WIND_STATES)
+METHOD_NAMES = ("smack", "ekf-rts")
+ATTITUDE_MODELS = ("euler", "quaternion")
+
+
+class EstimationConfigError(ConfigError):
+    """An estimation configuration (file or dict) is wrong; names the source and the key."""
+
+
+@dataclass(frozen=True)
+class EstimationConfig:
+    """Everything that defines one estimation problem besides the measurements.
+
+    Attributes
+    ----------
+    fit : tuple of str
+        Channels fitted in the least-squares cost (contract names).
+    known_inputs : tuple of str
+        Channels taken as known inputs (the winds); winds not known are estimated states.
+    bias, scale_factor, delay : tuple of str
+        Channels whose constant bias / scale factor / time delay is estimated.
+    forcing : dict
+        Spectral density of the forcing of each chain head (``phi`` ... ``wind_d``).
+    attitude : {"euler", "quaternion"}
+    method : {"smack", "ekf-rts"}
+    prior_sigma, prior_mean : dict
+        A-priori 1-sigma and mean of initial states / parameters (P0); a state not named
+        has zero a-priori information (P0^-1 = 0).
+    measurement_sigma : dict
+        1-sigma of channels whose file variable has no ``sigma`` attribute. [SI]
+    air_data_position, accelerometer_position : tuple of 3 float
+        Sensor positions from the c.g., body axes. [m]
+    max_iterations : int
+    rel_tol : float
+    example : int
+        Paper example number, or -1.
+    estimated : tuple of str
+        Quantities the configuration is meant to estimate (reporting only).
+    source : str
+        Where the configuration came from (file path or ``"--example N"``).
+    """
+
+    fit: tuple
+    known_inputs: tuple = ()
+    bias: tuple = ()
+    scale_factor: tuple = ()
+    delay: tuple = ()
+    forcing: dict = field(default_factory=lambda: dict(DEFAULT_FORCING))
+    attitude: str = "euler"
+    method: str = "smack"
+    prior_sigma: dict = field(default_factory=dict)
+    prior_mean: dict = field(default_factory=dict)
+    measurement_sigma: dict = field(default_factory=dict)
+    air_data_position: tuple = (0.0, 0.0, 0.0)
+    accelerometer_position: tuple = (0.0, 0.0, 0.0)
+    max_iterations: int = 50
+    rel_tol: float = 1e-9
+    example: int = -1
+    estimated: tuple = ()
+    source: str = "<config>"
+
+    @property
+    def winds_known(self) -> bool:
+        return set(WIND_STATES) <= set(self.known_inputs)
+
+    @property
+    def parameter_names(self) -> list:
+        return ([f"{c}_bias" for c in self.bias] + [f"{c}_scale_factor" for c in self.scale_factor]
+                + [f"{c}_delay" for c in self.delay])
+
+    def with_(self, **kw) -> "EstimationConfig":
+        return replace(self, **kw)
+
+
+def _names(t: Table, key: str, allowed, default=()):
+    raw = t.get(key, list, list(default))
+    for i, v in enumerate(raw):
+        if not isinstance(v, str) or v not in allowed:
+            raise EstimationConfigError(t.source, f"{t.key(key)}[{i}]",
+                                        f"expected one of {sorted(allowed)}, got {v!r}")
+    if len(set(raw)) != len(raw):
+        raise EstimationConfigError(t.source, t.key(key), f"duplicate entries in {raw}")
+    return tuple(raw)
+
+
+def _vec3(t: Table, key: str):
+    raw = t.get(key, list, [0.0, 0.0, 0.0])
+    if len(raw) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in raw):
+        raise EstimationConfigError(t.source, t.key(key), f"expected 3 numbers [x, y, z] in m, got {raw!r}")
+    return tuple(float(v) for v in raw)
+
+
+def _float_map(t: Table, allowed, positive=True):
+    out = {}
+    for k in list(t.data):
+        if k not in allowed:
+            raise EstimationConfigError(t.source, t.key(k), f"unknown name; expected one of {sorted(allowed)}")
+        out[k] = t.get(k, float, positive=positive)
+    t.done()
+    return out
+
+
+def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
+    """Validate a parsed TOML table into an :class:`EstimationConfig`."""
+    try:
+        top = Table(data, source)
+        attitude = top.get("attitude", str, "euler", choices=ATTITUDE_MODELS)
+        method = top.get("method", str, "smack", choices=METHOD_NAMES)
+        example = top.get("example", int, -1)
+        ch = top.table("channels")
+        fit = _names(ch, "fit", CHANNELS)
+        known = _names(ch, "known_inputs", KNOWN_INPUTS)
+        estimated = tuple(ch.get("estimated", list, []))
+        ch.done()
+        if not fit:
+            raise EstimationConfigError(source, "channels.fit", "expected at least one channel to fit")
+        if known and set(known) != KNOWN_INPUTS:
+            raise EstimationConfigError(source, "channels.known_inputs",
+                                        f"winds are known as a set: expected all of {sorted(KNOWN_INPUTS)}")
+        both = set(fit) & set(known)
+        if both:
+            raise EstimationConfigError(source, "channels.known_inputs",
+                                        f"{sorted(both)} both fitted and known inputs")
+        par = top.table("parameters", {})
+        bias = _names(par, "bias", fit)
+        scale = _names(par, "scale_factor", fit)
+        delay = _names(par, "delay", fit)
+        par.done()
+        fo = top.table("forcing", {})
+        forcing = dict(DEFAULT_FORCING)
+        groups = {"attitude": ATTITUDE_AXES, "position": POSITION_AXES, "wind": WIND_STATES}
+        for gname, heads in groups.items():
+            if fo.has(gname):
+                v = fo.get(gname, float, positive=True)
+                forcing.update({h: v for h in heads})
+        for h in DEFAULT_FORCING:
+            if fo.has(h):
+                forcing[h] = fo.get(h, float, positive=True)
+        fo.done()
+        pr = top.table("prior", {})
+        allowed_prior = set(ATTITUDE_AXES) | {f"{a}_dot" for a in ATTITUDE_AXES + POSITION_AXES} \
+            | {f"{a}_ddot" for a in ATTITUDE_AXES + POSITION_AXES} | set(POSITION_AXES) | set(WIND_STATES) \
+            | {f"{c}_bias" for c in bias} | {f"{c}_scale_factor" for c in scale} | {f"{c}_delay" for c in delay}
+        prior_sigma = _float_map(pr.table("sigma", {}), allowed_prior)
+        prior_mean = _float_map(pr.table("mean", {}), allowed_prior, positive=False)
+        pr.done()
+        ms = _float_map(top.table("measurement_sigma", {}), CHANNELS)
+        geo = top.table("geometry", {})
+        r_air = _vec3(geo, "air_data_position")
+        r_acc = _vec3(geo, "accelerometer_position")
+        geo.done()
+        st = top.table("stopping", {})
+        max_it = st.get("max_iterations", int, 50, minimum=1)
+        rel_tol = st.get("rel_tol", float, 1e-9, positive=True)
+        st.done()
+        top.done()
+    except EstimationConfigError:
+        raise
+    except ConfigError as exc:
+        raise EstimationConfigError(exc.source, exc.key, exc.problem) from None
+    return EstimationConfig(fit=fit, known_inputs=known, bias=bias, scale_factor=scale, delay=delay,
+                            forcing=forcing, attitude=attitude, method=method,
+                            prior_sigma=prior_sigma, prior_mean=prior_mean, measurement_sigma=ms,
+                            air_data_position=r_air, accelerometer_position=r_acc,
+                            max_iterations=max_it, rel_tol=rel_tol, example=example,
+                            estimated=estimated, source=str(source))
+
+
+def load_config(path: str | Path) -> EstimationConfig:
+    """Read and validate an estimation TOML file."""
+    try:
+        data, _ = load_toml(path)
+    except ConfigError as exc:
+        raise EstimationConfigError(exc.source, exc.key, exc.problem) from None
+    return config_from_dict(data, str(path))
+
+
+def _toml_value(v):
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(v)
+
+
+def config_to_toml(cfg: EstimationConfig) -> str:
+    """The configuration as TOML text that :func:`load_config` reads back to the same value."""
+    lines = [f"attitude = {_toml_value(cfg.attitude)}", f"method = {_toml_value(cfg.method)}",
+             f"example = {cfg.example}", "", "[channels]", f"fit = {_toml_value(list(cfg.fit))}",
+             f"known_inputs = {_toml_value(list(cfg.known_inputs))}",
+             f"estimated = {_toml_value(list(cfg.estimated))}", "", "[parameters]",
+             f"bias = {_toml_value(list(cfg.bias))}", f"scale_factor = {_toml_value(list(cfg.scale_factor))}",
+             f"delay = {_toml_value(list(cfg.delay))}", "", "[forcing]"]
+    lines += [f"{k} = {float(v)!r}" for k, v in cfg.forcing.items()]
+    lines += ["", "[prior]", f"sigma = {_toml_value(cfg.prior_sigma)}", f"mean = {_toml_value(cfg.prior_mean)}",
+              "", "[measurement_sigma]"]
+    lines += [f"{k} = {float(v)!r}" for k, v in cfg.measurement_sigma.items()]
+    lines += ["", "[geometry]", f"air_data_position = {_toml_value(list(cfg.air_data_position))}",
+              f"accelerometer_position = {_toml_value(list(cfg.accelerometer_position))}", "",
+              "[stopping]", f"max_iterations = {cfg.max_iterations}", f"rel_tol = {float(cfg.rel_tol)!r}", ""]
+    return "\n".join(lines)

@@ -1,0 +1,367 @@
+"""Measurement models h(x) of every contract channel, with analytic partials (paper Eqs. 15-20).
+
+All nonlinearity of the estimation problem lives here. Each channel is a function of a few
+kinematic primitives of the state history -- the NED-to-body DCM ``L`` and its partials
+with respect to the attitude coordinates, body rates ``omega`` and their derivative,
+inertial position, velocity and acceleration, and the wind -- and is built from them by
+the chain rule. The primitives come from an attitude model (:class:`EulerKinematics`
+here, the quaternion model in :mod:`.quaternion`), so the channel functions are shared.
+
+Partials are kept as ``{state name: ndarray (N, k)}`` dictionaries: each channel depends
+on a handful of states, and a state that the model does not carry simply never appears.
+
+Sensor locations (``geometry``): an air-data boom at ``r_air`` (body axes, from the c.g.)
+sees ``uvw + omega x r_air``; an accelerometer at ``r_acc`` reads
+``f + omega_dot x r_acc + omega x (omega x r_acc)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from testbed import frames
+
+__all__ = [
+    "CHANNELS",
+    "ANGLE_CHANNELS",
+    "Geometry",
+    "Quantity",
+    "EulerKinematics",
+    "channel_value",
+    "channel_states",
+]
+
+#: Channels the measurement model can fit, with their SI unit and the contract dimension.
+CHANNELS = {
+    "phi": "angle", "theta": "angle", "psi": "angle",
+    "p": "angular_rate", "q": "angular_rate", "r": "angular_rate",
+    "ax": "acceleration", "ay": "acceleration", "az": "acceleration",
+    "tas": "velocity", "alpha": "angle", "beta": "angle",
+    "range": "length", "bearing": "angle", "h": "length",
+    "north": "length", "east": "length",
+    "vn": "velocity", "ve": "velocity", "vd": "velocity",
+    "wind_n": "velocity", "wind_e": "velocity", "wind_d": "velocity",
+    "wind_speed": "velocity", "wind_from": "angle",
+}
+#: Channels whose residuals are wrapped to [-pi, pi).
+ANGLE_CHANNELS = frozenset(k for k, v in CHANNELS.items() if v == "angle")
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Known sensor locations and the gravity of the specific-force relation.
+
+    Attributes
+    ----------
+    r_air : ndarray, shape (3,)
+        Air-data sensor (vanes, pitot) position from the c.g., body axes. [m]
+    r_acc : ndarray, shape (3,)
+        Accelerometer position from the c.g., body axes. [m]
+    gravity : float
+        g of ``f = L (a - [0, 0, g])``. [m s-2]
+    """
+
+    r_air: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    r_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gravity: float = frames.G0
+
+
+class Quantity:
+    """A vector quantity over time and its partials: ``val`` (N, k), ``jac`` {state: (N, k)}."""
+
+    __slots__ = ("val", "jac")
+
+    def __init__(self, val, jac):
+        self.val, self.jac = val, jac
+
+    def comp(self, i: int) -> "Quantity":
+        return Quantity(self.val[:, i], {s: d[:, i] for s, d in self.jac.items()})
+
+
+def _add_jac(*jacs):
+    out = {}
+    for jac in jacs:
+        for s, d in jac.items():
+            out[s] = out[s] + d if s in out else d
+    return out
+
+
+def _skew(v):
+    """[v x] for a stack (N, 3) or a single vector (3,)."""
+    v = np.asarray(v, float)
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _mv(A, v):
+    return np.einsum("nij,nj->ni", A, v)
+
+
+def _rotate(L, dL, vec: Quantity) -> Quantity:
+    """``L @ vec`` with partials through both the attitude (``dL``) and ``vec``."""
+    jac = {s: _mv(dLs, vec.val) for s, dLs in dL.items()}
+    jac = _add_jac(jac, {s: _mv(L, d) for s, d in vec.jac.items()})
+    return Quantity(_mv(L, vec.val), jac)
+
+
+def _cross_const(omega: Quantity, r: np.ndarray) -> Quantity:
+    """``omega x r`` for a constant body vector r."""
+    R = -_skew(r)  # omega x r = -[r x] omega
+    return Quantity(omega.val @ R.T, {s: d @ R.T for s, d in omega.jac.items()})
+
+
+def _centripetal(omega: Quantity, r: np.ndarray) -> Quantity:
+    """``omega x (omega x r) = omega (omega . r) - r |omega|^2`` and its partials."""
+    w = omega.val
+    wr = w @ r
+    val = w * wr[:, None] - r[None, :] * np.einsum("ni,ni->n", w, w)[:, None]
+    # d/dw = w r' + (w . r) I - 2 r w'
+    J = (w[:, :, None] * r[None, None, :] + wr[:, None, None] * np.eye(3)[None]
+         - 2.0 * r[None, :, None] * w[:, None, :])
+    return Quantity(val, {s: _mv(J, d) for s, d in omega.jac.items()})
+
+
+class EulerKinematics:
+    """Kinematic primitives of the Euler state model along a state history.
+
+    Parameters
+    ----------
+    X : ndarray, shape (N, n)
+        State history.
+    names : list of str, length n
+        State names (layout of :func:`testbed.estimation.state_models.build_euler_model`).
+    wind_input : ndarray, shape (N, 3), optional
+        Known winds ``[wind_n, wind_e, wind_d]`` when they are not states. [m s-1]
+    """
+
+    def __init__(self, X, names, wind_input=None):
+        self.X = np.asarray(X, float)
+        self.N = self.X.shape[0]
+        self.idx = {s: i for i, s in enumerate(names)}
+        self.wind_input = wind_input
+        self._memo = {}
+
+    def has(self, name):
+        return name in self.idx
+
+    def s(self, name):
+        i = self.idx.get(name)
+        return self.X[:, i] if i is not None else np.zeros(self.N)
+
+    def _linear_vec(self, names, signs) -> Quantity:
+        val = np.stack([sg * self.s(nm) for nm, sg in zip(names, signs)], axis=1)
+        jac = {}
+        for i, (nm, sg) in enumerate(zip(names, signs)):
+            if nm is not None and self.has(nm):
+                d = np.zeros((self.N, 3))
+                d[:, i] = sg
+                jac[nm] = d
+        return Quantity(val, jac)
+
+    # -- attitude -------------------------------------------------------------------------
+    def dcm(self):
+        """``L`` (N, 3, 3) and ``{attitude state: dL (N, 3, 3)}``."""
+        if "dcm" not in self._memo:
+            phi, theta, psi = self.s("phi"), self.s("theta"), self.s("psi")
+            L = frames.dcm_ned_to_body(phi, theta, psi)
+            e1 = _skew(np.array([1.0, 0.0, 0.0]))
+            e3 = _skew(np.array([0.0, 0.0, 1.0]))
+            # L = R1(phi) R2(theta) R3(psi); dRi/da = -[ei x] Ri gives the partials below.
+            r1e2 = np.stack([np.zeros(self.N), np.cos(phi), -np.sin(phi)], axis=1)
+            dL = {"phi": -np.einsum("ij,njk->nik", e1, L),
+                  "theta": -np.einsum("nij,njk->nik", _skew(r1e2), L),
+                  "psi": -np.einsum("nij,jk->nik", L, e3)}
+            self._memo["dcm"] = (L, {k: v for k, v in dL.items() if self.has(k)})
+        return self._memo["dcm"]
+
+    def omega(self) -> Quantity:
+        """Body rates ``[p, q, r]`` from Euler angles and rates (Eq. 15)."""
+        if "omega" in self._memo:
+            return self._memo["omega"]
+        ph, th = self.s("phi"), self.s("theta")
+        phd, thd, psd = self.s("phi_dot"), self.s("theta_dot"), self.s("psi_dot")
+        cf, sf, ct, st = np.cos(ph), np.sin(ph), np.cos(th), np.sin(th)
+        p, q, r = frames.body_rates_from_euler_rates(ph, th, phd, thd, psd)
+        z = np.zeros(self.N)
+        jac = {
+            "phi": np.stack([z, -thd * sf + psd * cf * ct, -thd * cf - psd * sf * ct], 1),
+            "theta": np.stack([-psd * ct, -psd * sf * st, -psd * cf * st], 1),
+            "phi_dot": np.stack([z + 1.0, z, z], 1),
+            "theta_dot": np.stack([z, cf, -sf], 1),
+            "psi_dot": np.stack([-st, sf * ct, cf * ct], 1),
+        }
+        out = Quantity(np.stack([p, q, r], 1), {k: v for k, v in jac.items() if self.has(k)})
+        self._memo["omega"] = out
+        return out
+
+    def omega_dot(self) -> Quantity:
+        """Body angular acceleration, the time derivative of Eq. 15."""
+        if "omega_dot" in self._memo:
+            return self._memo["omega_dot"]
+        ph, th = self.s("phi"), self.s("theta")
+        a, b, c = self.s("phi_dot"), self.s("theta_dot"), self.s("psi_dot")
+        A, B, C = self.s("phi_ddot"), self.s("theta_ddot"), self.s("psi_ddot")
+        cf, sf, ct, st = np.cos(ph), np.sin(ph), np.cos(th), np.sin(th)
+        pd = A - C * st - c * b * ct
+        qd = B * cf - b * a * sf + C * sf * ct + c * a * cf * ct - c * b * sf * st
+        rd = -B * sf - b * a * cf + C * cf * ct - c * a * sf * ct - c * b * cf * st
+        z = np.zeros(self.N)
+        jac = {
+            "phi": np.stack([z,
+                             -B * sf - b * a * cf + C * cf * ct - c * a * sf * ct - c * b * cf * st,
+                             -B * cf + b * a * sf - C * sf * ct - c * a * cf * ct + c * b * sf * st], 1),
+            "theta": np.stack([-C * ct + c * b * st,
+                               -C * sf * st - c * a * cf * st - c * b * sf * ct,
+                               -C * cf * st + c * a * sf * st - c * b * cf * ct], 1),
+            "phi_dot": np.stack([z, -b * sf + c * cf * ct, -b * cf - c * sf * ct], 1),
+            "theta_dot": np.stack([-c * ct, -a * sf - c * sf * st, -a * cf - c * cf * st], 1),
+            "psi_dot": np.stack([-b * ct, a * cf * ct - b * sf * st, -a * sf * ct - b * cf * st], 1),
+            "phi_ddot": np.stack([z + 1.0, z, z], 1),
+            "theta_ddot": np.stack([z, cf, -sf], 1),
+            "psi_ddot": np.stack([-st, sf * ct, cf * ct], 1),
+        }
+        out = Quantity(np.stack([pd, qd, rd], 1), {k: v for k, v in jac.items() if self.has(k)})
+        self._memo["omega_dot"] = out
+        return out
+
+    # -- translation ------------------------------------------------------------------------
+    def position(self) -> Quantity:
+        return self._linear_vec(("north", "east", "h"), (1.0, 1.0, 1.0))
+
+    def velocity_ned(self) -> Quantity:
+        return self._linear_vec(("north_dot", "east_dot", "h_dot"), (1.0, 1.0, -1.0))
+
+    def accel_ned(self) -> Quantity:
+        return self._linear_vec(("north_ddot", "east_ddot", "h_ddot"), (1.0, 1.0, -1.0))
+
+    def wind(self) -> Quantity:
+        if self.wind_input is not None:
+            return Quantity(np.asarray(self.wind_input, float), {})
+        return self._linear_vec(("wind_n", "wind_e", "wind_d"), (1.0, 1.0, 1.0))
+
+
+def _air_velocity(k, geometry: Geometry) -> Quantity:
+    if "uvw" in k._memo:
+        return k._memo["uvw"]
+    v, w = k.velocity_ned(), k.wind()
+    rel = Quantity(v.val - w.val, _add_jac(v.jac, {s: -d for s, d in w.jac.items()}))
+    L, dL = k.dcm()
+    uvw = _rotate(L, dL, rel)
+    if np.any(geometry.r_air):
+        lever = _cross_const(k.omega(), geometry.r_air)
+        uvw = Quantity(uvw.val + lever.val, _add_jac(uvw.jac, lever.jac))
+    k._memo["uvw"] = uvw
+    return uvw
+
+
+def _specific_force(k, geometry: Geometry) -> Quantity:
+    if "f" in k._memo:
+        return k._memo["f"]
+    a = k.accel_ned()
+    a = Quantity(a.val - np.array([0.0, 0.0, geometry.gravity]), a.jac)
+    L, dL = k.dcm()
+    f = _rotate(L, dL, a)
+    if np.any(geometry.r_acc):
+        t1 = _cross_const(k.omega_dot(), geometry.r_acc)
+        t2 = _centripetal(k.omega(), geometry.r_acc)
+        f = Quantity(f.val + t1.val + t2.val, _add_jac(f.jac, t1.jac, t2.jac))
+    k._memo["f"] = f
+    return f
+
+
+def _one(k, name):
+    z = np.zeros(k.N)
+    return Quantity(k.s(name), {name: z + 1.0} if k.has(name) else {})
+
+
+def channel_value(name: str, k, geometry: Geometry | None = None) -> Quantity:
+    """Model value of one channel and its partials.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`CHANNELS`.
+    k : EulerKinematics (or another attitude model's kinematics)
+        Primitives of the state history.
+    geometry : Geometry
+        Sensor locations and gravity.
+
+    Returns
+    -------
+    Quantity
+        ``val`` shape (N,) in SI; ``jac`` {state: (N,)}.
+    """
+    geometry = geometry or Geometry()
+    if name in ("phi", "theta", "psi"):
+        if hasattr(k, "euler"):
+            return k.euler(name)
+        return _one(k, name)
+    if name in ("p", "q", "r"):
+        return k.omega().comp("pqr".index(name))
+    if name in ("ax", "ay", "az"):
+        return _specific_force(k, geometry).comp(("ax", "ay", "az").index(name))
+    if name in ("tas", "alpha", "beta"):
+        uvw = _air_velocity(k, geometry)
+        u, v, w = uvw.val[:, 0], uvw.val[:, 1], uvw.val[:, 2]
+        tas, alpha, beta = frames.air_data_from_body_velocity(uvw.val)
+        if name == "tas":
+            g = uvw.val / tas[:, None]
+        elif name == "alpha":
+            uw2 = u * u + w * w
+            g = np.stack([-w / uw2, np.zeros_like(u), u / uw2], 1)
+            return Quantity(alpha, {s: np.einsum("ni,ni->n", g, d) for s, d in uvw.jac.items()})
+        else:
+            uw = np.sqrt(u * u + w * w)
+            V2 = tas * tas
+            g = np.stack([-v * u / (V2 * uw), uw / V2, -v * w / (V2 * uw)], 1)
+        val = tas if name == "tas" else beta
+        return Quantity(val, {s: np.einsum("ni,ni->n", g, d) for s, d in uvw.jac.items()})
+    if name in ("range", "bearing"):
+        pos = k.position()
+        n, e, h = pos.val[:, 0], pos.val[:, 1], pos.val[:, 2]
+        rng, brg = frames.radar_range_bearing(n, e, h)
+        if name == "range":
+            g = pos.val / rng[:, None]
+            val = rng
+        else:
+            ne2 = n * n + e * e
+            g = np.stack([-e / ne2, n / ne2, np.zeros_like(n)], 1)
+            val = brg
+        return Quantity(val, {s: np.einsum("ni,ni->n", g, d) for s, d in pos.jac.items()})
+    if name in ("h", "north", "east"):
+        return _one(k, name)
+    if name in ("vn", "ve", "vd"):
+        return k.velocity_ned().comp(("vn", "ve", "vd").index(name))
+    if name in ("wind_n", "wind_e", "wind_d"):
+        return k.wind().comp(("wind_n", "wind_e", "wind_d").index(name))
+    if name in ("wind_speed", "wind_from"):
+        wq = k.wind()
+        wn, we = wq.val[:, 0], wq.val[:, 1]
+        spd, frm = frames.wind_speed_direction(wn, we, "from")
+        r2 = wn * wn + we * we
+        if name == "wind_speed":
+            g = np.stack([wn / spd, we / spd, np.zeros_like(wn)], 1)
+            val = spd
+        else:
+            g = np.stack([-we / r2, wn / r2, np.zeros_like(wn)], 1)
+            val = frm
+        return Quantity(val, {s: np.einsum("ni,ni->n", g, d) for s, d in wq.jac.items()})
+    raise KeyError(f"no measurement model for channel {name!r}; known: {sorted(CHANNELS)}")
+
+
+def channel_states(name: str, names) -> set:
+    """States of ``names`` that channel ``name`` depends on (structurally), by probing.
+
+    Evaluates the channel at a generic state (all states 0.1 + index / 100, so no partial
+    vanishes by accident) and returns the states with a non-zero partial.
+    """
+    names = list(names)
+    X = (0.1 + np.arange(len(names)) / 100.0)[None, :].repeat(2, axis=0)
+    k = EulerKinematics(X, names, wind_input=None if "wind_n" in names else np.full((2, 3), 0.3))
+    g = Geometry(r_air=np.array([1.0, 0.2, 0.1]), r_acc=np.array([0.5, 0.1, 0.2]))
+    q = channel_value(name, k, g)
+    return {s for s, d in q.jac.items() if np.any(d != 0)}

@@ -1,0 +1,132 @@
+"""The estimate dataset of the file contract, from a solved problem and its covariance.
+
+Every state and derived quantity the model determines is written with ``X_sigma`` (the
+1-sigma of the smoothed estimate: ``sqrt(J P_k J')`` with ``J`` the quantity's partials and
+``P_k`` the smoothed covariance); estimated constants as scalars with ``_sigma``; residuals
+``residual_{channel}`` (measured minus model, SI, NaN where no sample); ``cost`` on an
+``iteration`` dimension. Known-input winds are copied with ``_sigma`` NaN (not estimated).
+"""
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from testbed import __version__, frames
+
+from .config import config_to_toml
+from .measurement import CHANNELS, channel_states, channel_value
+from .smack import smoothed_covariance
+
+__all__ = ["OUTPUT_QUANTITIES", "estimate_dataset"]
+
+#: Quantities an estimate file holds when the model determines them.
+OUTPUT_QUANTITIES = ("phi", "theta", "psi", "north", "east", "h", "vn", "ve", "vd",
+                     "wind_n", "wind_e", "wind_d", "wind_speed", "wind_from", "tas", "alpha", "beta",
+                     "p", "q", "r", "ax", "ay", "az", "range", "bearing")
+
+_LONG = {"phi": "roll angle", "theta": "pitch angle", "psi": "yaw angle (heading)",
+         "north": "north position", "east": "east position", "h": "altitude",
+         "vn": "north velocity", "ve": "east velocity", "vd": "down velocity",
+         "wind_n": "wind, north", "wind_e": "wind, east", "wind_d": "wind, down",
+         "wind_speed": "horizontal wind speed", "wind_from": "direction the wind blows from",
+         "tas": "true airspeed", "alpha": "angle of attack", "beta": "sideslip angle",
+         "p": "roll rate", "q": "pitch rate", "r": "yaw rate",
+         "ax": "specific force, body x", "ay": "specific force, body y", "az": "specific force, body z",
+         "range": "radar slant range", "bearing": "radar bearing"}
+_SI = {"angle": "rad", "angular_rate": "rad s-1", "acceleration": "m s-2", "velocity": "m s-1",
+       "length": "m"}
+
+
+def _determined(problem, name):
+    """Whether the model carries every state quantity ``name`` depends on."""
+    winds_state = problem.model.has("wind_n")
+    if name.startswith("wind") and not winds_state:
+        return problem.wind_input is not None and name in ("wind_n", "wind_e", "wind_d", "wind_speed", "wind_from")
+    from .state_models import euler_chains
+    full = [s for ch in euler_chains(winds_state) for s in ch]
+    return channel_states(name, full) <= set(problem.names)
+
+
+def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covariance=None,
+                     extra_attrs=None) -> xr.Dataset:
+    """Estimate dataset of a solution (see module docstring).
+
+    Parameters
+    ----------
+    problem : Problem
+    sol : object with ``X`` (N, n), ``cost_history``, ``converged``, ``message``, ``iterations``
+    covariance : ndarray (N, n, n), optional
+        Smoothed covariances; computed by :func:`~.smack.smoothed_covariance` when absent.
+    """
+    N, n = problem.N, problem.n
+    X = sol.X
+    quantities = [q for q in OUTPUT_QUANTITIES if _determined(problem, q)]
+    vals = {q: np.empty(N) for q in quantities}
+    sig = {q: np.full(N, np.nan) for q in quantities}
+    idx = {s: i for i, s in enumerate(problem.names)}
+    P0 = {}
+
+    def consume(k0, k1, P):
+        k = problem.kinematics(X[k0:k1], slice(k0, k1))
+        for q in quantities:
+            qv = channel_value(q, k, problem.geometry)
+            vals[q][k0:k1] = qv.val
+            if qv.jac:
+                J = np.zeros((k1 - k0, n))
+                for s, dd in qv.jac.items():
+                    J[:, idx[s]] = dd
+                sig[q][k0:k1] = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", J, P, J), 0.0))
+        if k0 == 0:
+            P0["P"] = P[0]
+
+    if covariance is None:
+        smoothed_covariance(problem, X, consumer=consume)
+    else:
+        for k0 in range(0, N, 4096):
+            consume(k0, min(N, k0 + 4096), covariance[k0:k0 + 4096])
+    coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
+                                           "standard_name": "time"})}
+    data = {}
+    for q in quantities:
+        v = vals[q]
+        if q in ("psi", "bearing", "wind_from", "phi"):
+            v = frames.wrap_angle(v)
+        unit = _SI[CHANNELS[q]]
+        known = q.startswith("wind") and not problem.model.has("wind_n")
+        attrs = {"units": unit, "long_name": ("estimated " if not known else "known input: ") + _LONG[q]}
+        data[q] = (("time",), v, attrs)
+        data[f"{q}_sigma"] = (("time",), sig[q], {"units": unit, "long_name": f"1-sigma of {q}" + (
+            " (known input, not estimated)" if known else " from the smoothed covariance")})
+    for i in problem.model.const:
+        nm = problem.names[i]
+        ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
+        unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
+        data[nm] = ((), float(X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
+        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P0["P"][i, i], 0.0))), {"units": unit})
+    y, _ = problem.predict(X)
+    for j, c in enumerate(problem.channels):
+        e = problem.z[:, j] - y[:, j]
+        if CHANNELS[c] == "angle":
+            e = frames.wrap_angle(e)
+        data[f"residual_{c}"] = (("time",), np.where(problem.mask[:, j], e, np.nan),
+                                 {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
+                                  "sigma": float(problem.sigma[j])})
+    hist = np.asarray(sol.cost_history, float)
+    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution, per iteration"})
+    coords["iteration"] = ("iteration", np.arange(len(hist)))
+    cfg = problem.config
+    attrs = {
+        "Conventions": "CF-1.8", "featureType": "trajectory",
+        "title": f"estimate ({method}, {attitude}) of: {problem.source}",
+        "history": f"testbed.estimation {method}", "source": f"testbed {__version__} testbed.estimation",
+        "kind": "estimate", "method": method, "attitude": attitude, "example": int(cfg.example),
+        "converged": int(bool(sol.converged)), "iterations": int(sol.iterations), "message": str(sol.message),
+        "config": config_to_toml(cfg), "fitted_channels": " ".join(problem.channels),
+        "unobserved_states": " ".join(problem.dropped),
+        "weakly_determined": "; ".join(getattr(sol, "unresolved", []) or []),
+        "wall_time_s": float(getattr(sol, "wall_time_s", 0.0)),
+        "gravity": float(problem.geometry.gravity),
+    }
+    if extra_attrs:
+        attrs.update(extra_attrs)
+    return xr.Dataset(data, coords=coords, attrs=attrs)

@@ -1,0 +1,408 @@
+"""The discretized estimation problem (paper Eq. 9) built from a measurement record and a config.
+
+``Problem`` is the one definition of the cost that every solver minimizes (SMACK here, the
+EKF-RTS alternative and the generic sparse least-squares reference elsewhere)::
+
+    J'(x0, d) = 1/2 (x0 - xbar0)' P0^-1 (x0 - xbar0)                     (a-priori, may be 0)
+              + 1/2 sum_k sum_c [(z_kc - y_c(x_k)) / sigma_c]^2           (fitted samples)
+              + 1/2 sum_k d_k' Qd_k^-1 d_k                                (forcing functions)
+
+with ``x_{k+1} = Phi_k x_k + E d_k`` (see :mod:`.state_models` for why this is the exact
+discretization of Eq. 9) and the sensor model of each fitted channel ``c``::
+
+    y_c(x_k) = (1 + s_c) h_c(Phi(-tau_c) x_k) + b_c
+
+(bias ``b``, scale factor ``s``, delay ``tau`` when they are estimated, else 0). A delayed
+channel sees the state ``tau`` earlier along the state model; NaN samples carry no weight.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import xarray as xr
+
+from testbed import frames
+from testbed.errors import FlightDataError
+from testbed.units import SI_UNITS, to_si
+
+from .config import EstimationConfig, EstimationConfigError
+from .measurement import ANGLE_CHANNELS, CHANNELS, EulerKinematics, Geometry, channel_states, channel_value
+from .state_models import LinearStateModel, WIND_STATES, build_euler_model, euler_chains
+
+__all__ = ["Problem", "build_problem", "channel_si", "Linearization"]
+
+
+def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict]:
+    """Values of variable ``name`` in SI and its sigma/bias attributes converted alike.
+
+    Returns
+    -------
+    values : ndarray, shape (N,)
+    attrs : dict
+        ``sigma`` (SI, or None), and the raw attrs.
+    """
+    if name not in ds:
+        raise FlightDataError(f"{source}: variable {name!r} is missing; the estimation needs it "
+                              f"(present: {sorted(v for v in ds.data_vars)})")
+    var = ds[name]
+    if var.dims != ("time",):
+        raise FlightDataError(f"{source}: variable {name!r} has dims {var.dims}; expected ('time',) "
+                              "(estimate one record at a time; a 'run' dim is split by estimate())")
+    dim = CHANNELS[name]
+    unit = var.attrs.get("units")
+    vals = to_si(var.values, unit, dimension=dim, name=name, source=source)
+    sig = var.attrs.get("sigma")
+    if sig is not None:
+        # a 1-sigma is a difference: convert with the unit's factor only (no offset)
+        sig = float(to_si(float(sig), unit, dimension=dim, name=f"{name}.sigma", source=source)
+                    - to_si(0.0, unit, dimension=dim, name=name, source=source))
+    return vals, {"sigma": sig, **var.attrs}
+
+
+@dataclass
+class Linearization:
+    """Weighted residuals and Jacobian of the fitted samples over a block of times.
+
+    ``r`` (Nb, m): ``(z - y) / sigma``, 0 where no sample; ``H`` (Nb, m, n): ``dy/dx / sigma``,
+    0 where no sample. Then the data cost of the block is ``1/2 |r - H dx|^2`` to first order.
+    """
+
+    r: np.ndarray
+    H: np.ndarray
+
+
+@dataclass
+class Problem:
+    """One discretized estimation problem; see the module docstring for the cost.
+
+    Attributes
+    ----------
+    t : ndarray, shape (N,)
+        Sample times. [s]
+    model : LinearStateModel
+        State model (names of every state index in ``model.names``).
+    channels : list of str, length m
+        Fitted channels.
+    z : ndarray, shape (N, m)
+        Measurements in SI, NaN where no sample.
+    sigma : ndarray, shape (m,)
+        1-sigma of each channel (R = diag(sigma^2)). [SI]
+    wind_input : ndarray, shape (N, 3) or None
+        Known winds when they are inputs. [m s-1]
+    geometry : Geometry
+    P0_inv : ndarray, shape (n, n)
+    x0_prior : ndarray, shape (n,)
+    config : EstimationConfig
+    dropped : list of str
+        States of the full model that no fitted channel sees (left out, unobservable).
+    source : str
+    """
+
+    t: np.ndarray
+    model: LinearStateModel
+    channels: list
+    z: np.ndarray
+    sigma: np.ndarray
+    wind_input: np.ndarray | None
+    geometry: Geometry
+    P0_inv: np.ndarray
+    x0_prior: np.ndarray
+    config: EstimationConfig
+    dropped: list = field(default_factory=list)
+    source: str = "<dataset>"
+    raw: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.dts = np.diff(self.t)
+        self.mask = np.isfinite(self.z)
+        self._par = {}
+        for c in self.channels:
+            self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
+                                 for kind in ("bias", "scale_factor", "delay"))
+        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+
+    # -- sizes ----------------------------------------------------------------------------
+    @property
+    def N(self) -> int:
+        return len(self.t)
+
+    @property
+    def n(self) -> int:
+        return self.model.n
+
+    @property
+    def nd(self) -> int:
+        return self.model.nd
+
+    @property
+    def names(self) -> list:
+        return self.model.names
+
+    # -- model ----------------------------------------------------------------------------
+    def kinematics(self, X, sl=slice(None)):
+        wi = None if self.wind_input is None else self.wind_input[sl]
+        return EulerKinematics(X, self.names, wind_input=wi)
+
+    def predict(self, X, sl=slice(None), jacobian=False):
+        """Model of every fitted channel over the block ``sl`` of an (N, n) state history.
+
+        Returns
+        -------
+        y : ndarray, shape (Nb, m)
+        H : ndarray, shape (Nb, m, n) or None
+            ``dy/dx``.
+        """
+        Xs = X[sl]
+        Nb = Xs.shape[0]
+        m = len(self.channels)
+        y = np.empty((Nb, m))
+        H = np.zeros((Nb, m, self.n)) if jacobian else None
+        base = self.kinematics(Xs, sl)
+        idx = {s: i for i, s in enumerate(self.names)}
+        for j, c in enumerate(self.channels):
+            ib, isc, idl = self._par[c]
+            if idl is not None:
+                tau = float(Xs[0, idl])
+                Pm = self.model.transition(-tau)
+                Xd = Xs @ Pm.T
+                k = self.kinematics(Xd, sl)
+            else:
+                k = base
+            qv = channel_value(c, k, self.geometry)
+            s = Xs[:, isc] if isc is not None else 0.0
+            b = Xs[:, ib] if ib is not None else 0.0
+            y[:, j] = (1.0 + s) * qv.val + b
+            if jacobian:
+                row = np.zeros((Nb, self.n))
+                for st, d in qv.jac.items():
+                    row[:, idx[st]] = d
+                if idl is not None:
+                    dtau = -np.einsum("ni,ni->n", row, Xd @ self.model.F.T)  # d/dtau of h(Phi(-tau) x)
+                    row = row @ Pm
+                    row[:, idl] = dtau
+                row *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]
+                if isc is not None:
+                    row[:, isc] += qv.val
+                if ib is not None:
+                    row[:, ib] += 1.0
+                H[:, j, :] = row
+        return y, H
+
+    def residuals(self, X, sl=slice(None)) -> np.ndarray:
+        """Weighted residuals ``(z - y) / sigma`` (angles wrapped), 0 where no sample. (Nb, m)"""
+        y, _ = self.predict(X, sl)
+        return self._weight(y, sl)
+
+    def _weight(self, y, sl):
+        e = self.z[sl] - y
+        if self._angle.any():
+            e[:, self._angle] = frames.wrap_angle(e[:, self._angle])
+        e = np.where(self.mask[sl], e, 0.0)
+        return e / self.sigma
+
+    def linearize(self, X, sl=slice(None)) -> Linearization:
+        y, H = self.predict(X, sl, jacobian=True)
+        r = self._weight(y, sl)
+        H = H * (self.mask[sl] / self.sigma)[:, :, None]
+        return Linearization(r=r, H=H)
+
+    # -- cost -----------------------------------------------------------------------------
+    def propagate(self, x0, d) -> np.ndarray:
+        """State history (N, n) of initial state ``x0`` (n,) and forcing ``d`` (N-1, nd)."""
+        return self.model.propagate(np.asarray(x0, float), np.asarray(d, float), self.dts)
+
+    def forcing_whitened(self, d) -> np.ndarray:
+        """``C_k^-1 d_k`` (N-1, nd), so that the forcing cost is half its squared norm."""
+        d = np.asarray(d, float)
+        out = np.empty_like(d)
+        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
+        for u_i, u in enumerate(uniq):
+            Ci = self.model.discretize(u)[3]
+            sel = inv == u_i
+            out[sel] = d[sel] @ Ci.T
+        return out
+
+    def prior_whitened(self, x0) -> np.ndarray:
+        """``P0^-1/2 (x0 - xbar0)`` over the states with a-priori information."""
+        sel = np.diag(self.P0_inv) > 0
+        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
+
+    def weighted_residuals(self, x0, d) -> np.ndarray:
+        """The whitened residual vector whose half squared norm is ``cost(x0, d)``.
+
+        Order: a-priori terms, then fitted samples (time-major, only where sampled), then
+        the whitened forcing of every interval.
+        """
+        X = self.propagate(x0, d)
+        r = self.residuals(X)
+        return np.concatenate([self.prior_whitened(x0), r[self.mask], self.forcing_whitened(d).ravel()])
+
+    def cost(self, x0, d) -> float:
+        """J' of Eq. 9, discretized exactly: see the module docstring.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (n,)
+            Initial state (``model.names`` order).
+        d : ndarray, shape (N-1, nd)
+            Discrete forcing of each interval on the dynamic states ``model.dyn``.
+        """
+        v = self.weighted_residuals(x0, d)
+        return 0.5 * float(v @ v)
+
+    def cost_terms(self, X, x0, d) -> dict:
+        """The three terms of J' at a state history (already propagated)."""
+        r = self.residuals(X)
+        pw = self.prior_whitened(x0)
+        fw = self.forcing_whitened(d)
+        return {"prior": 0.5 * float(pw @ pw), "measurements": 0.5 * float(np.sum(r * r)),
+                "forcing": 0.5 * float(np.sum(fw * fw))}
+
+
+def smooth_random_walk(t, z, sigma, q):
+    """Fixed-interval (RTS) smoothing of a scalar random walk ``x' = w`` (intensity ``q``)
+    measured as ``z = x + v`` (1-sigma ``sigma``), NaN where no sample.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        Smoothed values at ``t``.
+    """
+    N = len(t)
+    xf = np.empty(N)
+    pf = np.empty(N)
+    xp = np.empty(N)
+    pp = np.empty(N)
+    r = sigma * sigma
+    ok = np.isfinite(z)
+    x, p = (float(z[ok][0]), r) if ok.any() else (0.0, 1e12)
+    tl = t.tolist()
+    zl = z.tolist()
+    for k in range(N):
+        if k > 0:
+            p = p + q * (tl[k] - tl[k - 1])
+        xp[k], pp[k] = x, p
+        if ok[k]:
+            g = p / (p + r)
+            x = x + g * (zl[k] - x)
+            p = (1.0 - g) * p
+        xf[k], pf[k] = x, p
+    xs = xf.copy()
+    for k in range(N - 2, -1, -1):
+        c = pf[k] / pp[k + 1]
+        xs[k] = xf[k] + c * (xs[k + 1] - xp[k + 1])
+    return xs
+
+
+def _closure(names_needed: set, include_winds: bool) -> set:
+    keep = set(names_needed)
+    for chain in euler_chains(include_winds):
+        for i, s in enumerate(chain):
+            if s in keep:
+                keep.update(chain[i:])
+    return keep
+
+
+def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None = None) -> Problem:
+    """Build the :class:`Problem` of one measurement record (no ``run`` dim) and a config.
+
+    Raises
+    ------
+    FlightDataError
+        A fitted channel or known input is missing, has no usable samples or no sigma,
+        times are not strictly increasing, or values are not finite where sampled.
+    EstimationConfigError
+        The configuration cannot define an estimable problem (e.g. winds estimated
+        without any air-data channel).
+    """
+    source = source or str(meas.attrs.get("title", "<dataset>"))
+    if "time" not in meas.coords and "time" not in meas:
+        raise FlightDataError(f"{source}: no 'time' coordinate")
+    t = np.asarray(meas["time"].values, dtype=float)
+    tu = meas["time"].attrs.get("units", "s")
+    if np.issubdtype(meas["time"].dtype, np.number):
+        t = to_si(t, tu, dimension="time", name="time", source=source)
+    if t.ndim != 1 or len(t) < 4:
+        raise FlightDataError(f"{source}: 'time' must be 1-D with at least 4 samples, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise FlightDataError(f"{source}: 'time' has non-finite values")
+    if not np.all(np.diff(t) > 0):
+        k = int(np.argmin(np.diff(t)))
+        raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
+    gravity = float(meas.attrs.get("gravity", frames.G0))
+
+    cfg = config
+    if cfg.attitude != "euler":
+        raise EstimationConfigError(cfg.source, "attitude", "build_problem builds the Euler model; "
+                                    "use testbed.estimation.quaternion for 'quaternion'")
+    winds_est = not cfg.winds_known
+    air = {"tas", "alpha", "beta"} & set(cfg.fit)
+    if winds_est and not air and not ({"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"} & set(cfg.fit)):
+        raise EstimationConfigError(cfg.source, "channels.known_inputs",
+                                    "winds are estimated but no air-data channel (tas, alpha, beta) or wind "
+                                    "channel is fitted: winds would be unobservable; list the measured winds "
+                                    "as known_inputs or fit air data")
+    # Which states does the fit see? (full model names, then closure along the chains)
+    full = [s for ch in euler_chains(winds_est) for s in ch]
+    needed = set()
+    for c in cfg.fit:
+        if c in WIND_STATES + ("wind_speed", "wind_from") and not winds_est:
+            raise EstimationConfigError(cfg.source, "channels.fit", f"{c!r} is fitted but winds are known inputs")
+        needed |= channel_states(c, full)
+    keep = _closure(needed, winds_est)
+    dropped = [s for s in full if s not in keep]
+
+    model = build_euler_model(keep, cfg.parameter_names, cfg.forcing)
+    z = np.full((len(t), len(cfg.fit)), np.nan)
+    sigma = np.empty(len(cfg.fit))
+    raw = {}
+    for j, c in enumerate(cfg.fit):
+        vals, attrs = channel_si(meas, c, source)
+        if np.any(np.isinf(vals)):
+            raise FlightDataError(f"{source}: variable {c!r} has infinite values")
+        if not np.any(np.isfinite(vals)):
+            raise FlightDataError(f"{source}: variable {c!r} has no finite sample (all NaN)")
+        s = attrs["sigma"] if attrs["sigma"] is not None else cfg.measurement_sigma.get(c)
+        if s is None:
+            raise FlightDataError(f"{source}: variable {c!r} has no 'sigma' attribute and the estimation "
+                                  f"config ({cfg.source}) gives no [measurement_sigma] {c}; the fit needs "
+                                  "a 1-sigma weight for every fitted channel")
+        if not (np.isfinite(s) and s > 0):
+            raise FlightDataError(f"{source}: variable {c!r} has sigma {s!r}; expected a positive number")
+        z[:, j] = vals
+        sigma[j] = s
+        raw[c] = attrs
+    wind_input = None
+    if cfg.winds_known:
+        cols = []
+        for w in WIND_STATES:
+            vals, attrs = channel_si(meas, w, source)
+            if np.any(np.isinf(vals)):
+                raise FlightDataError(f"{source}: known input {w!r} has infinite values")
+            ok = np.isfinite(vals)
+            if not ok.any():
+                raise FlightDataError(f"{source}: known input {w!r} has no finite sample (all NaN)")
+            sg = attrs["sigma"] if attrs["sigma"] is not None else cfg.measurement_sigma.get(w)
+            if sg:
+                # A noisy measured wind is smoothed under the state model's own wind model
+                # (random walk of intensity q) before it is used as a known input.
+                cols.append(smooth_random_walk(t, vals, float(sg), cfg.forcing[w]))
+            else:
+                cols.append(np.interp(t, t[ok], vals[ok]))  # exact input: gaps interpolated
+        wind_input = np.stack(cols, axis=1)
+
+    n = model.n
+    P0_inv = np.zeros((n, n))
+    x0_prior = np.zeros(n)
+    for s, sg in cfg.prior_sigma.items():
+        if model.has(s):
+            P0_inv[model.index(s), model.index(s)] = 1.0 / sg ** 2
+    for s, mu in cfg.prior_mean.items():
+        if model.has(s):
+            x0_prior[model.index(s)] = mu
+    geometry = Geometry(r_air=np.array(cfg.air_data_position, float),
+                        r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity)
+    return Problem(t=t, model=model, channels=list(cfg.fit), z=z, sigma=sigma, wind_input=wind_input,
+                   geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
+                   source=source, raw=raw)

@@ -1,0 +1,395 @@
+"""SMACK: the backward information filter / forward pass iteration (paper Eqs. 7, 10-12).
+
+Discrete form, on the exactly discretized problem of :mod:`.problem`. At a nominal
+solution ``X`` (from ``x0`` and the forcing ``d``, Eq. 1) the measurement model is
+linearized, ``y(x_k + dx_k) ~ y(x_k) + H_k dx_k``, and the cost-to-go of the linear-quadratic
+problem from sample ``k`` on is the quadratic ``1/2 dx' M_k dx + alpha_k' dx + const``
+(backward information filter, the discrete analog of Eq. 10)::
+
+    M_{N-1} = Y_{N-1},  alpha_{N-1} = -y_{N-1}    (Y = H'R^-1 H, y = H'R^-1 (z - h))
+    S_k  = Qd_k^-1 + E' M_{k+1} E
+    K_k  = S_k^-1 E' M_{k+1},   kappa_k = S_k^-1 E' alpha_{k+1}
+    M~   = M_{k+1} - M_{k+1} E K_k,   alpha~ = alpha_{k+1} - M_{k+1} E kappa_k
+    M_k  = Y_k + Phi_k' M~ Phi_k
+    alpha_k = -y_k + Phi_k' (alpha~ - M~ E d_k)
+
+then ``dx0 = -(P0^-1 + M_0)^-1 [P0^-1 (x0 - xbar0) + alpha_0]`` (Eq. 7) and the forward pass
+(Eqs. 11-12)::
+
+    d_k + dd_k = -(K_k (Phi_k dx_k - E d_k) + kappa_k),  dx_{k+1} = Phi_k dx_k + E dd_k.
+
+Without forcing functions (``Qd -> 0``) the same recursion is the sensitivity-equivalent
+algorithm of Eqs. 7-8; :func:`solve` with ``forcing=False`` runs it.
+
+A step is accepted only if J' falls (step halving otherwise); the iteration stops when the
+relative fall is below ``rel_tol``. Directions of ``P0^-1 + M_0`` that the data do not
+determine (eigenvalues of the Jacobi-scaled matrix below ``1e-12`` of the largest) are not
+moved and are reported by name.
+
+Covariance of the smoothed states (two-filter form): ``P_k = (Lambda_k + M_k)^-1`` with
+``Lambda_k`` the information of a forward information filter from ``P0^-1`` and the samples
+before ``k``, ``M_k`` that of the backward filter (samples from ``k`` on).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
+           "smoothed_covariance", "weak_directions", "CHUNK"]
+
+#: Samples linearized at a time (bounds the (chunk, m, n) Jacobian in memory).
+CHUNK = 4096
+_TRACE = False
+
+
+@dataclass
+class SmackSolution:
+    """Result of :func:`solve`.
+
+    Attributes
+    ----------
+    x0 : ndarray, shape (n,)
+    d : ndarray, shape (N-1, nd)
+        Discrete forcing of each interval.
+    X : ndarray, shape (N, n)
+        Smoothed state history.
+    cost_history : list of float
+        J' of the nominal solution before the first and after every accepted iteration.
+    converged : bool
+    message : str
+    iterations : int
+    unresolved : list of str
+        Named directions of the initial-state information that the data do not determine.
+    wall_time_s : float
+    """
+
+    x0: np.ndarray
+    d: np.ndarray
+    X: np.ndarray
+    cost_history: list
+    converged: bool
+    message: str
+    iterations: int
+    unresolved: list = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+
+def _intervals(problem):
+    uniq, inv = np.unique(np.round(problem.dts, 12), return_inverse=True)
+    disc = [problem.model.discretize(u) for u in uniq]
+    return disc, inv
+
+
+def _chunks_backward(N, chunk=CHUNK):
+    k1 = N
+    while k1 > 0:
+        k0 = max(0, k1 - chunk)
+        yield k0, k1
+        k1 = k0
+
+
+def _info_blocks(problem, X, k0, k1):
+    lin = problem.linearize(X, slice(k0, k1))
+    Y = np.einsum("kmi,kmj->kij", lin.H, lin.H)
+    y = np.einsum("kmi,km->ki", lin.H, lin.r)
+    return Y, y
+
+
+def backward_pass(problem, X, d, *, forcing=True, logdet=False):
+    """Backward information filter at the nominal ``X`` (see module docstring).
+
+    Returns
+    -------
+    M0 : ndarray, shape (n, n)
+    alpha0 : ndarray, shape (n,)
+    K : ndarray, shape (N-1, nd, n)
+    kappa : ndarray, shape (N-1, nd)
+    logdet_S : float
+        ``sum_k log det S_k`` (0 unless ``logdet``); used by the marginal likelihood.
+    """
+    N, n, nd = problem.N, problem.n, problem.nd
+    disc, inv = _intervals(problem)
+    K = np.zeros((N - 1, nd, n))
+    kappa = np.zeros((N - 1, nd))
+    M = None
+    a = None
+    lds = 0.0
+    for k0, k1 in _chunks_backward(N):
+        Y, yv = _info_blocks(problem, X, k0, k1)
+        for k in range(k1 - 1, k0 - 1, -1):
+            if M is None:
+                M, a = Y[k - k0].copy(), -yv[k - k0]
+                continue
+            Phi, _, Qd_inv, _ = disc[inv[k]]
+            if forcing:
+                S = Qd_inv + M[:nd, :nd]
+                Sinv = np.linalg.inv(S)
+                Kk = Sinv @ M[:nd, :]
+                kk = Sinv @ a[:nd]
+                K[k], kappa[k] = Kk, kk
+                Mt = M - M[:, :nd] @ Kk
+                at = a - M[:, :nd] @ kk - Mt[:, :nd] @ d[k]
+                if logdet:
+                    lds += np.linalg.slogdet(S)[1]
+            else:
+                Mt, at = M, a
+            M = Y[k - k0] + Phi.T @ Mt @ Phi
+            M = 0.5 * (M + M.T)
+            a = -yv[k - k0] + Phi.T @ at
+    return M, a, K, kappa, lds
+
+
+def forward_pass(problem, dx0, d, K, kappa, *, forcing=True):
+    """Forward pass (Eqs. 11-12): ``dX`` (N, n) and the forcing change ``dd`` (N-1, nd)."""
+    N, n, nd = problem.N, problem.n, problem.nd
+    disc, inv = _intervals(problem)
+    dX = np.empty((N, n))
+    dd = np.zeros((N - 1, nd))
+    dx = np.asarray(dx0, float).copy()
+    dX[0] = dx
+    for k in range(N - 1):
+        Phi = disc[inv[k]][0]
+        y = Phi @ dx
+        if forcing:
+            y[:nd] -= d[k]
+            W = -(K[k] @ y + kappa[k])
+            dd[k] = W - d[k]
+            y[:nd] += W
+        dx = y
+        dX[k + 1] = dx
+    return dX, dd
+
+
+def _scaled_eig(A):
+    diag = np.diag(A).copy()
+    D = np.sqrt(np.where(diag > 0, diag, 1.0))
+    As = A / np.outer(D, D)
+    lam, V = np.linalg.eigh(0.5 * (As + As.T))
+    return lam, V, D
+
+
+def weak_directions(A, names, rel=1e-12, top=3):
+    """Directions of an information matrix that the data do not (or barely) determine.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        Information matrix (e.g. ``P0^-1 + M_0``).
+    names : list of str
+    rel : float
+        Eigenvalues of the Jacobi-scaled matrix below ``rel * max`` count as undetermined.
+    top : int
+        Components named per direction.
+
+    Returns
+    -------
+    list of (float, str)
+        (scaled eigenvalue, description such as ``"0.71 psi - 0.70 wind_n"``), weakest first.
+    """
+    lam, V, _ = _scaled_eig(A)
+    out = []
+    lmax = max(lam.max(), 1e-300)
+    for i in np.argsort(lam):
+        if lam[i] >= rel * lmax:
+            break
+        v = V[:, i]
+        order = np.argsort(-np.abs(v))[:top]
+        desc = " ".join(f"{'+' if v[j] >= 0 else '-'}{abs(v[j]):.2f} {names[j]}" for j in order)
+        out.append((float(lam[i] / lmax), desc.lstrip("+")))
+    return out
+
+
+def solve_initial_step(A, b, rel=1e-12):
+    """``-A^-1 b`` restricted to the directions ``A`` determines (Jacobi-scaled eigen split)."""
+    lam, V, D = _scaled_eig(A)
+    lmax = max(lam.max(), 1e-300)
+    ok = lam > rel * lmax
+    bs = b / D
+    step = V[:, ok] @ ((V[:, ok].T @ bs) / lam[ok])
+    return -step / D
+
+
+def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, check=None):
+    """Iterate SMACK from ``(x0, d)`` until J' stops falling.
+
+    Parameters
+    ----------
+    problem : Problem
+    x0 : ndarray, shape (n,)
+    d : ndarray, shape (N-1, nd)
+        Initial forcing (ignored and held at 0 when ``forcing`` is False).
+    max_iterations : int
+    rel_tol : float
+        Converged when an accepted step lowers J' by less than ``rel_tol * J'``.
+    forcing : bool
+        False: the special case without unknown forcing functions (Eqs. 7-8).
+    check : callable(X) -> str or None, optional
+        Validity check of a nominal solution (e.g. Euler-angle singularity); a returned
+        message stops the iteration as not converged.
+
+    Returns
+    -------
+    SmackSolution
+    """
+    t_start = time.perf_counter()
+    x0 = np.asarray(x0, float).copy()
+    d = np.zeros((problem.N - 1, problem.nd)) if not forcing else np.asarray(d, float).copy()
+    X = problem.propagate(x0, d)
+    J = problem.cost(x0, d)
+    hist = [J]
+    converged, message, it = False, "", 0
+    unresolved = []
+    if not np.isfinite(J):
+        return SmackSolution(x0, d, X, hist, False, "initial cost is not finite (check the initial guess "
+                             "and the measurements)", 0, [], time.perf_counter() - t_start)
+    for it in range(1, max_iterations + 1):
+        if check is not None:
+            msg = check(X)
+            if msg:
+                message = msg
+                it -= 1
+                break
+        M0, a0, K, kappa, _ = backward_pass(problem, X, d, forcing=forcing)
+        A = problem.P0_inv + M0
+        b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
+        dx0 = solve_initial_step(A, b)
+        if it == 1:
+            unresolved = [desc for _, desc in weak_directions(A, problem.names)]
+        dX, dd = forward_pass(problem, dx0, d, K, kappa, forcing=forcing)
+        lam = 1.0
+        accepted = False
+        while lam >= 2.0 ** -20:
+            x0n = x0 + lam * dx0
+            dn = d + lam * dd
+            Jn = problem.cost(x0n, dn)
+            if np.isfinite(Jn) and Jn <= J:
+                accepted = True
+                break
+            lam *= 0.5
+        if not accepted:
+            # At the minimum rounding can make every step look uphill.
+            if abs(Jn - J) <= 10 * rel_tol * max(J, 1e-300) or lam < 2.0 ** -20:
+                converged = abs(problem.cost(x0 + dx0, d + dd) - J) <= 1e3 * rel_tol * max(J, 1e-300)
+            message = ("converged: no step lowers J' further" if converged else
+                       "not converged: no step along the Gauss-Newton direction lowers J' "
+                       "(the linearization does not describe the cost here; check the initial guess)")
+            it -= 1
+            break
+        fall = J - Jn
+        if __debug__ and _TRACE: print(f"it {it} lam {lam:.3g} J {Jn:.6f}")
+        x0, d, J = x0n, dn, Jn
+        X = problem.propagate(x0, d)
+        hist.append(J)
+        if fall <= rel_tol * max(J, 1e-300):
+            converged = True
+            message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
+            break
+    else:
+        message = (f"not converged: J' still falling after {max_iterations} iterations "
+                   f"(last relative fall {(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})")
+    if check is not None and converged:
+        msg = check(X)
+        if msg:
+            converged, message = False, msg
+    return SmackSolution(x0=x0, d=d, X=X, cost_history=hist, converged=converged, message=message,
+                         iterations=it, unresolved=unresolved, wall_time_s=time.perf_counter() - t_start)
+
+
+def _robust_inv(A):
+    lam, V, D = _scaled_eig(A)
+    lmax = max(lam.max(), 1e-300)
+    # An undetermined direction keeps a (huge) variance 1/(1e-14 lmax), never a silent 0.
+    lam = np.maximum(lam, 1e-14 * lmax)
+    Pi = (V / lam) @ V.T
+    return Pi / np.outer(D, D)
+
+
+def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
+    """Covariance of the smoothed states, ``P_k = (Lambda_k + M_k)^-1``, at a solution ``X``.
+
+    Parameters
+    ----------
+    problem : Problem
+    X : ndarray, shape (N, n)
+        The converged state history (linearization point).
+    consumer : callable(k0, k1, P), optional
+        Called with each block of covariances ``P`` (k1-k0, n, n), last block first; when
+        absent, all covariances are returned.
+
+    Returns
+    -------
+    ndarray, shape (N, n, n) or None
+        Covariances when no consumer is given. Undetermined directions get infinite variance.
+    """
+    N, n, nd = problem.N, problem.n, problem.nd
+    disc, inv = _intervals(problem)
+    Ainv = {i: problem.model.transition(-float(np.round(u, 12))) for i, u in
+            enumerate(np.unique(np.round(problem.dts, 12)))}
+    # forward information filter (prior and samples before k)
+    Lam = np.empty((N, n, n))
+    Lm = problem.P0_inv.copy()
+    for k0 in range(0, N, CHUNK):
+        k1 = min(N, k0 + CHUNK)
+        Y, _ = _info_blocks(problem, X, k0, k1)
+        for k in range(k0, k1):
+            Lam[k] = Lm
+            if k == N - 1:
+                break
+            Lp = Lm + Y[k - k0]
+            A = Ainv[inv[k]]
+            G = A.T @ Lp @ A
+            if forcing:
+                Qd_inv = disc[inv[k]][2]
+                S = Qd_inv + G[:nd, :nd]
+                G = G - G[:, :nd] @ np.linalg.solve(S, G[:nd, :])
+            Lm = 0.5 * (G + G.T)
+    out = np.empty((N, n, n)) if consumer is None else None
+    M = None
+    for k0, k1 in _chunks_backward(N):
+        Y, _ = _info_blocks(problem, X, k0, k1)
+        P = np.empty((k1 - k0, n, n))
+        for k in range(k1 - 1, k0 - 1, -1):
+            if M is None:
+                M = Y[k - k0].copy()
+            else:
+                Phi, _, Qd_inv, _ = disc[inv[k]]
+                if forcing:
+                    S = Qd_inv + M[:nd, :nd]
+                    Mt = M - M[:, :nd] @ np.linalg.solve(S, M[:nd, :])
+                else:
+                    Mt = M
+                M = Y[k - k0] + Phi.T @ Mt @ Phi
+                M = 0.5 * (M + M.T)
+            Pk = _robust_inv(Lam[k] + M)
+            P[k - k0] = 0.5 * (Pk + Pk.T)
+        if consumer is None:
+            out[k0:k1] = P
+        else:
+            consumer(k0, k1, P)
+    return out
+
+
+def negative_log_likelihood(problem, sol: SmackSolution) -> float:
+    """Laplace approximation of ``-log p(z | Q)`` at a converged solution (constants dropped).
+
+    For the linearized problem with the discrete forcing ``d_k ~ N(0, Qd_k)`` and no
+    a-priori information on the undetermined part of ``x0``::
+
+        -log p(z | Q) = J'_min + 1/2 sum_k log det S_k + 1/2 log det(P0^-1 + M_0)
+                        + 1/2 sum_k log det Qd_k + const,
+
+    because eliminating ``d_{N-2}, ..., d_0`` and then ``x0`` factors the Hessian of J' into
+    the ``S_k`` of the backward information filter and ``P0^-1 + M_0``. This is the
+    objective of the forcing-weight rule (:func:`testbed.estimation.tuning.tune_forcing`).
+    """
+    M0, _, _, _, lds = backward_pass(problem, sol.X, sol.d, logdet=True)
+    A = problem.P0_inv + M0
+    lam, _, D = _scaled_eig(A)
+    lam = np.maximum(lam, 1e-300)
+    ld_A = float(np.sum(np.log(lam)) + 2.0 * np.sum(np.log(D)))
+    uniq, counts = np.unique(np.round(problem.dts, 12), return_counts=True)
+    ld_Q = sum(c * np.linalg.slogdet(problem.model.discretize(u)[1])[1] for u, c in zip(uniq, counts))
+    return float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)

@@ -1,0 +1,249 @@
+"""State models of the SMACK smoother (paper Eqs. 13-14): pure, linear, exactly discretized.
+
+The Euler state model (Bach & Wingrove 1985, Eqs. 13-14) is a set of integrator chains:
+
+* attitude, per axis ``a`` in (phi, theta, psi): ``[a, a_dot, a_ddot]``, ``a''' = w_a``;
+* position, per axis ``p`` in (north, east, h): ``[p, p_dot, p_ddot]``, ``p''' = w_p``
+  (``h`` is altitude, up positive, as in the file contract; ``vd = -h_dot``);
+* winds ``[wind_n, wind_e, wind_d]`` (down positive), ``wind' = w_wind`` (random walk);
+* appended constants (biases, scale factors, delays): ``c' = 0``.
+
+``f_x = F`` is constant along any trajectory, so the transition over an interval ``dt`` is
+``Phi = expm(F dt)`` exactly, and the forcing-function cost of the interval is exact too:
+the continuous forcing of least energy ``1/2 int w' Q^-1 w dt`` that carries ``x_k`` to
+``x_{k+1}`` costs ``1/2 d' Qd^-1 d`` with ``d = x_{k+1} - Phi x_k`` and ``Qd`` the
+controllability Gramian ``int_0^dt expm(F s) G Q G' expm(F' s) ds`` (Van Loan). The
+discrete problem's unknown forcing is therefore ``d_k`` restricted to the states that
+carry noise (the "dynamic" states); constants carry none.
+
+States that no fitted channel sees, directly or through the chain they drive, are left
+out of the model (e.g. position in the paper's example 2): they are unobservable and their
+least-squares value is arbitrary, so carrying them would only make ``M`` singular.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm
+
+__all__ = [
+    "ATTITUDE_AXES",
+    "POSITION_AXES",
+    "WIND_STATES",
+    "FORCING_GROUPS",
+    "euler_chains",
+    "LinearStateModel",
+    "build_euler_model",
+]
+
+ATTITUDE_AXES = ("phi", "theta", "psi")
+POSITION_AXES = ("north", "east", "h")
+WIND_STATES = ("wind_n", "wind_e", "wind_d")
+#: Forcing-function groups and the chain heads they drive; the weight (spectral density) of
+#: each group is one number per axis in the configuration.
+FORCING_GROUPS = {
+    "attitude": ATTITUDE_AXES,
+    "position": POSITION_AXES,
+    "wind": WIND_STATES,
+}
+
+
+def euler_chains(include_winds: bool) -> list[tuple[str, ...]]:
+    """Integrator chains of the full Euler state model, head first.
+
+    Parameters
+    ----------
+    include_winds : bool
+        Whether the winds are states (estimated) rather than known inputs.
+
+    Returns
+    -------
+    list of tuple of str
+        ``("phi", "phi_dot", "phi_ddot")`` ... ``("h", "h_dot", "h_ddot")`` and, with winds,
+        ``("wind_n",)``, ``("wind_e",)``, ``("wind_d",)``. The forcing function of a chain
+        drives its last element.
+    """
+    chains = [(a, f"{a}_dot", f"{a}_ddot") for a in ATTITUDE_AXES + POSITION_AXES]
+    if include_winds:
+        chains += [(w,) for w in WIND_STATES]
+    return chains
+
+
+@dataclass
+class LinearStateModel:
+    """A linear time-invariant state model ``x' = F x + G w`` made of integrator chains.
+
+    Attributes
+    ----------
+    names : list of str, length n
+        Name of every state index (used by the observability report and the output).
+    F : ndarray, shape (n, n)
+        ``f_x``; strictly upper triangular in this ordering (chains head first), so the
+        transition matrix is unit upper triangular.
+    forcing_names : list of str, length nw
+        Name of every forcing function (``"phi_dddot"``, ..., ``"wind_n_dot"``).
+    G : ndarray, shape (n, nw)
+        ``f_w``.
+    q : ndarray, shape (nw,)
+        Spectral densities of the forcing functions, the diagonal of ``Q`` in Eq. 9.
+        [(state unit / s^order)^2 s]
+    dyn : ndarray of int, shape (nd,)
+        Indices of the states that carry discrete process noise (all chain states).
+    const : ndarray of int
+        Indices of the appended constant parameters.
+    """
+
+    names: list
+    F: np.ndarray
+    forcing_names: list
+    G: np.ndarray
+    q: np.ndarray
+    dyn: np.ndarray
+    const: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+    @property
+    def nd(self) -> int:
+        return len(self.dyn)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def has(self, name: str) -> bool:
+        return name in self.names
+
+    def transition(self, dt: float) -> np.ndarray:
+        """``Phi = expm(F dt)`` (any sign of ``dt``; ``dt < 0`` propagates backward). [1]"""
+        return expm(self.F * float(dt))
+
+    def discretize(self, dt: float):
+        """Exact discretization over one interval, cached per ``dt``.
+
+        Parameters
+        ----------
+        dt : float
+            Interval length, > 0. [s]
+
+        Returns
+        -------
+        Phi : ndarray, shape (n, n)
+            Transition matrix.
+        Qd : ndarray, shape (nd, nd)
+            Van Loan integral restricted to the dynamic states (positive definite).
+        Qd_inv : ndarray, shape (nd, nd)
+            Its inverse, the weight of the discrete forcing in J'.
+        Qd_chol_inv : ndarray, shape (nd, nd)
+            ``C^-1`` with ``Qd = C C'``: the whitening of the discrete forcing,
+            ``d' Qd^-1 d = |C^-1 d|^2``.
+        """
+        key = round(float(dt), 12)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        n = self.n
+        # Van Loan (1978): expm([[-F, G Q G'], [0, F']] dt) = [[., Phi^-1 Qd], [0, Phi']].
+        A = np.zeros((2 * n, 2 * n))
+        A[:n, :n] = -self.F
+        A[:n, n:] = self.G @ np.diag(self.q) @ self.G.T
+        A[n:, n:] = self.F.T
+        B = expm(A * key)
+        Phi = B[n:, n:].T
+        Qd_full = Phi @ B[:n, n:]
+        Qd = 0.5 * (Qd_full + Qd_full.T)[np.ix_(self.dyn, self.dyn)]
+        C = np.linalg.cholesky(Qd)
+        C_inv = np.linalg.solve(C, np.eye(self.nd))
+        Qd_inv = C_inv.T @ C_inv
+        out = (Phi, Qd, 0.5 * (Qd_inv + Qd_inv.T), C_inv)
+        self._cache[key] = out
+        return out
+
+    def propagate(self, x0: np.ndarray, d: np.ndarray, dts: np.ndarray) -> np.ndarray:
+        """Nominal solution ``x_{k+1} = Phi_k x_k + E d_k`` (Eq. 1, discrete, exact).
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (n,)
+            Initial state.
+        d : ndarray, shape (N-1, nd)
+            Discrete forcing of each interval (on the dynamic states).
+        dts : ndarray, shape (N-1,)
+            Interval lengths. [s]
+
+        Returns
+        -------
+        X : ndarray, shape (N, n)
+        """
+        N = len(dts) + 1
+        X = np.empty((N, self.n))
+        X[0] = x0
+        if N == 1:
+            return X
+        D = np.zeros((N - 1, self.n))
+        D[:, self.dyn] = d
+        uniq, inv = np.unique(np.round(dts, 12), return_inverse=True)
+        Phis = np.stack([self.discretize(u)[0] for u in uniq])
+        # Phi is unit upper triangular: integrate the states from the last to the first,
+        # each one a cumulative sum of its increments (no per-step Python loop).
+        for i in range(self.n - 1, -1, -1):
+            cols = np.nonzero(np.any(Phis[:, i, i + 1:] != 0.0, axis=0))[0] + i + 1
+            inc = D[:, i].copy()
+            if len(cols):
+                inc += np.einsum("kj,kj->k", Phis[inv][:, i, cols] if len(uniq) > 1
+                                 else np.broadcast_to(Phis[0, i, cols], (N - 1, len(cols))),
+                                 X[:-1, cols])
+            X[1:, i] = x0[i] + np.cumsum(inc)
+        return X
+
+
+def build_euler_model(keep: set, params: list, q: dict) -> LinearStateModel:
+    """The Euler state model with the given states kept and constants appended.
+
+    Parameters
+    ----------
+    keep : set of str
+        Chain states to keep (see :func:`euler_chains`); must be closed under "drives":
+        if a chain element is kept, every later element of its chain is kept.
+    params : list of str
+        Names of appended constants (``"alpha_bias"``, ``"tas_scale_factor"`` ...).
+    q : dict
+        Spectral density of the forcing of each chain head, e.g. ``{"phi": 1e-4}``.
+
+    Returns
+    -------
+    LinearStateModel
+    """
+    names, forcing, heads = [], [], []
+    links = []
+    include_winds = any(w in keep for w in WIND_STATES)
+    for chain in euler_chains(include_winds):
+        kept = [s for s in chain if s in keep]
+        if not kept:
+            continue
+        if kept != list(chain[len(chain) - len(kept):]):
+            raise ValueError(f"state set not closed along chain {chain}: {kept}")
+        start = len(names)
+        names += kept
+        links += [(start + j, start + j + 1) for j in range(len(kept) - 1)]
+        forcing.append((len(names) - 1, chain[0]))
+    nd = len(names)
+    names += list(params)
+    n = len(names)
+    F = np.zeros((n, n))
+    for i, j in links:
+        F[i, j] = 1.0
+    G = np.zeros((n, len(forcing)))
+    qv = np.zeros(len(forcing))
+    fnames = []
+    for c, (row, head) in enumerate(forcing):
+        G[row, c] = 1.0
+        if head not in q or not q[head] > 0:
+            raise ValueError(f"forcing weight of {head!r} must be > 0, got {q.get(head)!r}")
+        qv[c] = q[head]
+        fnames.append(names[row] + "_dot" if head in WIND_STATES else f"{head}_dddot")
+    return LinearStateModel(names=names, F=F, forcing_names=fnames, G=G, q=qv,
+                            dyn=np.arange(nd), const=np.arange(nd, n))

@@ -1,0 +1,346 @@
+"""The flight-data file contract (``../shared/spec/flight-data.md``): read, validate, write.
+
+* :data:`VARIABLES` -- every variable the contract names (plus the derived ``wind_speed``
+  and ``wind_from`` of estimate files): dimension, SI unit, ``long_name``, CF
+  ``standard_name`` where CF has one whose meaning and sign match ours.
+* :func:`read_flight_data` -- open a NetCDF file, check it, convert every known variable to
+  SI float64 and load it into memory (the file is closed on return).
+* :func:`write_flight_data` -- CF-1.8 global attributes, history line, atomic write.
+* :func:`validate_flight_data` / :func:`convert_to_si` -- the same checks on an in-memory
+  dataset (e.g. one built by a converter in feet and knots).
+
+Besides the names in :data:`VARIABLES`, these derived names are "known" and are checked
+and converted with the dimension of their base variable ``X``: ``X_sigma``,
+``residual_X``, ``X_bias``; ``X_scale_factor`` is dimensionless and ``X_delay`` is a time
+(and ``<any known>_sigma`` again). Every other variable is passed through untouched.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import xarray as xr
+
+from testbed.errors import FlightDataError
+from testbed.units import SI_UNITS, to_si
+
+__all__ = [
+    "FlightDataError",
+    "VariableSpec",
+    "VARIABLES",
+    "KINDS",
+    "CONVERTED_ATTRS",
+    "variable_spec",
+    "read_flight_data",
+    "write_flight_data",
+    "validate_flight_data",
+    "convert_to_si",
+]
+
+#: Allowed values of the global ``kind`` attribute.
+KINDS = ("truth", "measurements", "estimate")
+
+#: Per-variable attributes in the variable's own unit, converted along with it.
+CONVERTED_ATTRS = ("sigma", "sensor_bias", "valid_min", "valid_max", "valid_range", "actual_range")
+
+
+class VariableSpec(NamedTuple):
+    """What the contract says about one variable."""
+
+    dimension: str
+    """Physical dimension, a key of :data:`testbed.units.SI_UNITS`."""
+    units: str
+    """SI unit string written to files."""
+    long_name: str
+    standard_name: str | None
+    """CF standard name, or None where CF has none with our meaning and sign."""
+
+
+def _spec(dimension, long_name, standard_name=None):
+    return VariableSpec(dimension, SI_UNITS[dimension], long_name, standard_name)
+
+
+#: Contract variables: name -> :class:`VariableSpec`.
+VARIABLES: dict[str, VariableSpec] = {
+    "time": _spec("time", "time from the start of the record", "time"),
+    "ax": _spec("acceleration", "specific force, body x axis (forward)"),
+    "ay": _spec("acceleration", "specific force, body y axis (right)"),
+    "az": _spec("acceleration", "specific force, body z axis (down)"),
+    "p": _spec("angular_rate", "body roll rate"),
+    "q": _spec("angular_rate", "body pitch rate"),
+    "r": _spec("angular_rate", "body yaw rate"),
+    "phi": _spec("angle", "roll angle (3-2-1 Euler)", "platform_roll"),
+    "theta": _spec("angle", "pitch angle (3-2-1 Euler)", "platform_pitch"),
+    "psi": _spec("angle", "yaw angle, heading (3-2-1 Euler)", "platform_yaw"),
+    "tas": _spec("velocity", "true airspeed", "platform_speed_wrt_air"),
+    "alpha": _spec("angle", "angle of attack, atan(w/u)"),
+    "beta": _spec("angle", "sideslip angle, asin(v/V)"),
+    "range": _spec("length", "radar slant range"),
+    "bearing": _spec("angle", "radar bearing, clockwise from north"),
+    "h": _spec("length", "altitude above the reference point, up"),
+    "north": _spec("length", "position north of the reference point"),
+    "east": _spec("length", "position east of the reference point"),
+    "vn": _spec("velocity", "inertial velocity, north"),
+    "ve": _spec("velocity", "inertial velocity, east"),
+    "vd": _spec("velocity", "inertial velocity, down"),
+    "wind_n": _spec("velocity", "wind (air-mass velocity), north", "northward_wind"),
+    "wind_e": _spec("velocity", "wind (air-mass velocity), east", "eastward_wind"),
+    "wind_d": _spec("velocity", "wind (air-mass velocity), down"),
+    "qw": _spec("dimensionless", "attitude quaternion NED-to-body, scalar part"),
+    "qx": _spec("dimensionless", "attitude quaternion NED-to-body, x part"),
+    "qy": _spec("dimensionless", "attitude quaternion NED-to-body, y part"),
+    "qz": _spec("dimensionless", "attitude quaternion NED-to-body, z part"),
+    # Derived, carried by estimates: hypot(wind_n, wind_e) and atan2(-wind_e, -wind_n).
+    "wind_speed": _spec("velocity", "horizontal wind speed", "wind_speed"),
+    "wind_from": _spec("angle", "direction the wind blows from, clockwise from north",
+                       "wind_from_direction"),
+}
+
+
+def variable_spec(name: str) -> VariableSpec | None:
+    """Spec of a contract variable or of a derived name (``X_sigma``, ``residual_X``,
+    ``X_bias``, ``X_scale_factor``, ``X_delay``); ``None`` for an unknown variable."""
+    if name in VARIABLES:
+        return VARIABLES[name]
+    if name.endswith("_sigma"):
+        base = variable_spec(name[: -len("_sigma")])
+        return None if base is None else base._replace(long_name=f"1-sigma of {base.long_name}",
+                                                        standard_name=None)
+    if name.startswith("residual_") and name[len("residual_"):] in VARIABLES:
+        b = VARIABLES[name[len("residual_"):]]
+        return b._replace(long_name=f"residual (measured minus model) of {b.long_name}", standard_name=None)
+    for suffix, dim in (("_bias", None), ("_scale_factor", "dimensionless"), ("_delay", "time")):
+        stem = name[: -len(suffix)]
+        if name.endswith(suffix) and stem in VARIABLES and stem != "time":
+            b = VARIABLES[stem]
+            d = b.dimension if dim is None else dim
+            return _spec(d, f"{suffix[1:].replace('_', ' ')} of {b.long_name}")
+    return None
+
+
+def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
+    if "time" not in ds.variables:
+        raise FlightDataError(f"{source}: no 'time' coordinate; expected a 1-D float64 'time' in s")
+    t = ds["time"]
+    if t.dims != ("time",):
+        raise FlightDataError(f"{source}: variable 'time' has dims {t.dims}; expected ('time',)")
+    if not np.issubdtype(t.dtype, np.number) or np.issubdtype(t.dtype, np.complexfloating):
+        raise FlightDataError(f"{source}: variable 'time' has dtype {t.dtype}; expected float seconds "
+                              "(open with decode_times=False; units 's')")
+    units = t.attrs.get("units")
+    if isinstance(units, str) and " since " in units:
+        units = units.split(" since ")[0]  # "seconds since <epoch>": seconds, origin ignored
+    values = to_si(t.values, units, dimension="time", name="time", source=source)
+    if values.size and not np.all(np.isfinite(values)):
+        raise FlightDataError(f"{source}: variable 'time' has NaN or infinite values; expected finite s")
+    if values.size > 1:
+        bad = np.flatnonzero(np.diff(values) <= 0)
+        if bad.size:
+            i = int(bad[0])
+            raise FlightDataError(f"{source}: variable 'time' is not strictly increasing "
+                                  f"(index {i + 1}: {values[i + 1]!r} s after {values[i]!r} s)")
+    if convert:
+        attrs = dict(t.attrs, units="s")
+        ds = ds.assign_coords(time=xr.Variable("time", values, attrs))
+    return ds
+
+
+def _check_kind(ds: xr.Dataset, source: str, kind: str | None) -> None:
+    found = ds.attrs.get("kind")
+    if found is not None and found not in KINDS:
+        raise FlightDataError(f"{source}: global attribute 'kind' is {found!r}; expected one of {KINDS}")
+    if kind is not None:
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS} or None, got {kind!r}")
+        if found != kind:
+            raise FlightDataError(f"{source}: global attribute 'kind' is {found!r}; expected {kind!r}")
+
+
+def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
+    out = {}
+    for name, var in ds.data_vars.items():
+        spec = variable_spec(str(name))
+        if spec is None:
+            continue
+        if name in VARIABLES and "time" in ds.dims and "time" not in var.dims:
+            raise FlightDataError(f"{source}: variable {name!r} has dims {var.dims}; expected the 'time' "
+                                  "dimension (optionally after sweep dimensions such as 'run')")
+        if name in VARIABLES and "time" in var.dims and var.dims[-1] != "time":
+            raise FlightDataError(f"{source}: variable {name!r} has dims {var.dims}; 'time' must be the "
+                                  "last dimension (sweep dimensions such as 'run' go in front)")
+        if not (np.issubdtype(var.dtype, np.number) or var.dtype == bool):
+            raise FlightDataError(f"{source}: variable {name!r} has dtype {var.dtype}; expected numbers")
+        unit = var.attrs.get("units")
+        values = to_si(var.values, unit, dimension=spec.dimension, name=str(name), source=source)
+        attrs = dict(var.attrs)
+        for a in CONVERTED_ATTRS:
+            if a in attrs:
+                attrs[a] = to_si(attrs[a], unit, dimension=spec.dimension, name=f"{name}.{a}", source=source)
+                if attrs[a].ndim == 0:
+                    attrs[a] = float(attrs[a])
+        for a, dim in (("sensor_scale_factor", "dimensionless"), ("sensor_delay", "time")):
+            if a in attrs:
+                try:
+                    attrs[a] = float(np.asarray(attrs[a], dtype=np.float64))
+                except (TypeError, ValueError):
+                    raise FlightDataError(f"{source}: attribute {name}.{a} = {attrs[a]!r}; expected a number "
+                                          f"({SI_UNITS[dim]})") from None
+        if convert:
+            attrs["units"] = spec.units
+            out[name] = xr.Variable(var.dims, values, attrs)
+    if convert and out:
+        ds = ds.assign(out)  # fresh Variables: no stale on-disk encoding (dtype, packing)
+    return ds
+
+
+def convert_to_si(ds: xr.Dataset, source: str = "<dataset>", kind: str | None = None) -> xr.Dataset:
+    """Check a dataset against the contract and return a copy with every known variable in SI.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Flight data in any units of the right dimensions.
+    source : str
+        Where it came from, for error messages.
+    kind : {"truth", "measurements", "estimate"}, optional
+        If given, the global attribute ``kind`` must equal it.
+
+    Returns
+    -------
+    xarray.Dataset
+        Known variables as float64 in SI (``units`` rewritten to the SI string, ``sigma``,
+        ``sensor_bias``, ``valid_*`` attributes converted with them); ``time`` float64 s;
+        unknown variables and global attributes unchanged.
+
+    Raises
+    ------
+    FlightDataError
+        The first violation found, naming ``source`` and the variable.
+    """
+    _check_kind(ds, source, kind)
+    ds = _check_time(ds, source, convert=True)
+    return _convert(ds, source, convert=True)
+
+
+def validate_flight_data(ds: xr.Dataset, source: str = "<dataset>", kind: str | None = None) -> None:
+    """Raise :class:`FlightDataError` unless ``ds`` follows the contract (no conversion).
+
+    Checks: ``time`` present, 1-D, numeric, finite, strictly increasing, with a time unit;
+    every known variable numeric, with a ``units`` attribute of its dimension, contract
+    variables on the ``time`` dimension (last); ``kind`` one of :data:`KINDS` (and equal to
+    ``kind`` if given).
+    """
+    _check_kind(ds, source, kind)
+    _check_time(ds, source, convert=False)
+    _convert(ds, source, convert=False)
+
+
+def read_flight_data(path, kind: str | None = None) -> xr.Dataset:
+    """Read a flight-data NetCDF file into memory, checked and in SI.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        NetCDF-4 (or classic NetCDF) file following the contract.
+    kind : {"truth", "measurements", "estimate"}, optional
+        Required value of the global ``kind`` attribute.
+
+    Returns
+    -------
+    xarray.Dataset
+        Fully loaded (the file is closed), see :func:`convert_to_si`. Times are not
+        CF-decoded: ``time`` stays float seconds.
+
+    Raises
+    ------
+    FlightDataError
+        Missing or unreadable file, or any contract violation; the message names the file.
+    """
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        raise FlightDataError(f"{source}: no such file")
+    try:
+        ds = xr.load_dataset(path, decode_times=False, decode_timedelta=False)
+    except Exception as exc:  # netCDF4/h5py/scipy raise OSError, ValueError, KeyError... by backend
+        raise FlightDataError(f"{source}: not a readable NetCDF file ({type(exc).__name__}: {exc})") from None
+    return convert_to_si(ds, source=source, kind=kind)
+
+
+def _history_line() -> str:
+    from testbed import __version__
+
+    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return f"{now} testbed {__version__}: write_flight_data"
+
+
+def _netcdf_attrs(attrs: dict, where: str, source: str) -> dict:
+    out = {}
+    for k, v in attrs.items():
+        if isinstance(v, (bool, np.bool_)):
+            v = int(v)  # NetCDF has no boolean attribute type
+        elif v is None:
+            raise FlightDataError(f"{source}: attribute {where}{k} is None; NetCDF cannot store it")
+        out[k] = v
+    return out
+
+
+def write_flight_data(ds: xr.Dataset, path) -> Path:
+    """Write a dataset as a contract file, atomically.
+
+    The dataset is validated first; global attributes ``Conventions = "CF-1.8"`` and
+    ``featureType = "trajectory"`` are set and a line is appended to ``history``; variables
+    of :data:`VARIABLES` without ``long_name`` / ``standard_name`` get the contract's. The
+    file is written to a temporary file in the same directory and moved into place with
+    :func:`os.replace`, so ``path`` is either the old file or the complete new one, never
+    a partial write. ``ds`` itself is not modified.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        Flight data (any units the contract accepts; normally SI).
+    path : str or os.PathLike
+        Destination; its directory must exist.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    path = Path(path)
+    source = str(path)
+    validate_flight_data(ds, source=source)
+    out = ds.copy(deep=False)
+    attrs = dict(ds.attrs)
+    attrs["Conventions"] = "CF-1.8"
+    attrs["featureType"] = "trajectory"
+    prev = str(attrs.get("history", "")).rstrip("\n")
+    attrs["history"] = (prev + "\n" if prev else "") + _history_line()
+    out.attrs = _netcdf_attrs(attrs, "", source)
+    for name in out.variables:
+        var = out[name]
+        a = dict(var.attrs)
+        spec = VARIABLES.get(str(name))
+        if spec is not None:
+            a.setdefault("long_name", spec.long_name)
+            if spec.standard_name is not None:
+                a.setdefault("standard_name", spec.standard_name)
+        out[name].attrs = _netcdf_attrs(a, f"{name}.", source)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a data file should be readable by others
+        out.to_netcdf(tmp, format="NETCDF4")
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path

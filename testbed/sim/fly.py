@@ -1,0 +1,329 @@
+"""Fly a maneuver in JSBSim under the testbed's pilot and return truth per the contract.
+
+JSBSim integrates a rigid aircraft over a round, rotating WGS-84 Earth.  The truth file
+states everything in the contract's flat frame: the tangent-plane NED axes at the radar
+site (the origin), which are fixed to the Earth.  Positions, velocities, attitude and
+winds are rotated exactly into those axes, so that the position, velocity, Euler-rate and
+air-data identities hold to integration accuracy.  Two flat-Earth idealisations remain,
+and each truth file measures them (attributes ``flat_earth_*``):
+
+* specific force: the flat relation ``f = L (dv/dt - [0, 0, g])`` ignores the Coriolis
+  acceleration ``2 Omega x v`` (about 0.03 m s-2 at airliner speed), the centrifugal term
+  and the tilt of the local vertical away from the site (``d / R``: 0.27 deg at 30 km).
+  ``gravity`` is the constant g that fits the record best (least squares on the down axis).
+* body rates: ``p, q, r`` are the rates relative to the Earth (the rates of the Euler
+  angles); a gyro reads the inertial rates, which differ by Earth rate (7.3e-5 rad s-1).
+  Those are recorded as ``p_inertial, q_inertial, r_inertial``.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+import testbed
+from testbed import frames
+from testbed.io import read_flight_data, write_flight_data
+from testbed.sim import jsbsim_adapter as jsb
+from testbed.sim.maneuver import AIRCRAFT_DIR, DEG, Maneuver, load_maneuver, phase_at
+from testbed.sim.pilot import Pilot, load_pilot_gains
+from testbed.sim.wind import wind_at
+
+
+class FlightError(RuntimeError):
+    """The flight could not be completed (trim failed, stall, departure, ground)."""
+
+
+_IDX = {name: i for i, name in enumerate(jsb.STATE_NAMES)}
+
+
+# what the pilot and the envelope checks read at the pilot rate
+_PILOT_STATE = ("phi", "theta", "psi", "p", "q", "r", "tas", "alpha", "beta", "v_down", "fz_total",
+                "mass", "alt", "h_agl")
+
+
+def _with_derived(s: dict) -> dict:
+    s["hdot"] = -s["v_down"]
+    s["az"] = s["fz_total"] / s["mass"]
+    return s
+
+
+def geodetic_from_ned(north: float, east: float, up: float, lat0: float, lon0: float, alt0: float):
+    """Geodetic point whose tangent-plane coordinates at the origin are (north, east, up).
+
+    Solved by fixed-point iteration on :func:`frames.ned_from_geodetic` (converges to
+    < 1 mm in three steps for points within a few hundred km).
+    """
+    R = frames.WGS84_A
+    lat = lat0 + north / R
+    lon = lon0 + east / (R * math.cos(lat0))
+    alt = alt0 + up
+    for _ in range(6):
+        n, e, d = frames.ned_from_geodetic(lat, lon, alt, lat0, lon0, alt0)
+        lat += (north - n) / R
+        lon += (east - e) / (R * math.cos(lat))
+        alt += (up + d)
+    return float(lat), float(lon), float(alt)
+
+
+def _describe(s: dict) -> str:
+    return (f"h={s['alt']:.0f} m, tas={s['tas']:.1f} m/s, alpha={s['alpha'] / DEG:.1f} deg, "
+            f"beta={s['beta'] / DEG:.1f} deg, phi={s['phi'] / DEG:.1f} deg, theta={s['theta'] / DEG:.1f} deg, "
+            f"p,q,r=({s['p'] / DEG:.1f}, {s['q'] / DEG:.1f}, {s['r'] / DEG:.1f}) deg/s")
+
+
+def _check_limits(m: Maneuver, s: dict, t: float) -> None:
+    lim = m.limits
+    problems = []
+    if not math.isfinite(sum(s.values())):
+        problems.append("the state is not finite (JSBSim diverged)")
+    elif s["h_agl"] < lim.min_height:
+        problems.append(f"hit the ground (height {s['h_agl']:.0f} m < {lim.min_height:.0f} m)")
+    elif s["alpha"] > lim.alpha_max or s["alpha"] < lim.alpha_min:
+        problems.append(f"stalled (alpha {s['alpha'] / DEG:.1f} deg outside "
+                        f"[{lim.alpha_min / DEG:.0f}, {lim.alpha_max / DEG:.0f}] deg)")
+    elif abs(s["beta"]) > lim.beta_max:
+        problems.append(f"departed (|beta| {abs(s['beta']) / DEG:.1f} deg > {lim.beta_max / DEG:.0f} deg)")
+    elif max(abs(s["p"]), abs(s["q"]), abs(s["r"])) > lim.max_rate:
+        problems.append(f"departed (body rate above {lim.max_rate / DEG:.0f} deg/s)")
+    if problems:
+        raise FlightError(f"{m.source}: t = {t:.2f} s: the {m.aircraft} {problems[0]}; state: {_describe(s)}; "
+                          "no truth file written")
+
+
+@dataclass
+class RawFlight:
+    """What the flight loop records: JSBSim's state at the output instants (SI)."""
+
+    time: np.ndarray  # (n,)
+    state: np.ndarray  # (n, len(STATE_NAMES))
+    scripted_wind: np.ndarray  # (n, 3) local NED, no turbulence
+    wall_time: float
+    steps: int
+
+
+def _model_for(m: Maneuver) -> jsb.FlightModel:
+    dt = 1.0 / m.integration_rate
+    if jsb.FlightModel.available(m.aircraft, AIRCRAFT_DIR):
+        return jsb.FlightModel(m.aircraft, AIRCRAFT_DIR, dt=dt)
+    if jsb.FlightModel.available(m.aircraft):
+        return jsb.FlightModel(m.aircraft, dt=dt)
+    raise FlightError(f"{m.source}: aircraft: no JSBSim model {m.aircraft!r} (stock or under aircraft/); "
+                      f"stock models include {', '.join(jsb.stock_aircraft()[:12])}, ...")
+
+
+def fly_raw(m: Maneuver, progress: bool = False) -> RawFlight:
+    """Trim and fly ``m``; JSBSim's own frames, SI.  Raises FlightError."""
+    import time as _time
+
+    gains = load_pilot_gains(m.aircraft)
+    fm = _model_for(m)
+    lat, lon, alt = geodetic_from_ned(m.north, m.east, m.altitude - m.origin_alt,
+                                      m.origin_lat, m.origin_lon, m.origin_alt)
+    w0 = wind_at(0.0, m.altitude, m.wind)
+    ic = jsb.InitialCondition(lat=lat, lon=lon, alt=alt, tas=m.tas, heading=m.heading,
+                              flight_path=m.flight_path, wind_ned=tuple(float(x) for x in w0))
+    try:
+        fm.initialise_trimmed(ic)
+    except jsb.JSBSimError as exc:
+        raise FlightError(f"{m.source}: initial: {exc} for the {m.aircraft} at altitude {m.altitude:.0f} m, "
+                          f"airspeed {m.tas:.1f} m/s; no truth file written") from exc
+    tb = m.wind.turbulence
+    fm.set_turbulence(tb.model, tb.severity, tb.wind_at_20ft, tb.seed)
+
+    steps_per_output = round(m.integration_rate / m.output_rate)
+    steps_per_pilot = round(m.integration_rate / m.pilot_rate)
+    n_steps = round(m.duration * m.integration_rate)
+    n_out = n_steps // steps_per_output + 1
+    state = np.empty((n_out, len(jsb.STATE_NAMES)))
+    wind = np.empty((n_out, 3))
+    read = fm.reader(_PILOT_STATE)
+    s = _with_derived(read())
+    pilot = Pilot(m, gains, trim_throttle=fm.controls()["throttle"], trim_theta=s["theta"], trim_psi=s["psi"])
+    bar = _progress(n_steps, f"fly {m.name}", progress)
+    t0 = _time.perf_counter()
+    k_out = 0
+    wind_now = None
+    dt = 1.0 / m.integration_rate
+    for step in range(n_steps + 1):
+        t = step * dt
+        if step % steps_per_pilot == 0:
+            s = _with_derived(read())
+            _check_limits(m, s, t)
+            wind_now = wind_at(t, s["alt"], m.wind)
+            fm.set_wind_ned(*wind_now)
+            if step < n_steps:
+                fm.set_controls(*pilot.command(phase_at(m, t), s))
+        if step % steps_per_output == 0:
+            fm.state_into(state[k_out])
+            wind[k_out] = wind_now
+            k_out += 1
+        if step < n_steps:
+            try:
+                fm.step()
+            except jsb.JSBSimError as exc:
+                raise FlightError(f"{m.source}: t = {t:.2f} s: {exc}; state: {_describe(s)}") from exc
+            if bar is not None and step % 1200 == 0:
+                bar.update(min(1200, n_steps - step))
+    wall = _time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    return RawFlight(time=np.arange(n_out) * (steps_per_output * dt), state=state, scripted_wind=wind,
+                     wall_time=wall, steps=n_steps)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if not enabled or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr, leave=False)
+
+
+def truth_dataset(m: Maneuver, raw: RawFlight) -> xr.Dataset:
+    """Express a raw flight in the contract's flat frame (tangent-plane NED at the site)."""
+    S = {name: raw.state[:, i] for i, name in enumerate(jsb.STATE_NAMES)}
+    lat0, lon0, alt0 = m.origin_lat, m.origin_lon, m.origin_alt
+    C0 = frames.ecef_to_ned_matrix(lat0, lon0)  # ECEF -> site NED
+    Cl = frames.ecef_to_ned_matrix(S["lat"], S["lon"])  # ECEF -> local NED, (n,3,3)
+    # local NED -> site NED, (n,3,3)
+    T = np.einsum("ij,nkj->nik", C0, Cl)
+    ned = frames.ned_from_geodetic(S["lat"], S["lon"], S["alt"], lat0, lon0, alt0)
+    v_local = np.stack([S["v_north"], S["v_east"], S["v_down"]], axis=-1)
+    v = np.einsum("nij,nj->ni", T, v_local)
+    wind_local = np.stack([S["wind_north"], S["wind_east"], S["wind_down"]], axis=-1)
+    wind = np.einsum("nij,nj->ni", T, wind_local)
+    L_local = frames.dcm_ned_to_body(S["phi"], S["theta"], S["psi"])
+    L = np.einsum("nij,nkj->nik", L_local, T)  # body <- local <- site: L_local @ T^T
+    phi, theta, psi = frames.euler_from_dcm(L)
+    quat = frames.quat_from_euler(phi, theta, psi)
+    mass = S["mass"]
+    f_body = np.stack([S["fx_total"], S["fy_total"], S["fz_total"]], axis=-1) / mass[:, None]
+    north, east, h = ned[:, 0], ned[:, 1], -ned[:, 2]
+    rng, brg = frames.radar_range_bearing(north, east, h)
+
+    t = raw.time
+    # effective flat-Earth g: least squares of the down axis of dv/dt - L^T f
+    accel = np.gradient(v, t, axis=0, edge_order=2)
+    gap = accel - np.einsum("nji,nj->ni", L, f_body)
+    gravity = float(np.mean(gap[2:-2, 2]))
+    resid = np.einsum("nij,nj->ni", L, accel - np.array([0.0, 0.0, gravity])) - f_body
+    resid_rms = np.sqrt(np.mean(resid[2:-2] ** 2, axis=0))
+    rate_diff = np.stack([S["p_inertial"] - S["p"], S["q_inertial"] - S["q"], S["r_inertial"] - S["r"]], -1)
+
+    def var(x, name, units, long_name, **attrs):
+        return (("time",), np.asarray(x, dtype=float), dict(units=units, long_name=long_name, **attrs))
+
+    data = {
+        "north": var(north, "north", "m", "position north of the radar site (site tangent plane)"),
+        "east": var(east, "east", "m", "position east of the radar site (site tangent plane)"),
+        "h": var(h, "h", "m", "height above the radar site's tangent plane"),
+        "vn": var(v[:, 0], "vn", "m s-1", "inertial velocity, north"),
+        "ve": var(v[:, 1], "ve", "m s-1", "inertial velocity, east"),
+        "vd": var(v[:, 2], "vd", "m s-1", "inertial velocity, down"),
+        "phi": var(phi, "phi", "rad", "roll angle (3-2-1 Euler, site NED to body)"),
+        "theta": var(theta, "theta", "rad", "pitch angle (3-2-1 Euler, site NED to body)"),
+        "psi": var(psi, "psi", "rad", "yaw angle (3-2-1 Euler, site NED to body)"),
+        "qw": var(quat[:, 0], "qw", "1", "attitude quaternion NED to body, scalar part"),
+        "qx": var(quat[:, 1], "qx", "1", "attitude quaternion NED to body, x"),
+        "qy": var(quat[:, 2], "qy", "1", "attitude quaternion NED to body, y"),
+        "qz": var(quat[:, 3], "qz", "1", "attitude quaternion NED to body, z"),
+        "p": var(S["p"], "p", "rad s-1", "body roll rate relative to the Earth"),
+        "q": var(S["q"], "q", "rad s-1", "body pitch rate relative to the Earth"),
+        "r": var(S["r"], "r", "rad s-1", "body yaw rate relative to the Earth"),
+        "p_inertial": var(S["p_inertial"], "p", "rad s-1", "body roll rate relative to inertial space"),
+        "q_inertial": var(S["q_inertial"], "q", "rad s-1", "body pitch rate relative to inertial space"),
+        "r_inertial": var(S["r_inertial"], "r", "rad s-1", "body yaw rate relative to inertial space"),
+        "ax": var(f_body[:, 0], "ax", "m s-2", "specific force at the c.g., body x"),
+        "ay": var(f_body[:, 1], "ay", "m s-2", "specific force at the c.g., body y"),
+        "az": var(f_body[:, 2], "az", "m s-2", "specific force at the c.g., body z"),
+        "tas": var(S["tas"], "tas", "m s-1", "true airspeed"),
+        "alpha": var(S["alpha"], "alpha", "rad", "angle of attack atan(w/u)"),
+        "beta": var(S["beta"], "beta", "rad", "sideslip angle asin(v/V)"),
+        "range": var(rng, "range", "m", "radar slant range"),
+        "bearing": var(brg, "bearing", "rad", "radar bearing, clockwise from north"),
+        "wind_n": var(wind[:, 0], "wind_n", "m s-1", "wind (air-mass velocity), north"),
+        "wind_e": var(wind[:, 1], "wind_e", "m s-1", "wind (air-mass velocity), east"),
+        "wind_d": var(wind[:, 2], "wind_d", "m s-1", "wind (air-mass velocity), down"),
+        "throttle": var(S["throttle"], "throttle", "1", "throttle position (JSBSim normalised 0..1)"),
+        "aileron_cmd": var(S["aileron"], "aileron_cmd", "1", "pilot aileron command (JSBSim normalised)"),
+        "elevator_cmd": var(S["elevator"], "elevator_cmd", "1", "pilot elevator command (JSBSim normalised)"),
+        "rudder_cmd": var(S["rudder"], "rudder_cmd", "1", "pilot rudder command (JSBSim normalised)"),
+        "altitude": var(S["alt"], "altitude", "m", "geodetic altitude above the WGS-84 ellipsoid"),
+        "latitude": var(S["lat"] / DEG, "latitude", "degrees_north", "geodetic latitude", standard_name="latitude"),
+        "longitude": var(S["lon"] / DEG, "longitude", "degrees_east", "longitude", standard_name="longitude"),
+    }
+    attrs = {
+        "kind": "truth",
+        "title": f"Truth: {m.title}",
+        "source": (f"aircraft {m.aircraft}; maneuver {m.name} (sha256 {m.digest[:16]}); "
+                   f"JSBSim {jsb.JSBSIM_VERSION}; testbed {testbed.__version__}"),
+        "aircraft": m.aircraft,
+        "maneuver": m.name,
+        "maneuver_text": m.text,
+        "maneuver_sha256": m.digest,
+        "jsbsim_version": jsb.JSBSIM_VERSION,
+        "testbed_version": testbed.__version__,
+        "integration_rate_hz": m.integration_rate,
+        "output_rate_hz": m.output_rate,
+        "pilot_rate_hz": m.pilot_rate,
+        "gravity": gravity,
+        "origin_lat": lat0 / DEG,
+        "origin_lon": lon0 / DEG,
+        "origin_alt": alt0,
+        "radar_site": "origin",
+        "flat_earth_specific_force_residual_rms_m_s2": [float(x) for x in resid_rms],
+        "flat_earth_inertial_rate_difference_max_rad_s": float(np.max(np.abs(rate_diff))),
+        "flat_earth_altitude_difference_max_m": float(np.max(np.abs(S["alt"] - alt0 - h))),
+        "wall_time_s": raw.wall_time,
+        "history": "",
+    }
+    ds = xr.Dataset(data, coords={"time": ("time", t, {"units": "s", "long_name": "time from start of record"})},
+                    attrs=attrs)
+    return ds
+
+
+def fly(maneuver: Maneuver | str | Path | None = None, progress: bool = False) -> xr.Dataset:
+    """Fly a maneuver (object, path, shipped name, or the default) and return its truth."""
+    m = maneuver if isinstance(maneuver, Maneuver) else load_maneuver(maneuver)
+    return truth_dataset(m, fly_raw(m, progress=progress))
+
+
+# -- cache -------------------------------------------------------------------------------
+def cache_key(m: Maneuver) -> str:
+    """Content key: maneuver text, the pilot settings, JSBSim's and the testbed's versions."""
+    h = hashlib.sha256()
+    h.update(m.text.encode())
+    gains = AIRCRAFT_DIR / f"{m.aircraft}.toml"
+    if gains.is_file():
+        h.update(gains.read_bytes())
+    h.update(jsb.JSBSIM_VERSION.encode())
+    h.update(testbed.__version__.encode())
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("TESTBED_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "testbed" / "truth"
+
+
+def fly_cached(maneuver: Maneuver | str | Path | None = None, cache_dir: Path | None = None,
+               progress: bool = False) -> xr.Dataset:
+    """:func:`fly`, but each maneuver content is flown once per cache directory."""
+    m = maneuver if isinstance(maneuver, Maneuver) else load_maneuver(maneuver)
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache_dir / f"{m.name}-{cache_key(m)[:24]}.nc"
+    if path.is_file():
+        return read_flight_data(path, kind="truth")
+    ds = fly(m, progress=progress)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    write_flight_data(ds, path)
+    return ds
