@@ -23,7 +23,8 @@ import time
 
 def _bare_jsbsim(m, seconds: float) -> float:
     from testbed.sim import jsbsim_adapter as jsb
-    from testbed.sim.fly import _model_for, geodetic_from_ned
+    from testbed.frames import geodetic_from_ned
+    from testbed.sim.fly import _model_for
 
     fm = _model_for(m)
     lat, lon, alt = geodetic_from_ned(m.north, m.east, m.altitude - m.origin_alt, m.origin_lat, m.origin_lon,

@@ -1,6 +1,8 @@
 """The ``testbed`` command: one verb per stage of the pipeline.
 
-    testbed fly [MANEUVER] -o truth.nc      JSBSim flies a maneuver, truth per the contract
+    testbed fly [MANEUVER] -o truth.nc              JSBSim flies a maneuver, truth per the contract
+    testbed sense truth.nc --sensors S -o meas.nc   measurement records from truth
+    testbed estimate meas.nc --example N -o est.nc  the SMACK smoother (or --method ekf-rts)
 """
 from __future__ import annotations
 
@@ -45,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"testbed {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_fly(sub)
+    from testbed.estimation.api import add_parser as add_estimate
+    from testbed.sensors.sense import add_parser as add_sense
+
+    add_sense(sub)
+    add_estimate(sub)
     return parser
 
 

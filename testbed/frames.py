@@ -62,6 +62,8 @@ __all__ = [
     "geodetic_to_ecef",
     "ecef_to_ned_matrix",
     "ned_from_geodetic",
+    "geodetic_from_ned",
+    "local_to_site_rotation",
 ]
 
 #: WGS-84 semi-major axis. [m]
@@ -715,3 +717,43 @@ def ned_from_geodetic(lat, lon, alt, lat0, lon0, alt0):
     """
     d = geodetic_to_ecef(lat, lon, alt) - geodetic_to_ecef(lat0, lon0, alt0)
     return _matvec(ecef_to_ned_matrix(lat0, lon0), d)
+
+
+def geodetic_from_ned(north: float, east: float, up: float, lat0: float, lon0: float, alt0: float):
+    """Geodetic point whose tangent-plane coordinates at the origin are (north, east, up).
+
+    The inverse of :func:`ned_from_geodetic` (with ``up = -down``); scalars. [m, rad]
+
+    Solved by fixed-point iteration on :func:`ned_from_geodetic` (converges to
+    < 1 mm in three steps for points within a few hundred km).
+    """
+    R = WGS84_A
+    lat = lat0 + north / R
+    lon = lon0 + east / (R * np.cos(lat0))
+    alt = alt0 + up
+    for _ in range(6):
+        n, e, d = ned_from_geodetic(lat, lon, alt, lat0, lon0, alt0)
+        lat += (north - n) / R
+        lon += (east - e) / (R * np.cos(lat))
+        alt += (up + d)
+    return float(lat), float(lon), float(alt)
+
+
+def local_to_site_rotation(lat, lon, lat0, lon0):
+    """Rotation from the local NED axes at points (lat, lon) to the NED axes at a site.
+
+    Parameters
+    ----------
+    lat, lon : array_like, shape (...)
+        Geodetic latitude and longitude of the points. [rad]
+    lat0, lon0 : float
+        The site (the flat frame's origin). [rad]
+
+    Returns
+    -------
+    T : ndarray, shape (..., 3, 3)
+        ``v_site = T @ v_local``; a body DCM becomes ``L_site = L_local @ T^T``. [1]
+    """
+    C0 = ecef_to_ned_matrix(lat0, lon0)
+    Cl = ecef_to_ned_matrix(lat, lon)
+    return np.einsum("...ij,...kj->...ik", C0, Cl)

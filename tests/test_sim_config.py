@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from testbed.config import ConfigError
-from testbed.sim.fly import geodetic_from_ned
+from testbed.frames import geodetic_from_ned
 from testbed.sim.maneuver import (DEFAULT_MANEUVER, MANEUVER_DIR, Gust, WindScript, load_maneuver,
                                   parse_maneuver, phase_at)
 from testbed.sim.pilot import load_pilot_gains

@@ -46,7 +46,8 @@ __all__ = [
 KINDS = ("truth", "measurements", "estimate")
 
 #: Per-variable attributes in the variable's own unit, converted along with it.
-CONVERTED_ATTRS = ("sigma", "sensor_bias", "valid_min", "valid_max", "valid_range", "actual_range")
+CONVERTED_ATTRS = ("sigma", "sensor_bias", "sensor_drift", "sensor_quantization", "valid_min", "valid_max",
+                   "valid_range", "actual_range")
 
 
 class VariableSpec(NamedTuple):

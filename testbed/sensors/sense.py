@@ -372,7 +372,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``sense`` verb to an argparse ``subparsers`` object (sets ``func=run``)."""
     p = subparsers.add_parser("sense", help="measurement records from truth", description=_DESCRIPTION)
     _add_arguments(p)
-    p.set_defaults(func=run)
+    p.set_defaults(run=run)
     return p
 
 

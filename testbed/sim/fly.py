@@ -54,24 +54,6 @@ def _with_derived(s: dict) -> dict:
     return s
 
 
-def geodetic_from_ned(north: float, east: float, up: float, lat0: float, lon0: float, alt0: float):
-    """Geodetic point whose tangent-plane coordinates at the origin are (north, east, up).
-
-    Solved by fixed-point iteration on :func:`frames.ned_from_geodetic` (converges to
-    < 1 mm in three steps for points within a few hundred km).
-    """
-    R = frames.WGS84_A
-    lat = lat0 + north / R
-    lon = lon0 + east / (R * math.cos(lat0))
-    alt = alt0 + up
-    for _ in range(6):
-        n, e, d = frames.ned_from_geodetic(lat, lon, alt, lat0, lon0, alt0)
-        lat += (north - n) / R
-        lon += (east - e) / (R * math.cos(lat))
-        alt += (up + d)
-    return float(lat), float(lon), float(alt)
-
-
 def _describe(s: dict) -> str:
     return (f"h={s['alt']:.0f} m, tas={s['tas']:.1f} m/s, alpha={s['alpha'] / DEG:.1f} deg, "
             f"beta={s['beta'] / DEG:.1f} deg, phi={s['phi'] / DEG:.1f} deg, theta={s['theta'] / DEG:.1f} deg, "
@@ -124,7 +106,7 @@ def fly_raw(m: Maneuver, progress: bool = False) -> RawFlight:
 
     gains = load_pilot_gains(m.aircraft)
     fm = _model_for(m)
-    lat, lon, alt = geodetic_from_ned(m.north, m.east, m.altitude - m.origin_alt,
+    lat, lon, alt = frames.geodetic_from_ned(m.north, m.east, m.altitude - m.origin_alt,
                                       m.origin_lat, m.origin_lon, m.origin_alt)
     w0 = wind_at(0.0, m.altitude, m.wind)
     ic = jsb.InitialCondition(lat=lat, lon=lon, alt=alt, tas=m.tas, heading=m.heading,
@@ -190,10 +172,7 @@ def truth_dataset(m: Maneuver, raw: RawFlight) -> xr.Dataset:
     """Express a raw flight in the contract's flat frame (tangent-plane NED at the site)."""
     S = {name: raw.state[:, i] for i, name in enumerate(jsb.STATE_NAMES)}
     lat0, lon0, alt0 = m.origin_lat, m.origin_lon, m.origin_alt
-    C0 = frames.ecef_to_ned_matrix(lat0, lon0)  # ECEF -> site NED
-    Cl = frames.ecef_to_ned_matrix(S["lat"], S["lon"])  # ECEF -> local NED, (n,3,3)
-    # local NED -> site NED, (n,3,3)
-    T = np.einsum("ij,nkj->nik", C0, Cl)
+    T = frames.local_to_site_rotation(S["lat"], S["lon"], lat0, lon0)  # local NED -> site NED, (n,3,3)
     ned = frames.ned_from_geodetic(S["lat"], S["lon"], S["alt"], lat0, lon0, alt0)
     v_local = np.stack([S["v_north"], S["v_east"], S["v_down"]], axis=-1)
     v = np.einsum("nij,nj->ni", T, v_local)

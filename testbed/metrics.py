@@ -1,0 +1,98 @@
+"""Errors of an estimate against truth: the paper's Table 2 quantities, NEES, parameters.
+
+Pure functions of Datasets that follow the contract (SI inside); the report units of
+Table 2 (knots, degrees, m/s) appear only in the returned tables.  Angles are wrapped
+before differencing; truth is interpolated to the estimate's instants.
+"""
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from testbed import frames
+from testbed.units import KNOT
+
+DEG = np.pi / 180.0
+
+#: The paper's Table 2 (Bach & Wingrove 1985): quantity -> {example: (mean, dev)}, report units.
+PAPER_TABLE2 = {
+    "wind_speed": {1: (0.026, 0.115)},
+    "wind_from": {1: (-0.836, 1.450)},
+    "wind_up": {1: (-0.014, 0.032)},
+    "phi": {2: (-0.050, 0.103), 5: (0.004, 0.071)},
+    "theta": {2: (0.025, 0.035), 5: (-0.035, 0.088)},
+    "psi": {2: (-0.746, 0.881), 5: (0.238, 0.285)},
+    "tas": {3: (0.082, 0.442), 4: (0.021, 0.054), 5: (-0.047, 0.156)},
+    "alpha": {3: (0.021, 0.109), 4: (0.013, 0.045), 5: (-0.001, 0.070)},
+    "beta": {3: (0.036, 0.161), 4: (-0.015, 0.056), 5: (-0.224, 0.276)},
+}
+
+#: Table 2's estimated quantities per example, in the paper's row order.
+TABLE2_ROWS = {
+    1: ("wind_speed", "wind_from", "wind_up"),
+    2: ("phi", "theta", "psi"),
+    3: ("tas", "alpha", "beta"),
+    4: ("tas", "alpha", "beta"),
+    5: ("phi", "theta", "psi", "tas", "alpha", "beta"),
+}
+
+#: quantity -> (label, report unit, factor from SI to the report unit, is a wrapped angle)
+QUANTITIES = {
+    "wind_speed": ("wind horizontal magnitude", "kt", 1.0 / KNOT, False),
+    "wind_from": ("wind horizontal heading", "deg", 1.0 / DEG, True),
+    "wind_up": ("wind vertical", "m/s", 1.0, False),
+    "phi": ("roll", "deg", 1.0 / DEG, True),
+    "theta": ("pitch", "deg", 1.0 / DEG, False),
+    "psi": ("yaw", "deg", 1.0 / DEG, True),
+    "tas": ("airspeed", "kt", 1.0 / KNOT, False),
+    "alpha": ("angle of attack", "deg", 1.0 / DEG, False),
+    "beta": ("sideslip", "deg", 1.0 / DEG, False),
+}
+
+
+def quantity_si(ds: xr.Dataset, name: str) -> np.ndarray:
+    """A Table-2 quantity of a truth or estimate Dataset in SI (derived from the winds)."""
+    if name in ("wind_speed", "wind_from"):
+        speed, direction = frames.wind_speed_direction(ds["wind_n"].values, ds["wind_e"].values, convention="from")
+        return speed if name == "wind_speed" else direction
+    if name == "wind_up":
+        return -ds["wind_d"].values
+    return ds[name].values
+
+
+def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
+    """Estimate minus truth of quantity ``name`` at the estimate's instants, SI (angles wrapped).
+
+    est : Dataset with ``time`` (and optionally ``run`` in front).
+    truth : Dataset with ``time``; interpolated linearly (angles through their unwrapped form).
+    Returns ndarray shaped like ``est[...]`` along (run, time).
+    """
+    te = est["time"].values
+    tt = truth["time"].values
+    wrapped = QUANTITIES[name][3]
+    tr = quantity_si(truth, name)
+    if wrapped:
+        tr = np.unwrap(tr)
+    tr_at = np.interp(te, tt, tr)
+    e = quantity_si(est, name)
+    d = e - tr_at
+    return frames.wrap_angle(d) if wrapped else d
+
+
+def table2(est: xr.Dataset, truth: xr.Dataset, example: int) -> dict:
+    """{quantity: (mean, dev)} of estimate minus truth, Table-2 report units.
+
+    The statistics run over every estimate instant (and every run, when ``est`` has one).
+    """
+    out = {}
+    for name in TABLE2_ROWS[example]:
+        d = error_series(est, truth, name) * QUANTITIES[name][2]
+        d = d[np.isfinite(d)]
+        out[name] = (float(np.mean(d)), float(np.std(d)))
+    return out
+
+
+def normalized_errors(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
+    """(estimate - truth) / estimate's 1-sigma for quantity ``name``: unit variance if honest."""
+    sig = est[f"{name}_sigma"].values
+    return error_series(est, truth, name) / sig
