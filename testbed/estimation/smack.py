@@ -42,7 +42,6 @@ __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step
 
 #: Samples linearized at a time (bounds the (chunk, m, n) Jacobian in memory).
 CHUNK = 4096
-_TRACE = False
 
 
 @dataclass
@@ -279,7 +278,6 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             it -= 1
             break
         fall = J - Jn
-        if __debug__ and _TRACE: print(f"it {it} lam {lam:.3g} J {Jn:.6f}")
         x0, d, J = x0n, dn, Jn
         X = problem.propagate(x0, d)
         hist.append(J)
@@ -299,6 +297,17 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
 
 
 def _robust_inv(A):
+    diag = np.diag(A)
+    if np.all(diag > 0):
+        D = np.sqrt(diag)
+        As = A / np.outer(D, D)
+        try:
+            Ls = np.linalg.cholesky(As)
+            if np.min(np.diag(Ls)) ** 2 > 1e-12:  # well enough conditioned for a direct inverse
+                Li = np.linalg.inv(Ls)
+                return (Li.T @ Li) / np.outer(D, D)
+        except np.linalg.LinAlgError:
+            pass
     lam, V, D = _scaled_eig(A)
     lmax = max(lam.max(), 1e-300)
     # An undetermined direction keeps a (huge) variance 1/(1e-14 lmax), never a silent 0.
