@@ -55,6 +55,7 @@ __all__ = [
     "euler_rates_from_body_rates",
     "body_air_velocity",
     "air_data_from_body_velocity",
+    "body_air_velocity_from_air_data",
     "specific_force_body",
     "radar_range_bearing",
     "wind_speed_direction",
@@ -551,6 +552,26 @@ def air_data_from_body_velocity(uvw):
     ratio = np.divide(v, tas, out=np.zeros_like(tas), where=tas > 0)
     beta = np.arcsin(np.clip(ratio, -1.0, 1.0))
     return tas, alpha, beta
+
+
+def body_air_velocity_from_air_data(tas, alpha, beta):
+    """Body-axis air velocity ``[u, v, w]`` of airspeed, angle of attack and sideslip.
+
+    The inverse of :func:`air_data_from_body_velocity`:
+    ``u = V cos(alpha) cos(beta)``, ``v = V sin(beta)``, ``w = V sin(alpha) cos(beta)``.
+
+    Parameters
+    ----------
+    tas, alpha, beta : array_like, shape (...)
+        [m s-1], [rad], [rad]
+
+    Returns
+    -------
+    uvw : ndarray, shape (..., 3) [m s-1]
+    """
+    tas, alpha, beta = _f(tas), _f(alpha), _f(beta)
+    cb = np.cos(beta)
+    return np.stack([tas * np.cos(alpha) * cb, tas * np.sin(beta), tas * np.sin(alpha) * cb], axis=-1)
 
 
 def specific_force_body(L, accel_ned, gravity=G0):

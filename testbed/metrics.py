@@ -96,3 +96,39 @@ def normalized_errors(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarr
     """(estimate - truth) / estimate's 1-sigma for quantity ``name``: unit variance if honest."""
     sig = est[f"{name}_sigma"].values
     return error_series(est, truth, name) / sig
+
+
+def table2_over_seeds(estimates, truths, example: int) -> dict:
+    """Table-2 statistics over noise seeds, comparable with the paper's single record.
+
+    Parameters
+    ----------
+    estimates : list of xarray.Dataset
+        One estimate per seed (each on ``time`` alone).
+    truths : list of xarray.Dataset or xarray.Dataset
+        The truth of each estimate, or one shared truth.
+    example : int
+        Paper example 1..5 (selects the rows, :data:`TABLE2_ROWS`).
+
+    Returns
+    -------
+    dict
+        ``{quantity: {"mean": m, "dev": s, "mean_spread": sm, "dev_spread": sd, "per_seed": [(mean, dev), ...]}}``
+        in report units: per seed the time-mean and time-deviation of the error (the paper's
+        "mean (dev)" of one record); ``mean``/``dev`` their averages over seeds and
+        ``*_spread`` their standard deviations over seeds.
+    """
+    if not isinstance(truths, (list, tuple)):
+        truths = [truths] * len(estimates)
+    out = {}
+    for name in TABLE2_ROWS[example]:
+        per = []
+        for est, tr in zip(estimates, truths):
+            d = error_series(est, tr, name) * QUANTITIES[name][2]
+            d = d[np.isfinite(d)]
+            per.append((float(np.mean(d)), float(np.std(d))))
+        arr = np.array(per)
+        out[name] = {"mean": float(arr[:, 0].mean()), "dev": float(arr[:, 1].mean()),
+                     "mean_spread": float(arr[:, 0].std()), "dev_spread": float(arr[:, 1].std()),
+                     "per_seed": per}
+    return out

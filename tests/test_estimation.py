@@ -14,8 +14,7 @@ from testbed.estimation import api, smack
 from testbed.estimation.config import config_from_dict
 from testbed.estimation.init import initial_guess
 from testbed.estimation.measurement import CHANNELS
-from testbed.estimation.metrics import table2
-from testbed.estimation.examples import ESTIMATED_QUANTITIES
+from testbed.metrics import table2_over_seeds
 from testbed.estimation.state_models import build_euler_model
 from testbed.sensors import load_suite, sense
 from testbed.synthetic import kinematic_truth
@@ -112,7 +111,7 @@ def test_example1_converges_monotonically_with_honest_sigmas(truth, meas1):
     assert ds.attrs["kind"] == "estimate" and ds.attrs["converged"] == 1
     assert "residual_tas" in ds and "cost" in ds and ds["cost"].dims == ("iteration",)
     assert np.isnan(ds["residual_range"].values).sum() == np.isnan(meas1["range"].values).sum()
-    st = table2([ds], truth, ESTIMATED_QUANTITIES[1])
+    st = table2_over_seeds([ds], truth, 1)
     assert abs(st["wind_speed"]["mean"]) < 1.0 and st["wind_speed"]["dev"] < 2.0
 
 

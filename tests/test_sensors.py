@@ -388,4 +388,4 @@ def test_add_parser_wires_the_verb():
     add_parser(sub)
     args = parser.parse_args(["sense", "t.nc", "--sensors", "example1", "-o", "m.nc", "--runs", "5"])
     assert (args.truth, args.sensors, args.output, args.seed, args.runs) == ("t.nc", "example1", "m.nc", 0, 5)
-    assert args.func is run
+    assert args.run is run

@@ -241,7 +241,7 @@ def test_nose_boom_vane_reads_less_alpha_in_a_pull_up():
     # Pitch rate q, boom at (l, 0, 0): omega x r = (0, 0, -q l), so the vane's w is w - q l and
     # alpha_vane = atan2(w - q l, u) ~ alpha - q l / V (the classic boom correction).
     V, alpha, q, l = 100.0, 0.08, 0.1, 8.0
-    uvw = models.body_air_velocity_from_air_data(V, alpha, 0.0)
+    uvw = frames.body_air_velocity_from_air_data(V, alpha, 0.0)
     tas, a_vane, b_vane = frames.air_data_from_body_velocity(models.air_velocity_at(uvw, [0, q, 0], [l, 0, 0]))
     u, w = V * np.cos(alpha), V * np.sin(alpha)
     np.testing.assert_allclose(a_vane, np.arctan2(w - q * l, u), atol=1e-15)
@@ -254,7 +254,7 @@ def test_nose_boom_vane_reads_less_alpha_in_a_pull_up():
 
 def test_air_data_inverse_round_trip():
     tas, a, b = np.array([50.0, 230.0]), np.array([0.1, -0.05]), np.array([0.02, -0.3])
-    back = frames.air_data_from_body_velocity(models.body_air_velocity_from_air_data(tas, a, b))
+    back = frames.air_data_from_body_velocity(frames.body_air_velocity_from_air_data(tas, a, b))
     np.testing.assert_allclose(np.stack(back), np.stack([tas, a, b]), atol=1e-13)
 
 

@@ -117,8 +117,8 @@ def euler_singularity(problem):
 def _estimate_one(meas, cfg, source, check_only=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
-        from . import quaternion
-        return quaternion.estimate_quaternion(meas, cfg, source)
+        raise EstimationConfigError(cfg.source, "attitude", "the quaternion attitude model is not "
+                                    "implemented yet; only 'euler' is available")
     if cfg.method not in METHODS:
         raise EstimationConfigError(cfg.source, "method", f"unknown method {cfg.method!r}; available: "
                                     f"{sorted(METHODS)}")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .config import DEFAULT_FORCING, EstimationConfig, EstimationConfigError
 
-__all__ = ["GROUPS", "TABLE1", "example_config", "ESTIMATED_QUANTITIES"]
+__all__ = ["GROUPS", "TABLE1", "example_config"]
 
 #: Channel groups of Table 1.
 GROUPS = {
@@ -33,14 +33,6 @@ TABLE1 = {
         "winds": "measured", "euler_angles": "estimated", "air_data": "estimated"},
 }
 
-#: The Table-2 quantities of each example (names of testbed.estimation.metrics.TABLE2_QUANTITIES).
-ESTIMATED_QUANTITIES = {
-    1: ("wind_speed", "wind_from", "wind_vertical"),
-    2: ("phi", "theta", "psi"),
-    3: ("tas", "alpha", "beta"),
-    4: ("tas", "alpha", "beta"),
-    5: ("phi", "theta", "psi", "tas", "alpha", "beta"),
-}
 
 
 def example_config(n: int, *, attitude: str = "euler", method: str = "smack",

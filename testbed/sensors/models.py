@@ -38,7 +38,6 @@ __all__ = [
     "sigma_from_percent_of_range",
     "angular_acceleration",
     "specific_force_at",
-    "body_air_velocity_from_air_data",
     "air_velocity_at",
     "point_offset_ned",
 ]
@@ -391,26 +390,6 @@ def specific_force_at(f_cg, omega, omega_dot, r):
     r = np.broadcast_to(np.asarray(r, dtype=float), omega.shape)
     return (np.asarray(f_cg, dtype=float) + np.cross(omega_dot, r)
             + np.cross(omega, np.cross(omega, r)))
-
-
-def body_air_velocity_from_air_data(tas, alpha, beta):
-    """Body-axis air velocity ``[u, v, w]`` of airspeed, angle of attack and sideslip.
-
-    The inverse of :func:`testbed.frames.air_data_from_body_velocity`:
-    ``u = V cos(alpha) cos(beta)``, ``v = V sin(beta)``, ``w = V sin(alpha) cos(beta)``.
-
-    Parameters
-    ----------
-    tas, alpha, beta : array_like, shape (...)
-        [m s-1], [rad], [rad]
-
-    Returns
-    -------
-    uvw : ndarray, shape (..., 3) [m s-1]
-    """
-    tas, alpha, beta = (np.asarray(a, dtype=float) for a in (tas, alpha, beta))
-    cb = np.cos(beta)
-    return np.stack([tas * np.cos(alpha) * cb, tas * np.sin(beta), tas * np.sin(alpha) * cb], axis=-1)
 
 
 def air_velocity_at(uvw_cg, omega, r):

@@ -140,7 +140,7 @@ class _Truth:
             f = models.specific_force_at(f, self.omega(key), self.omega_dot(key), loc)
             return f[:, "xyz".index(name[1])]
         if name in ("tas", "alpha", "beta") and loc is not None:
-            uvw = models.body_air_velocity_from_air_data(
+            uvw = frames.body_air_velocity_from_air_data(
                 *(self.get(c, key, "for the air-data lever arm") for c in ("tas", "alpha", "beta")))
             air = frames.air_data_from_body_velocity(models.air_velocity_at(uvw, self.omega(key), loc))
             return air[("tas", "alpha", "beta").index(name)]

@@ -1,0 +1,245 @@
+"""The work of a sweep: small picklable task specs, and the function a dask worker runs.
+
+A task is one grid point and a batch of seeds: the worker senses each seed once and
+estimates it with every method of the task, then scores the estimates against the truth.
+What crosses the network is small: a :class:`TaskSpec` (the point's sensor suite, a few
+kB) out, and per method a dict of per-seed numbers (:func:`run_task`) back. The truth
+itself never travels: each worker process reads it once from the truth cache (or flies it
+there, if the worker cannot see the client's cache) and keeps it for the following tasks.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from testbed.metrics import QUANTITIES, error_series
+
+__all__ = ["TruthRef", "TaskSpec", "resolve_truth", "load_truth", "run_task", "score_estimate",
+           "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
+
+#: ``status`` of one estimate in the result.
+STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_ERROR = 1, 0, -1
+
+#: Estimated constants of an estimate file, ``{channel}_{kind}``, and the sensor attribute
+#: holding the value the sensor models applied.
+PARAMETER_KINDS = {"bias": "sensor_bias", "scale_factor": "sensor_scale_factor", "delay": "sensor_delay"}
+
+
+@dataclass(frozen=True)
+class TruthRef:
+    """Where a worker finds the truth of one maneuver.
+
+    Attributes
+    ----------
+    label : str
+        The ``maneuver`` coordinate.
+    kind : {"maneuver", "file"}
+        A maneuver flown through :func:`testbed.sim.fly.fly_cached`, or a truth file.
+    key : str
+        Content key (maneuver cache key, or SHA-256 of the truth file).
+    path : str
+        The truth file (the cache entry, for a maneuver).
+    maneuver : Maneuver or None
+        The parsed maneuver (a few kB), so that a worker that cannot see ``path`` flies it.
+    cache_dir : str or None
+        Truth cache the client used.
+    """
+
+    label: str
+    kind: str
+    key: str
+    path: str
+    maneuver: object = None
+    cache_dir: str | None = None
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task: a point of the grid and a batch of seeds, for some methods.
+
+    Attributes
+    ----------
+    point_key : str
+    truth : TruthRef
+    suite : SensorSuite
+        The point's sensor suite (the base suite with the point's settings applied).
+    example : int
+    methods : tuple of str
+    seeds : tuple of int
+    quantities : tuple of str
+        Table-2 quantities scored.
+    """
+
+    point_key: str
+    truth: TruthRef
+    suite: object
+    example: int
+    methods: tuple
+    seeds: tuple
+    quantities: tuple
+
+
+def _file_key(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def resolve_truth(spec: str, label: str, cache_dir: Path | None) -> TruthRef:
+    """Client side: make sure the truth of maneuver entry ``spec`` exists; return its ref.
+
+    A maneuver (shipped name or ``.toml``) is flown once here through ``fly_cached`` (a
+    content-keyed cache: later runs and every worker read the file); a ``.nc`` entry is a
+    truth file, validated here.
+    """
+    from testbed.io import read_flight_data
+    from testbed.sim.fly import cache_key, default_cache_dir, fly_cached
+    from testbed.sim.maneuver import load_maneuver
+
+    if spec.endswith(".nc"):
+        path = Path(spec).resolve()
+        read_flight_data(path, kind="truth")
+        return TruthRef(label=label, kind="file", key=_file_key(path), path=str(path))
+    m = load_maneuver(spec)
+    cache = Path(cache_dir if cache_dir is not None else default_cache_dir()).resolve()
+    fly_cached(m, cache_dir=cache)
+    key = cache_key(m)
+    return TruthRef(label=label, kind="maneuver", key=key, path=str(cache / f"{m.name}-{key[:24]}.nc"),
+                    maneuver=m, cache_dir=str(cache))
+
+
+# Truth per worker process, by content key: read once, reused by every later task (a truth
+# is ~1 MB; a worker holds the few maneuvers of a study).
+_TRUTH_MEMO: dict = {}
+
+
+def load_truth(ref: TruthRef):
+    """The truth Dataset of ``ref`` (memoized per process)."""
+    ds = _TRUTH_MEMO.get(ref.key)
+    if ds is not None:
+        return ds
+    from testbed.io import read_flight_data
+
+    if ref.kind == "file" or Path(ref.path).is_file():
+        ds = read_flight_data(ref.path, kind="truth")
+    else:  # a worker on another machine: fly into its own cache (once per machine)
+        from testbed.sim.fly import fly_cached
+
+        ds = fly_cached(ref.maneuver, cache_dir=ref.cache_dir if ref.cache_dir and
+                        Path(ref.cache_dir).is_dir() else None)
+    ds.load()
+    _TRUTH_MEMO[ref.key] = ds
+    return ds
+
+
+def _parameter_factor(channel: str, kind: str) -> tuple[float, str]:
+    """Factor from SI to the report unit of an estimated constant, and that unit."""
+    from testbed.io import VARIABLES
+
+    if kind == "bias":
+        if channel in QUANTITIES:
+            _, unit, factor, _ = QUANTITIES[channel]
+            return factor, unit
+        return 1.0, VARIABLES[channel].units
+    return (1.0, "1") if kind == "scale_factor" else (1.0, "s")
+
+
+def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
+    """Error summary of one estimate: ({name: value}, {name: units}).
+
+    For each quantity ``q`` (Table-2 report units): ``q_error_mean``, ``q_error_dev``
+    (standard deviation over the record) and ``q_error_max`` (largest absolute error).
+    For each estimated constant ``p`` (``alpha_bias`` ...): ``p_error`` (estimate minus
+    the value the sensor models applied), ``p_sigma`` (the estimator's 1-sigma) and
+    ``p_true``, in the report unit of the channel.
+    """
+    values, units = {}, {}
+    for q in quantities:
+        _, unit, factor, _ = QUANTITIES[q]
+        try:
+            d = error_series(est, truth, q) * factor
+        except KeyError:  # the estimate does not hold what this quantity needs
+            d = np.array([])
+        d = d[np.isfinite(d)]
+        stats = (np.mean(d), np.std(d), np.max(np.abs(d))) if d.size else (np.nan,) * 3
+        for suffix, v in zip(("mean", "dev", "max"), stats):
+            values[f"{q}_error_{suffix}"] = float(v)
+            units[f"{q}_error_{suffix}"] = unit
+    for name in est.data_vars:
+        name = str(name)
+        for kind, attr in PARAMETER_KINDS.items():
+            channel = name[: -len(kind) - 1]
+            if name.endswith("_" + kind) and channel in meas.data_vars and est[name].ndim == 0:
+                factor, unit = _parameter_factor(channel, kind)
+                true = float(meas[channel].attrs.get(attr, 0.0))
+                value = float(est[name].values)
+                sig = float(est[f"{name}_sigma"].values) if f"{name}_sigma" in est else np.nan
+                values[f"{name}_error"] = (value - true) * factor
+                values[f"{name}_sigma"] = sig * factor
+                values[f"{name}_true"] = true * factor
+                for s in ("error", "sigma", "true"):
+                    units[f"{name}_{s}"] = unit
+    return values, units
+
+
+def _one_estimate(meas, truth, example, method, quantities):
+    from testbed.estimation.api import estimate
+
+    t0 = time.perf_counter()
+    try:
+        res = estimate(meas, example=example, method=method)
+    except Exception as exc:  # a failed estimate is a result of the study, not a crash of it
+        return {}, {}, STATUS_ERROR, 0, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}"
+    values, units = ({}, {}) if res.dataset is None else score_estimate(res.dataset, meas, truth, quantities)
+    status = STATUS_CONVERGED if res.success else STATUS_NOT_CONVERGED
+    iters = res.iterations if isinstance(res.iterations, int) else int(np.max(res.iterations))
+    return values, units, status, iters, float(res.wall_time_s or time.perf_counter() - t0), str(res.message)
+
+
+def run_task(spec: TaskSpec) -> dict:
+    """Sense and estimate every seed of ``spec``; the worker's entry point.
+
+    Returns
+    -------
+    dict
+        ``{"point_key", "pid", "methods": {method: {"seed": [...], "status": [...],
+        "iterations": [...], "wall_time_s": [...], "message": [...], "values": {name:
+        [...]}, "units": {name: unit}}}}``, lists over ``spec.seeds``; a value an estimate
+        did not produce is NaN.
+    """
+    from testbed.sensors import sense
+
+    truth = load_truth(spec.truth)
+    out = {m: {"seed": [], "status": [], "iterations": [], "wall_time_s": [], "message": [],
+               "rows": [], "units": {}} for m in spec.methods}
+    for seed in spec.seeds:
+        try:
+            meas = sense(truth, spec.suite, seed=int(seed), truth_source=spec.truth.label)
+        except Exception as exc:  # the same for every seed and method: record it as the result
+            meas, failure = None, f"sensing failed: {type(exc).__name__}: {exc}"
+        for m in spec.methods:
+            if meas is None:
+                row = ({}, {}, STATUS_ERROR, 0, np.nan, failure)
+            else:
+                row = _one_estimate(meas, truth, spec.example, m, spec.quantities)
+            rec = out[m]
+            values, units, status, iters, wall, msg = row
+            rec["seed"].append(int(seed))
+            rec["status"].append(status)
+            rec["iterations"].append(iters)
+            rec["wall_time_s"].append(wall)
+            rec["message"].append(msg)
+            rec["rows"].append(values)
+            rec["units"].update(units)
+    for rec in out.values():
+        names = list(dict.fromkeys(k for row in rec["rows"] for k in row))
+        rows = rec.pop("rows")
+        rec["values"] = {k: [r.get(k, np.nan) for r in rows] for k in names}
+    return {"point_key": spec.point_key, "pid": os.getpid(), "methods": out}
