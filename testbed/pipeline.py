@@ -89,6 +89,9 @@ def write_json_atomic(obj, path: Path) -> Path:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; a manifest is an ordinary file
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(obj, fh, indent=2, sort_keys=False, default=_json_default)
             fh.write("\n")
@@ -342,17 +345,37 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _command_line(args) -> str:
+    """The ``testbed run`` command equivalent to parsed ``args`` (for the manifest)."""
+    parts = ["testbed", "run"]
+    if args.maneuver is not None:
+        parts.append(str(args.maneuver))
+    for flag, value in (("-o", args.output), ("--truth", args.truth), ("--seed", args.seed),
+                        ("--max-iterations", args.max_iterations), ("--cache-dir", args.cache_dir)):
+        if value is not None:
+            parts += [flag, str(value)]
+    for m in args.methods or ():
+        parts += ["--method", m]
+    for n in args.examples or ():
+        parts += ["--example", str(n)]
+    if args.no_report:
+        parts.append("--no-report")
+    return " ".join(shlex.quote(p) for p in parts)
+
+
 def run(args) -> int:
     """Run the ``run`` verb; see :func:`add_parser` for the exit codes."""
+    from testbed.config import ConfigError
     from testbed.io import read_flight_data
 
+    if args.truth is not None and args.maneuver is not None:
+        raise ConfigError("<command line>", "--truth", f"give a maneuver ({args.maneuver}) or --truth, not both")
     truth = read_flight_data(args.truth, kind="truth") if args.truth is not None else None
-    cmd = "testbed " + " ".join(shlex.quote(a) for a in getattr(args, "argv", None) or sys.argv[1:])
     run_dir = run_pipeline(args.maneuver, args.output, seed=args.seed,
                            methods=tuple(args.methods or DEFAULT_METHODS), progress=True,
                            examples=tuple(args.examples or EXAMPLES), truth=truth,
                            max_iterations=args.max_iterations, cache_dir=args.cache_dir,
-                           report=not args.no_report, command_line=cmd)
+                           report=not args.no_report, command_line=_command_line(args))
     man = read_manifest(run_dir)
     for key, e in man["estimates"].items():
         print(f"{key}: {e['status']}" + (f" ({e['iterations']} iterations, {e['wall_time_s']:.1f} s)"
@@ -369,16 +392,15 @@ def main(argv=None) -> int:
     """``python -m testbed.pipeline [MANEUVER] [-o RUN_DIR]``."""
     from testbed.config import ConfigError
     from testbed.errors import FlightDataError
+    from testbed.sim.fly import FlightError
 
     parser = argparse.ArgumentParser(prog="testbed-run")
     sub = parser.add_subparsers(dest="command", required=True)
     add_parser(sub)
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = parser.parse_args(["run", *argv])
-    args.argv = ["run", *argv]
+    args = parser.parse_args(["run", *(sys.argv[1:] if argv is None else argv)])
     try:
         return args.run(args)
-    except (ConfigError, FlightDataError) as exc:
+    except (ConfigError, FlightDataError, FlightError) as exc:
         print(f"testbed run: error: {exc}", file=sys.stderr)
         return 2
 

@@ -70,13 +70,17 @@ def test_propagate_equals_the_recursion_with_irregular_steps():
 
 
 # -- measurement model -------------------------------------------------------------------
-def test_jacobians_match_finite_differences(truth):
+@pytest.mark.parametrize("earth", ["flat", "round"])
+def test_jacobians_match_finite_differences(truth, earth):
     chans = [c for c in CHANNELS if c in truth and not c.startswith("wind")]
     ds = _noiseless(truth, chans + ["wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"])
+    ds.attrs.update(origin_lat=37.0, origin_alt=100.0, source="hand-made")
     cfg = EstimationConfig(fit=tuple(chans) + ("wind_speed", "wind_from"), bias=("alpha",),
                            scale_factor=("tas", "psi"), delay=("ax", "tas", "r"),
-                           air_data_position=(5.0, 0.5, -0.3), accelerometer_position=(1.0, -0.5, 0.4))
+                           air_data_position=(5.0, 0.5, -0.3), accelerometer_position=(1.0, -0.5, 0.4),
+                           earth_model=earth)
     pb = build_problem(ds, cfg)
+    assert (pb.geometry.earth is None) == (earth == "flat")
     _, _, X = initial_guess(pb)
     X = X + np.random.default_rng(0).normal(0, 0.01, X.shape)
     for nm, v in (("ax_delay", 0.3), ("tas_delay", -0.2), ("r_delay", 0.1), ("tas_scale_factor", 0.02)):
@@ -92,6 +96,77 @@ def test_jacobians_match_finite_differences(truth):
         # central differences: truncation ~h^2 |h'''| and rounding ~1e-16 |y| / h: 1e-6 is ample
         np.testing.assert_allclose(H[:, :, j], fd, rtol=1e-6, atol=1e-6 * (1 + np.abs(fd).max()),
                                    err_msg=pb.names[j])
+
+
+def _truth_states(tr):
+    """Euler-model state history of a truth record (derivatives by 5-point differences)."""
+    t = tr["time"].values
+    h = float(np.median(np.diff(t)))
+
+    def d5(y):
+        out = np.gradient(y, t)
+        out[2:-2] = (y[:-4] - 8 * y[1:-3] + 8 * y[3:-1] - y[4:]) / (12 * h)
+        return out
+    cols = {"phi": tr.phi.values, "theta": tr.theta.values, "psi": np.unwrap(tr.psi.values),
+            "north": tr.north.values, "east": tr.east.values, "h": tr.h.values,
+            "north_dot": tr.vn.values, "east_dot": tr.ve.values, "h_dot": -tr.vd.values}
+    for a in ("north", "east", "h"):
+        cols[f"{a}_ddot"] = d5(cols[f"{a}_dot"])
+    names = list(cols)
+    return np.stack([cols[k] for k in names], 1), names
+
+
+def test_round_earth_specific_force_reproduces_jsbsim_truth():
+    """With the Coriolis term, the tilt of the vertical and normal gravity the model
+    reproduces JSBSim's accelerometers (tests/test_truth.py: 5e-4 m/s2 with a fitted g);
+    the flat relation with the file's g leaves ~0.04 m/s2 (docs/truth.md)."""
+    from testbed.estimation.measurement import EarthModel, EulerKinematics, Geometry, channel_value
+    from testbed.sim.fly import fly_cached
+    tr = fly_cached()
+    X, names = _truth_states(tr)
+    f = np.stack([tr[c].values for c in ("ax", "ay", "az")], 1)
+    em = EarthModel.at_site(np.radians(tr.attrs["origin_lat"]), tr.attrs["origin_alt"])
+    sl = slice(4, -4)
+    rms = {}
+    for label, geo in (("round", Geometry(gravity=tr.attrs["gravity"], earth=em)),
+                       ("flat", Geometry(gravity=tr.attrs["gravity"]))):
+        k = EulerKinematics(X, names, wind_input=np.zeros((len(X), 3)))  # fresh: primitives are memoized
+        model = np.stack([channel_value(c, k, geo).val for c in ("ax", "ay", "az")], 1)
+        rms[label] = np.sqrt(np.mean((model - f)[sl] ** 2, axis=0))
+    # round: measured 5e-4/2e-4/1.7e-3 (az: the free-air formula vs JSBSim's gravity model,
+    # and the 5-point derivative at the pilot's steps); 0.003 is 1/30 of the 0.01 g noise
+    assert np.all(rms["round"] < 0.003), rms
+    # flat: the documented 0.035/0.040/0.015 m/s2 RMS
+    assert np.all(rms["flat"][:2] > 0.02) and np.all(rms["flat"] > 5 * rms["round"]), rms
+    # normal gravity: WGS-84 at 37 deg, sea level 9.7991 m/s2 (Somigliana), -3.09e-6 s-2 per m
+    g0, dg = em.gravity(0.0)
+    assert abs(g0 - 9.7991) < 1e-3 and abs(dg + 3.086e-6) < 0.02e-6
+    # Earth rate in site axes: 7.292e-5 rad/s, tilted by the latitude
+    np.testing.assert_allclose(em.omega_ned, 7.292115e-5 * np.array([np.cos(np.radians(37)), 0,
+                                                                     -np.sin(np.radians(37))]))
+
+
+def test_earth_model_choice_and_its_errors(truth):
+    ds = _noiseless(truth, ["phi", "theta", "psi", "ax", "ay", "az", "range", "bearing", "h", "wind_n",
+                            "wind_e", "wind_d"])
+    cfg = example_config(4)
+    # the analytic truth is flat by construction: auto keeps the paper's relation
+    assert build_problem(ds, cfg).geometry.earth is None
+    ds.attrs = {"gravity": 9.80665}
+    assert build_problem(ds, cfg).geometry.earth is None            # auto, no origin_lat: flat
+    with pytest.raises(FlightDataError, match="origin_lat"):
+        build_problem(ds, cfg.with_(earth_model="round"))
+    ds.attrs["origin_lat"] = 37.0
+    assert build_problem(ds, cfg).geometry.earth is not None        # auto with origin_lat: round
+    ds.attrs["earth_model"] = "flat"
+    assert build_problem(ds, cfg).geometry.earth is None            # declared flat
+    del ds.attrs["earth_model"]
+    assert build_problem(ds, cfg.with_(earth_model="flat")).geometry.earth is None
+    ds.attrs["origin_lat"] = 137.0
+    with pytest.raises(FlightDataError, match="origin_lat"):
+        build_problem(ds, cfg)
+    with pytest.raises(EstimationConfigError, match="earth_model"):
+        config_from_dict({"channels": {"fit": ["tas"]}, "earth_model": "spherical"}, "x.toml")
 
 
 # -- the iteration -------------------------------------------------------------------------
@@ -207,6 +282,12 @@ def test_check_names_the_weak_directions(truth):
     assert "north, east, h" in rep.message and "psi" in rep.message and "alpha_bias" in rep.message
 
 
+def load_config_text(tmp_path, text):
+    p = tmp_path / "t.toml"
+    p.write_text(text)
+    return load_config(p)
+
+
 # -- configuration and bad input ------------------------------------------------------------
 def test_config_round_trip_and_strict_errors(tmp_path):
     cfg = example_config(2)
@@ -214,6 +295,8 @@ def test_config_round_trip_and_strict_errors(tmp_path):
     p.write_text(config_to_toml(cfg))
     back = load_config(p)
     assert back.fit == cfg.fit and back.bias == cfg.bias and back.forcing == cfg.forcing
+    assert back.earth_model == cfg.earth_model == "auto"
+    assert load_config_text(tmp_path, config_to_toml(cfg.with_(earth_model="flat"))).earth_model == "flat"
     p.write_text('[channels]\nfit = ["tas"]\nfitt = 1\n')
     with pytest.raises(EstimationConfigError, match=r"c\.toml: channels\.fitt"):
         load_config(p)

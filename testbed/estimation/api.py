@@ -30,7 +30,7 @@ from .output import estimate_dataset
 from .problem import build_problem
 from . import smack
 
-__all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_singularity",
+__all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_singularity", "goodness_of_fit",
            "add_parser", "run", "main", "EULER_PITCH_LIMIT"]
 
 #: Above this |theta| the Euler-angle state model is declared invalid (Eq. 15 degenerates at
@@ -103,6 +103,10 @@ def euler_singularity(problem):
         return None
     i = problem.model.index("theta")
 
+    # a measured pitch beyond the limit condemns the Euler model whatever the fit does
+    j = problem.channels.index("theta") if "theta" in problem.channels else None
+    measured = np.abs(problem.z[:, j]) if j is not None else None
+
     def check(X):
         th = np.abs(X[:, i])
         k = int(np.argmax(th))
@@ -110,15 +114,39 @@ def euler_singularity(problem):
             return (f"not converged: the Euler-angle attitude model is singular here -- pitch reaches "
                     f"{np.degrees(X[k, i]):.1f} deg at t = {problem.t[k]:.2f} s (limit +-"
                     f"{np.degrees(EULER_PITCH_LIMIT):.0f} deg); use --attitude quaternion")
+        if measured is not None and np.nanmax(measured) > EULER_PITCH_LIMIT:
+            k = int(np.nanargmax(measured))
+            return (f"not converged: the measured pitch reaches {np.degrees(problem.z[k, j]):.1f} deg at "
+                    f"t = {problem.t[k]:.2f} s, where the Euler-angle attitude model is singular (limit +-"
+                    f"{np.degrees(EULER_PITCH_LIMIT):.0f} deg); use --attitude quaternion")
         return None
     return check
+
+
+#: A converged fit whose residuals are this many times their stated variance (2 J' per
+#: fitted sample) does not describe the data: wrong model (e.g. Euler angles through the
+#: vertical), wrong sigmas, or a wrong local minimum.  A good fit gives about 1.
+MAX_REDUCED_CHI2 = 25.0
+
+
+def goodness_of_fit(problem, cost: float) -> tuple[float, str | None]:
+    """(2 J' / m, message or None): m = number of fitted samples; message when above the limit."""
+    m = int(np.count_nonzero(problem.mask))
+    chi2 = 2.0 * cost / max(m, 1)
+    if chi2 > MAX_REDUCED_CHI2:
+        return chi2, (f"not converged: the fit does not describe the data -- 2J'/m = {chi2:.3g} over {m} "
+                      f"fitted samples (a consistent fit gives about 1; limit {MAX_REDUCED_CHI2:g}): wrong "
+                      "attitude model (near the vertical, use --attitude quaternion), mis-stated sigmas or "
+                      "a wrong local minimum")
+    return chi2, None
 
 
 def _estimate_one(meas, cfg, source, check_only=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
-        raise EstimationConfigError(cfg.source, "attitude", "the quaternion attitude model is not "
-                                    "implemented yet; only 'euler' is available")
+        from .quaternion import estimate_quaternion
+
+        return estimate_quaternion(meas, cfg, source)
     if cfg.method not in METHODS:
         raise EstimationConfigError(cfg.source, "method", f"unknown method {cfg.method!r}; available: "
                                     f"{sorted(METHODS)}")
@@ -138,7 +166,14 @@ def _estimate_one(meas, cfg, source, check_only=False):
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,
                           covariance=getattr(sol, "covariance", None))
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
-    return EstimateResult(ds, bool(sol.converged), sol.message, sol.iterations, list(sol.cost_history),
+    success, message = bool(sol.converged), sol.message
+    chi2, misfit = goodness_of_fit(pb, float(sol.cost_history[-1]))
+    ds.attrs["reduced_chi2"] = chi2
+    if success and misfit:
+        success, message = False, misfit
+        ds.attrs["converged"] = 0
+        ds.attrs["message"] = message
+    return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
                           cfg, pb, sol, time.perf_counter() - t0)
 
 

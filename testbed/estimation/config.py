@@ -4,6 +4,8 @@ An estimation file (TOML) states, for any measurement set::
 
     attitude = "euler"            # or "quaternion"
     method = "smack"              # or "ekf-rts"
+    earth_model = "auto"          # specific force: "auto" (round, rotating Earth when the
+                                  # file has origin_lat), "round" (require it), "flat" (paper)
 
     [channels]
     fit = ["ax", "ay", "az", "phi", "theta", "psi", "range", "bearing", "h"]
@@ -47,18 +49,33 @@ from .measurement import CHANNELS
 from .state_models import ATTITUDE_AXES, POSITION_AXES, WIND_STATES
 
 __all__ = ["EstimationConfigError", "EstimationConfig", "load_config", "config_from_dict",
-           "config_to_toml", "DEFAULT_FORCING"]
+           "config_to_toml", "DEFAULT_FORCING", "DEFAULT_FORCING_PROVENANCE"]
 
-#: Default forcing weights (spectral densities) per chain head; see docs/estimation.md for
-#: the rule that produced them (maximum marginal likelihood on the tuning maneuver).
+#: Default forcing weights (spectral densities) per chain head, from the Q rule of
+#: docs/estimation.md (maximum marginal likelihood, :func:`.tuning.tune_forcing`) on the
+#: unscored JSBSim tuning flight; provenance in :data:`DEFAULT_FORCING_PROVENANCE`.
 DEFAULT_FORCING = {
-    "phi": 7e-5, "theta": 4e-9, "psi": 3e-7,          # (rad s-3)^2 s
-    "north": 4e-2, "east": 2e-2, "h": 2e-3,           # (m s-3)^2 s
-    "wind_n": 7e-2, "wind_e": 4e-2, "wind_d": 6e-4,   # (m s-2)^2 s
+    "phi": 3.3e-5, "theta": 2.1e-7, "psi": 2.9e-7,      # (rad s-3)^2 s
+    "north": 3.3e-2, "east": 3.3e-2, "h": 2.2e-2,       # (m s-3)^2 s
+    "wind_n": 1.7e-2, "wind_e": 1.7e-2, "wind_d": 3.0e-5,  # (m s-2)^2 s
+}
+#: Where :data:`DEFAULT_FORCING` came from (re-run the rule when the model changes).
+DEFAULT_FORCING_PROVENANCE = {
+    "rule": "maximum marginal likelihood (Laplace) of the linearized smoother over log10 q, "
+            "testbed.estimation.tuning.tune_forcing, groups ISOTROPIC_GROUPS (north=east, "
+            "wind_n=wind_e), Nelder-Mead to convergence, values rounded to 2 digits",
+    "date": "2026-12-14",
+    "maneuver": "maneuvers/tuning_turn.toml (737, rising 150-deg left turn, 25 deg bank, other "
+                "site/wind/gust than the scored rising_turn_180; never scored)",
+    "sensors": "preset example1 (all chains observed: Euler angles, accelerations, radar, air data)",
+    "seeds": (1000, 1001),
+    "earth_model": "auto (round, rotating Earth)",
+    "nll": 4473.02,
 }
 KNOWN_INPUTS = frozenset(WIND_STATES)
 METHOD_NAMES = ("smack", "ekf-rts")
 ATTITUDE_MODELS = ("euler", "quaternion")
+EARTH_MODELS = ("auto", "round", "flat")
 
 
 class EstimationConfigError(ConfigError):
@@ -90,6 +107,11 @@ class EstimationConfig:
         Sensor positions from the c.g., body axes. [m]
     max_iterations : int
     rel_tol : float
+    earth_model : {"auto", "round", "flat"}
+        Specific-force model: "flat" is the paper's ``f = L (a - [0, 0, g])`` with the file's
+        ``gravity``; "round" adds the Coriolis term, the tilt of the local vertical and
+        normal gravity at the site (needs the file's ``origin_lat``); "auto" is "round" when
+        the file has ``origin_lat``, else "flat".
     example : int
         Paper example number, or -1.
     estimated : tuple of str
@@ -113,6 +135,7 @@ class EstimationConfig:
     accelerometer_position: tuple = (0.0, 0.0, 0.0)
     max_iterations: int = 50
     rel_tol: float = 1e-9
+    earth_model: str = "auto"
     example: int = -1
     estimated: tuple = ()
     source: str = "<config>"
@@ -165,6 +188,7 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
         attitude = top.get("attitude", str, "euler", choices=ATTITUDE_MODELS)
         method = top.get("method", str, "smack", choices=METHOD_NAMES)
         example = top.get("example", int, -1)
+        earth_model = top.get("earth_model", str, "auto", choices=EARTH_MODELS)
         ch = top.table("channels")
         fit = _names(ch, "fit", CHANNELS)
         known = _names(ch, "known_inputs", KNOWN_INPUTS)
@@ -220,7 +244,7 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
                             forcing=forcing, attitude=attitude, method=method,
                             prior_sigma=prior_sigma, prior_mean=prior_mean, measurement_sigma=ms,
                             air_data_position=r_air, accelerometer_position=r_acc,
-                            max_iterations=max_it, rel_tol=rel_tol, example=example,
+                            max_iterations=max_it, rel_tol=rel_tol, example=example, earth_model=earth_model,
                             estimated=estimated, source=str(source))
 
 
@@ -250,7 +274,7 @@ def _toml_value(v):
 def config_to_toml(cfg: EstimationConfig) -> str:
     """The configuration as TOML text that :func:`load_config` reads back to the same value."""
     lines = [f"attitude = {_toml_value(cfg.attitude)}", f"method = {_toml_value(cfg.method)}",
-             f"example = {cfg.example}", "", "[channels]", f"fit = {_toml_value(list(cfg.fit))}",
+             f"example = {cfg.example}", f"earth_model = {_toml_value(cfg.earth_model)}", "", "[channels]", f"fit = {_toml_value(list(cfg.fit))}",
              f"known_inputs = {_toml_value(list(cfg.known_inputs))}",
              f"estimated = {_toml_value(list(cfg.estimated))}", "", "[parameters]",
              f"bias = {_toml_value(list(cfg.bias))}", f"scale_factor = {_toml_value(list(cfg.scale_factor))}",

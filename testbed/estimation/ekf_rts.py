@@ -260,8 +260,8 @@ def decision_variables(problem, Xs):
     return Xs[0].copy(), d
 
 
-def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_SCALE, covariance=True,
-          check=None):
+def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_SCALE, first_pass=None,
+          covariance=True, check=None):
     """EKF-RTS, iterated until J' stops falling (``max_iterations=1``: one classical pass).
 
     Parameters
@@ -280,6 +280,11 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_
     prior_scale : float
         Diffuse start: 1-sigma of a state without a-priori information is ``prior_scale``
         times its scale.
+    first_pass : {"ekf", "nominal", "best"}, optional
+        First pass: the classical EKF linearized about its own predictions ("ekf"), the
+        Kalman smoother linearized about the caller's nominal ``propagate(x0, d)``
+        ("nominal"), or both, continuing from the one of lower J' ("best"). Default: "ekf"
+        for a single pass, "best" when iterated.
     covariance : bool
         Return the smoothed covariance (N, n, n).
     check : callable(X) -> str or None, optional
@@ -304,12 +309,21 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_
                               iterations=it, covariance=Ps if covariance else None,
                               wall_time_s=time.perf_counter() - t_start)
 
-    # pass 1: the classical EKF, linearized about its own predictions
+    if first_pass is None:
+        first_pass = "ekf" if max_iterations <= 1 else "best"
+    if first_pass not in ("ekf", "nominal", "best"):
+        raise ValueError(f"first_pass must be 'ekf', 'nominal' or 'best', got {first_pass!r}")
+    # pass 1: the classical EKF (linearized about its own predictions) and/or the Kalman
+    # smoother linearized about the caller's nominal trajectory
     m0, P0 = diffuse_prior(problem, x0, scales, prior_scale)
-    Xs, Ps = filter_smoother_pass(problem, m0, P0, None, covariance=covariance)
-    x0, d = decision_variables(problem, Xs)
+    starts = []
+    for mode in (("ekf", "nominal") if first_pass == "best" else (first_pass,)):
+        Xs, Ps1 = filter_smoother_pass(problem, m0, P0, None if mode == "ekf" else X, covariance=covariance)
+        x0s, ds = decision_variables(problem, Xs)
+        Js = problem.cost(x0s, ds)
+        starts.append((Js if np.isfinite(Js) else np.inf, mode, x0s, ds, Ps1))
+    J, start_mode, x0, d, Ps = min(starts, key=lambda s: s[0])
     X = problem.propagate(x0, d)
-    J = problem.cost(x0, d)
     it = 1
     hist.append(J)
     if not np.isfinite(J):
@@ -317,7 +331,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_
                     "and the measurements)", False)
     if max_iterations <= 1:
         msg = check(X) if check is not None else None
-        return done(msg or "single EKF-RTS pass (not iterated)", msg is None)
+        return done(msg or f"single EKF-RTS pass ({start_mode}, not iterated)", msg is None)
     for it in range(2, max_iterations + 1):
         if check is not None:
             msg = check(X)
@@ -350,6 +364,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_
             msg = check(X) if check is not None else None
             if msg:
                 return done(msg, False)
-            return done(f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last pass", True)
+            return done(f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last pass "
+                        f"(first pass: {start_mode})", True)
     return done(f"not converged: J' still falling after {max_iterations} passes (last relative fall "
                 f"{(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})", False)

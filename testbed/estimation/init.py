@@ -88,21 +88,30 @@ def _series(problem, name):
     return z if np.isfinite(z).sum() >= 2 else None
 
 
+def _relative_attitude(t, rates):
+    """Body attitude relative to the first sample, ``C_k`` with ``L_k = C_k L_0``, from body rates.
+
+    The body rates turn the body frame whatever its initial attitude, so this is integrated
+    once and any initial attitude is then a matrix product (no re-integration per trial):
+    ``C_{k+1} = R(h_k (w_k + w_{k+1}) / 2) C_k``, ``R`` the frame rotation of a rotation
+    vector. (N, 3, 3)
+    """
+    w = np.stack(rates, 1)
+    rv = 0.5 * (w[1:] + w[:-1]) * np.diff(t)[:, None]
+    dC = frames.dcm_from_quat(frames.quat_from_rotation_vector(rv))
+    C = np.empty((len(t), 3, 3))
+    C[0] = np.eye(3)
+    for k in range(len(t) - 1):
+        C[k + 1] = dC[k] @ C[k]
+    return C
+
+
 def _integrate_euler(t, p, q, r, ang0):
-    """Euler angles from body rates (Heun steps on the sample grid)."""
-    N = len(t)
-    ang = np.empty((N, 3))
-    ang[0] = ang0
-    rates = np.stack([p, q, r], 1)
-
-    def f(a, w):
-        return np.array(frames.euler_rates_from_body_rates(a[0], a[1], w[0], w[1], w[2]))
-
-    for k in range(N - 1):
-        h = t[k + 1] - t[k]
-        k1 = f(ang[k], rates[k])
-        k2 = f(ang[k] + h * k1, rates[k + 1])
-        ang[k + 1] = ang[k] + 0.5 * h * (k1 + k2)
+    """Euler angles (N, 3) from body rates and the initial angles ``ang0``."""
+    C = _relative_attitude(t, (p, q, r))
+    L = C @ frames.dcm_ned_to_body(*ang0)
+    ang = np.stack(frames.euler_from_dcm(L), 1)
+    ang[:, 2] = np.unwrap(ang[:, 2])
     return ang
 
 
@@ -116,30 +125,42 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
     """Initial Euler angles that make the rotated accelerometers integrate to the velocity."""
     sel = np.unique(np.linspace(0, len(t) - 1, min(len(t), 600)).astype(int))
     ts = t[sel]
-    p, q, r = (rates[i][sel] for i in range(3))
+    C = _relative_attitude(t, rates)[sel]
     fb = f_body[sel]
     g = np.array([0.0, 0.0, gravity])
+    dts = np.diff(ts)
 
     def resid(prm):
-        ang = _integrate_euler(ts, p, q, r, prm[:3])
-        L = frames.dcm_ned_to_body(ang[:, 0], ang[:, 1], ang[:, 2])
-        a_ned = np.einsum("nji,nj->ni", L, fb) + g
+        """Residuals of a batch of trial parameters ``prm`` (B, 6): (B, 3 Ns)."""
+        prm = np.atleast_2d(prm)
+        L0 = frames.dcm_ned_to_body(prm[:, 0], prm[:, 1], prm[:, 2])          # (B, 3, 3)
+        L = np.einsum("nij,bjk->bnik", C, L0)                                 # (B, Ns, 3, 3)
+        a_ned = np.einsum("bnji,nj->bni", L, fb) + g
         if v_ned is not None:
-            v = v_ned[sel]
+            v = np.broadcast_to(v_ned[sel], a_ned.shape)
         else:
-            v = np.einsum("nji,nj->ni", L, uvw[sel]) + wind[sel]
-        return (v - prm[3:] - _cumtrapz(ts, a_ned)).ravel()
+            v = np.einsum("bnji,nj->bni", L, uvw[sel]) + wind[sel]
+        vint = np.zeros_like(a_ned)
+        vint[:, 1:] = np.cumsum(0.5 * (a_ned[:, 1:] + a_ned[:, :-1]) * dts[None, :, None], axis=1)
+        return (v - prm[:, None, 3:] - vint).reshape(len(prm), -1)
 
-    best = None
-    for psi0 in np.radians(np.arange(0, 360, 45)):
-        for phi0 in (0.0, np.radians(30.0), -np.radians(30.0)):
-            v0 = v_ned[0] if v_ned is not None else np.zeros(3)
-            x = np.concatenate([[phi0, 0.0, psi0], v0])
-            c = 0.5 * np.sum(resid(x) ** 2)
-            if best is None or c < best[0]:
-                best = (c, x)
-    sol = least_squares(resid, best[1], method="lm", max_nfev=200)
-    return _integrate_euler(t, rates[0], rates[1], rates[2], sol.x[:3])
+    v0 = v_ned[0] if v_ned is not None else np.zeros(3)
+    grid = np.array([[phi0, 0.0, psi0, *v0] for psi0 in np.radians(np.arange(0, 360, 30))
+                     for phi0 in (0.0, np.radians(30.0), -np.radians(30.0))])
+    costs = 0.5 * np.sum(resid(grid) ** 2, axis=1)
+    x = grid[int(np.argmin(costs))]
+
+    def jac(prm):
+        # forward differences, all six perturbations in one batch
+        h = 1e-6 * np.maximum(1.0, np.abs(prm))
+        r0 = resid(prm)[0]
+        return ((resid(prm[None, :] + np.diag(h)) - r0) / h[:, None]).T
+
+    sol = least_squares(lambda p_: resid(p_)[0], x, jac=jac, method="lm", max_nfev=200)
+    L = _relative_attitude(t, rates) @ frames.dcm_ned_to_body(*sol.x[:3])
+    ang = np.stack(frames.euler_from_dcm(L), 1)
+    ang[:, 2] = np.unwrap(ang[:, 2])
+    return ang
 
 
 def initial_guess(problem):
@@ -195,6 +216,10 @@ def initial_guess(problem):
         tas, al, be = (smooth_series(t, _series(problem, c), derivatives=0)[0] for c in ("tas", "alpha", "beta"))
         uvw = np.stack([tas * np.cos(al) * np.cos(be), tas * np.sin(be), tas * np.sin(al) * np.cos(be)], 1)
     wind = problem.wind_input
+    if wind is None and all(_series(problem, w) is not None for w in ("wind_n", "wind_e", "wind_d")):
+        # measured winds fitted as measurements: their smoothed series is the guess
+        wind = np.stack([smooth_series(t, _series(problem, w), derivatives=0, window_s=20.0)[0]
+                         for w in ("wind_n", "wind_e", "wind_d")], 1)
     f_body = None
     if all(_series(problem, c) is not None for c in ("ax", "ay", "az")):
         f_body = np.stack([smooth_series(t, _series(problem, c), derivatives=0)[0] for c in ("ax", "ay", "az")], 1)
@@ -258,7 +283,10 @@ def initial_guess(problem):
 
     # --- winds ------------------------------------------------------------------------
     if "wind_n" in names:
-        if uvw is not None:
+        if problem.wind_input is None and wind is not None:
+            for i, nm in enumerate(("wind_n", "wind_e", "wind_d")):
+                setv(nm, wind[:, i])
+        elif uvw is not None:
             vi = np.stack([val["north_dot"], val["east_dot"], -val["h_dot"]], 1)
             w = vi - np.einsum("nji,nj->ni", L, uvw)
             for i, nm in enumerate(("wind_n", "wind_e", "wind_d")):

@@ -13,6 +13,20 @@ on a handful of states, and a state that the model does not carry simply never a
 Sensor locations (``geometry``): an air-data boom at ``r_air`` (body axes, from the c.g.)
 sees ``uvw + omega x r_air``; an accelerometer at ``r_acc`` reads
 ``f + omega_dot x r_acc + omega x (omega x r_acc)``.
+
+Earth model of the specific force (``geometry.earth``): the paper's flat relation
+``f = L (a - [0, 0, g])``, or, when the record states where its frame sits on the Earth
+(:class:`EarthModel`), the relation in the rotating site frame::
+
+    f = L (a + 2 Omega x v - g(h) u_down(north, east))
+
+``Omega`` the Earth rate in site NED axes, ``u_down`` the local vertical at the aircraft in
+site axes (tilted by north/R_M, east/R_N away from the site's), ``g(h)`` WGS-84 normal
+gravity at the site latitude with the free-air decrease with height. Both terms are known
+functions of the states, so they add partials on velocity and position only. A model
+without position states (no position channel, e.g. example 2) evaluates the vertical at
+the site and takes the record's ``gravity`` as the magnitude: the tilt of the vertical is
+then a modelling error (it is a rotation of the whole problem, which such data cannot see).
 """
 from __future__ import annotations
 
@@ -30,7 +44,14 @@ __all__ = [
     "EulerKinematics",
     "channel_value",
     "channel_states",
+    "EarthModel",
+    "OMEGA_EARTH",
 ]
+
+#: Earth rotation rate (WGS-84). [rad s-1]
+OMEGA_EARTH = 7.292115e-5
+#: WGS-84 normal gravity at the equator and Somigliana's constant, and m = w^2 a^2 b / GM.
+_GAMMA_E, _SOMIGLIANA_K, _M_WGS84 = 9.7803253359, 0.00193185265241, 0.00344978600308
 
 #: Channels the measurement model can fit, with their SI unit and the contract dimension.
 CHANNELS = {
@@ -49,6 +70,80 @@ ANGLE_CHANNELS = frozenset(k for k, v in CHANNELS.items() if v == "angle")
 
 
 @dataclass(frozen=True)
+class EarthModel:
+    """Known rotating, round-Earth terms of the specific force in the tangent-plane site frame.
+
+    Attributes
+    ----------
+    omega_ned : ndarray, shape (3,)
+        Earth rate in site NED axes, ``OMEGA_EARTH [cos lat0, 0, -sin lat0]``. [rad s-1]
+    radius_north, radius_east : float
+        Radii of curvature of the local vertical's tilt per metre north / east (meridian
+        and prime-vertical radii at the site plus its altitude). [m]
+    gamma0 : float
+        Normal gravity on the ellipsoid at the site latitude (Somigliana). [m s-2]
+    free_air : tuple of 2 float
+        ``g(H) = gamma0 (1 - c1 H + c2 H^2)``, H the height above the ellipsoid. [m-1, m-2]
+    origin_alt : float
+        Site height above the ellipsoid; ``H = origin_alt + h``. [m]
+    """
+
+    omega_ned: np.ndarray
+    radius_north: float
+    radius_east: float
+    gamma0: float
+    free_air: tuple
+    origin_alt: float
+
+    @classmethod
+    def at_site(cls, lat0: float, origin_alt: float = 0.0) -> "EarthModel":
+        """The Earth model of a site at geodetic latitude ``lat0`` [rad], height ``origin_alt`` [m]."""
+        sl2 = np.sin(lat0) ** 2
+        w = 1.0 - frames.WGS84_E2 * sl2
+        N = frames.WGS84_A / np.sqrt(w)
+        M = frames.WGS84_A * (1.0 - frames.WGS84_E2) / w ** 1.5
+        gamma0 = _GAMMA_E * (1.0 + _SOMIGLIANA_K * sl2) / np.sqrt(w)
+        f = frames.WGS84_F
+        c1 = 2.0 / frames.WGS84_A * (1.0 + f + _M_WGS84 - 2.0 * f * sl2)
+        c2 = 3.0 / frames.WGS84_A ** 2
+        return cls(omega_ned=OMEGA_EARTH * np.array([np.cos(lat0), 0.0, -np.sin(lat0)]),
+                   radius_north=float(M + origin_alt), radius_east=float(N + origin_alt),
+                   gamma0=float(gamma0), free_air=(float(c1), float(c2)), origin_alt=float(origin_alt))
+
+    def gravity(self, h):
+        """Normal gravity ``g`` and ``dg/dh`` at height ``h`` above the site. [m s-2], [s-2]"""
+        H = self.origin_alt + np.asarray(h, float)
+        c1, c2 = self.free_air
+        return self.gamma0 * (1.0 - c1 * H + c2 * H * H), self.gamma0 * (-c1 + 2.0 * c2 * H)
+
+    def gravity_vector(self, north, east, h, g_fixed=None):
+        """Gravity in site NED axes at the aircraft and its partials.
+
+        ``g_fixed`` replaces normal gravity's magnitude (height unknown: ``d_h`` is then 0).
+
+        Returns
+        -------
+        g_ned : ndarray, shape (N, 3)
+        d_north, d_east, d_h : ndarray, shape (N, 3)
+            Partials of ``g_ned``. [s-2]
+        """
+        north, east, h = (np.asarray(x, float) for x in (north, east, h))
+        s = np.stack([-north / self.radius_north, -east / self.radius_east, np.ones_like(north)], 1)
+        rho = np.sqrt(np.einsum("ni,ni->n", s, s))
+        u = s / rho[:, None]
+        g, dg = self.gravity(h)
+        if g_fixed is not None:
+            g, dg = np.full_like(g, g_fixed), np.zeros_like(dg)
+        # du/dx = (I - u u') ds/dx / rho, with ds/dnorth = -e1/R_M, ds/deast = -e2/R_N
+        def du(col, R):
+            ds = np.zeros_like(s)
+            ds[:, col] = -1.0 / R
+            return (ds - u * np.einsum("ni,ni->n", u, ds)[:, None]) / rho[:, None]
+        return (g[:, None] * u, g[:, None] * du(0, self.radius_north), g[:, None] * du(1, self.radius_east),
+                dg[:, None] * u)
+
+
+@dataclass(frozen=True)
 class Geometry:
     """Known sensor locations and the gravity of the specific-force relation.
 
@@ -59,12 +154,15 @@ class Geometry:
     r_acc : ndarray, shape (3,)
         Accelerometer position from the c.g., body axes. [m]
     gravity : float
-        g of ``f = L (a - [0, 0, g])``. [m s-2]
+        g of the flat relation ``f = L (a - [0, 0, g])``. [m s-2]
+    earth : EarthModel or None
+        Rotating round-Earth terms of the specific force (None: the flat relation).
     """
 
     r_air: np.ndarray = field(default_factory=lambda: np.zeros(3))
     r_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gravity: float = frames.G0
+    earth: EarthModel | None = None
 
 
 class Quantity:
@@ -262,7 +360,26 @@ def _specific_force(k, geometry: Geometry) -> Quantity:
     if "f" in k._memo:
         return k._memo["f"]
     a = k.accel_ned()
-    a = Quantity(a.val - np.array([0.0, 0.0, geometry.gravity]), a.jac)
+    if geometry.earth is None:
+        a = Quantity(a.val - np.array([0.0, 0.0, geometry.gravity]), a.jac)
+    else:
+        # a + 2 Omega x v - g(h) u_down(north, east): the Coriolis term through the velocity
+        # states, the tilted, height-dependent gravity through the position states.
+        em = geometry.earth
+        v = k.velocity_ned()
+        C = 2.0 * _skew(em.omega_ned)
+        pos = k.position()
+        # Without a height state (no altitude channel: example 2) the magnitude is the
+        # record's effective g; without north/east states the vertical is the site's.
+        g_ned, dgn, dge, dgh = em.gravity_vector(pos.val[:, 0], pos.val[:, 1], pos.val[:, 2],
+                                                 None if k.has("h") else geometry.gravity)
+        jac = _add_jac(a.jac, {s: d @ C.T for s, d in v.jac.items()})
+        extra = {}
+        for col, dg in enumerate((dgn, dge, dgh)):
+            for s, d in pos.jac.items():
+                if np.any(d[:, col]):
+                    extra[s] = extra[s] - dg * d[:, col:col + 1] if s in extra else -dg * d[:, col:col + 1]
+        a = Quantity(a.val + v.val @ C.T - g_ned, _add_jac(jac, extra))
     L, dL = k.dcm()
     f = _rotate(L, dL, a)
     if np.any(geometry.r_acc):

@@ -126,6 +126,7 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         "weakly_determined": "; ".join(getattr(sol, "unresolved", []) or []),
         "wall_time_s": float(getattr(sol, "wall_time_s", 0.0)),
         "gravity": float(problem.geometry.gravity),
+        "earth_model": "flat" if problem.geometry.earth is None else "round",
     }
     if extra_attrs:
         attrs.update(extra_attrs)

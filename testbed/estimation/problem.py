@@ -27,10 +27,36 @@ from testbed.errors import FlightDataError
 from testbed.units import SI_UNITS, to_si
 
 from .config import EstimationConfig, EstimationConfigError
-from .measurement import ANGLE_CHANNELS, CHANNELS, EulerKinematics, Geometry, channel_states, channel_value
-from .state_models import LinearStateModel, WIND_STATES, build_euler_model, euler_chains
+from .measurement import (ANGLE_CHANNELS, CHANNELS, EarthModel, EulerKinematics, Geometry, channel_states,
+                          channel_value)
+from .state_models import POSITION_AXES, LinearStateModel, WIND_STATES, build_euler_model, euler_chains
 
-__all__ = ["Problem", "build_problem", "channel_si", "Linearization"]
+__all__ = ["Problem", "build_problem", "channel_si", "Linearization", "earth_model_of"]
+
+
+def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | None:
+    """The specific-force Earth model a record and a config choice call for (None: flat).
+
+    "auto" turns the round, rotating Earth on when the record says where its frame sits
+    (``origin_lat`` in degrees, ``origin_alt`` in m, as truth and measurement files carry),
+    unless the record declares its relations flat: a global attribute ``earth_model =
+    "flat"``, or a record of the analytic generator ``testbed.synthetic`` (flat by
+    construction; it states a site only for the radar).
+    """
+    lat = meas.attrs.get("origin_lat", meas.attrs.get("truth_origin_lat"))
+    declared = str(meas.attrs.get("earth_model", "")).strip().lower()
+    if not declared and "testbed.synthetic" in str(meas.attrs.get("source", "")):
+        declared = "flat"
+    if choice == "flat" or (choice == "auto" and (lat is None or declared == "flat")):
+        return None
+    if lat is None:
+        raise FlightDataError(f"{source}: earth_model = 'round' needs the global attribute 'origin_lat' "
+                              "(site latitude, degrees); the file has none")
+    lat = float(lat)
+    if not (np.isfinite(lat) and -90.0 <= lat <= 90.0):
+        raise FlightDataError(f"{source}: attribute origin_lat = {lat!r}; expected degrees in [-90, 90]")
+    alt = float(meas.attrs.get("origin_alt", meas.attrs.get("truth_origin_alt", 0.0)))
+    return EarthModel.at_site(np.radians(lat), alt)
 
 
 def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict]:
@@ -331,14 +357,24 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         k = int(np.argmin(np.diff(t)))
         raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
     gravity = float(meas.attrs.get("gravity", frames.G0))
+    earth = earth_model_of(meas, config.earth_model, source)
 
     cfg = config
     if cfg.attitude != "euler":
         raise EstimationConfigError(cfg.source, "attitude", "build_problem builds the Euler model; "
                                     "use testbed.estimation.quaternion for 'quaternion'")
-    winds_est = not cfg.winds_known
+    # Measured winds with a 1-sigma are fitted as measurements of the wind states (the
+    # model's random walk), jointly with the rest: their uncertainty then enters the
+    # smoothed covariance of everything they feed (air data, attitude). Winds without a
+    # sigma are exact known inputs.
+    wind_fit = ()
+    if cfg.winds_known and all(w in meas and (meas[w].attrs.get("sigma") is not None or w in cfg.measurement_sigma)
+                               for w in WIND_STATES):
+        wind_fit = WIND_STATES
+    fit = tuple(cfg.fit) + wind_fit
+    winds_est = not cfg.winds_known or bool(wind_fit)
     air = {"tas", "alpha", "beta"} & set(cfg.fit)
-    if winds_est and not air and not ({"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"} & set(cfg.fit)):
+    if winds_est and not air and not ({"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"} & set(fit)):
         raise EstimationConfigError(cfg.source, "channels.known_inputs",
                                     "winds are estimated but no air-data channel (tas, alpha, beta) or wind "
                                     "channel is fitted: winds would be unobservable; list the measured winds "
@@ -346,18 +382,22 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     # Which states does the fit see? (full model names, then closure along the chains)
     full = [s for ch in euler_chains(winds_est) for s in ch]
     needed = set()
-    for c in cfg.fit:
+    for c in fit:
         if c in WIND_STATES + ("wind_speed", "wind_from") and not winds_est:
             raise EstimationConfigError(cfg.source, "channels.fit", f"{c!r} is fitted but winds are known inputs")
         needed |= channel_states(c, full)
+    # (The tilt of the vertical makes the specific force depend on position, but without a
+    # position channel position is not added: a position offset is, to the accelerometers,
+    # a rotation of the whole problem, which the other channels barely see -- carried as
+    # states it wanders by 1000 km and drags the attitude with it.)
     keep = _closure(needed, winds_est)
     dropped = [s for s in full if s not in keep]
 
     model = build_euler_model(keep, cfg.parameter_names, cfg.forcing)
-    z = np.full((len(t), len(cfg.fit)), np.nan)
-    sigma = np.empty(len(cfg.fit))
+    z = np.full((len(t), len(fit)), np.nan)
+    sigma = np.empty(len(fit))
     raw = {}
-    for j, c in enumerate(cfg.fit):
+    for j, c in enumerate(fit):
         vals, attrs = channel_si(meas, c, source)
         if np.any(np.isinf(vals)):
             raise FlightDataError(f"{source}: variable {c!r} has infinite values")
@@ -374,7 +414,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         sigma[j] = s
         raw[c] = attrs
     wind_input = None
-    if cfg.winds_known:
+    if cfg.winds_known and not wind_fit:
         cols = []
         for w in WIND_STATES:
             vals, attrs = channel_si(meas, w, source)
@@ -402,7 +442,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         if model.has(s):
             x0_prior[model.index(s)] = mu
     geometry = Geometry(r_air=np.array(cfg.air_data_position, float),
-                        r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity)
-    return Problem(t=t, model=model, channels=list(cfg.fit), z=z, sigma=sigma, wind_input=wind_input,
+                        r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
+    return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
                    source=source, raw=raw)

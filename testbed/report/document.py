@@ -91,6 +91,11 @@ class Table:
     marks: list | None = None
     notes: str = ""
     ident: str = ""
+    align: str = ""
+    """Per column "l" or "r" (default: first column left, the others right)."""
+
+    def column_align(self, j: int) -> str:
+        return self.align[j] if j < len(self.align) else ("l" if j == 0 else "r")
 
 
 @dataclass
@@ -172,7 +177,9 @@ def _html_block(b) -> str:
             cells = []
             for j, c in enumerate(row):
                 mk = b.marks[i][j] if b.marks else ""
-                cells.append(f'<td class="{_esc(mk)}">{_esc(c)}</td>' if mk else f"<td>{_esc(c)}</td>")
+                style = ' style="text-align:left"' if b.column_align(j) == "l" and j > 0 else ""
+                cls = f' class="{_esc(mk)}"' if mk else ""
+                cells.append(f"<td{cls}{style}>{_esc(c)}</td>")
             out.append("<tr>" + "".join(cells) + "</tr>")
         out.append("</tbody></table>")
         if b.notes:
@@ -201,6 +208,15 @@ def render_html(doc: Document) -> str:
         parts.append("</section>")
     parts.append("</body></html>")
     return "\n".join(parts)
+
+
+def public_mode() -> int:
+    """File mode of an ordinary new file under the current umask (mkstemp makes 0600)."""
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 # -- PDF ----------------------------------------------------------------------------------
@@ -267,7 +283,7 @@ class _Pager:
         img = mpimg.imread(io.BytesIO(png), format="png")
         x0 = _MARGIN_IN + (TEXT_WIDTH_IN - w) / 2
         ax = self.fig.add_axes([x0 / A4_SIZE_IN[0], self._fy(self.y + h), w / A4_SIZE_IN[0], h / A4_SIZE_IN[1]])
-        ax.imshow(img, interpolation="antialiased")
+        ax.imshow(img, interpolation="none")  # the PNG itself is embedded, not resampled
         ax.set_axis_off()
         self.y += h + 0.05
         self.text(cap, size=8, color="#333", gap=0.15)
@@ -280,7 +296,8 @@ def _table_lines(t: Table) -> tuple[list[str], list[list[str]]]:
               for j in range(cols)]
 
     def fmt(row):
-        return [str(c).ljust(widths[j]) if j == 0 else str(c).rjust(widths[j]) for j, c in enumerate(row)]
+        return [str(c).ljust(widths[j]) if t.column_align(j) == "l" else str(c).rjust(widths[j])
+                for j, c in enumerate(row)]
 
     return [fmt(t.header)] + [fmt(r) for r in t.rows], widths
 
@@ -325,6 +342,7 @@ def render_pdf(doc: Document, path: Path) -> Path:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, public_mode())
     try:
         with PdfPages(tmp, metadata={"Title": doc.title, "Creator": "testbed report"}) as pdf:
             pg = _Pager(pdf)
@@ -336,7 +354,9 @@ def render_pdf(doc: Document, path: Path) -> Path:
                 if k > 0:
                     pg.new_page()
                 pg.text(sec.title, size=13, weight="bold", gap=0.12)
-                for b in sec.blocks:
+                for i, b in enumerate(sec.blocks):
+                    if isinstance(b, Heading) and i + 1 < len(sec.blocks):
+                        pg.need(0.45 + _min_height(sec.blocks[i + 1]))  # keep a heading with what follows
                     _pdf_block(pg, b)
             pg.flush()
         os.replace(tmp, path)
@@ -345,6 +365,17 @@ def render_pdf(doc: Document, path: Path) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def _min_height(b) -> float:
+    """Height (inches) a block needs on the page it starts on: all of a figure, a table's start."""
+    if isinstance(b, FigureBlock):
+        w, h = b.size_in
+        scale = min(1.0, TEXT_WIDTH_IN / w, (A4_SIZE_IN[1] - _TOP_IN - _BOTTOM_IN - 0.5) / h)
+        return h * scale + 0.4
+    if isinstance(b, Table):
+        return 0.25 + 4 * 8 * 1.5 * _PT
+    return 0.4
 
 
 def _pdf_block(pg: _Pager, b):

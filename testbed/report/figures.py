@@ -85,7 +85,7 @@ def fig_flight_histories(truth: xr.Dataset):
     fig, axes = _figure(6.0, 2, 2, sharex=True)
     t = truth["time"].values
     psi = np.unwrap(truth["psi"].values) / DEG
-    psi = psi - 360.0 * np.floor(psi[0] / 360.0)  # start on [0, 360)
+    psi = psi - 360.0 * np.round(psi[0] / 360.0)  # start on [-180, 180]: a north heading is 0, not 360
     panels = [
         (truth["h"].values, "altitude above the site [m]", "Altitude"),
         (truth["tas"].values / KNOT, "true airspeed [kt]", "True airspeed"),
@@ -130,11 +130,12 @@ def _truth_display(truth: xr.Dataset, q: str):
     return truth["time"].values, y * factor
 
 
-def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title: str):
+def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title: str, letter0: int = 0):
     """Estimated and true histories with +-1 sigma (left) and the error with +-1 sigma (right).
 
     estimates : {method: estimate Dataset}
     quantities : Table-2 quantity names (testbed.metrics.QUANTITIES keys)
+    letter0 : index of the first panel letter (3 -> "d)"), for a figure continued
 
     The estimate is drawn on the truth's branch for wrapped angles (truth + wrapped error),
     so a heading through 180 deg does not jump.
@@ -161,8 +162,8 @@ def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title:
         axe.axhline(0.0, color="black", lw=0.6)
         axv.set_ylabel(f"{label} [{unit}]")
         axe.set_ylabel(f"error [{unit}]")
-        axv.set_title(f"{chr(97 + i)}) {label}: estimated and true")
-        axe.set_title(f"{chr(97 + i)}) {label}: estimate − true")
+        axv.set_title(f"{chr(97 + letter0 + i)}) {label}: estimated and true")
+        axe.set_title(f"{chr(97 + letter0 + i)}) {label}: estimate − true")
         for ax in (axv, axe):
             ax.grid(True, alpha=0.3)
         if i == 0:

@@ -20,7 +20,7 @@ import numpy as np
 from testbed.metrics import QUANTITIES, error_series
 
 __all__ = ["TruthRef", "TaskSpec", "resolve_truth", "load_truth", "run_task", "score_estimate",
-           "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
+           "warm_up", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
 
 #: ``status`` of one estimate in the result.
 STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_ERROR = 1, 0, -1
@@ -137,6 +137,19 @@ def load_truth(ref: TruthRef):
     ds.load()
     _TRUTH_MEMO[ref.key] = ds
     return ds
+
+
+def warm_up(refs) -> int:
+    """Import the estimator and read every truth of ``refs`` into this process (once per worker).
+
+    Run on every worker before the first task (``Client.run``), so that the first tasks do
+    not pay the imports and truth reads one after the other; returns the process id.
+    """
+    import testbed.estimation.api  # noqa: F401  (heavy import, done once here)
+
+    for ref in refs:
+        load_truth(ref)
+    return os.getpid()
 
 
 def _parameter_factor(channel: str, kind: str) -> tuple[float, str]:

@@ -1,0 +1,756 @@
+"""Quaternion attitude model of the SMACK smoother: pitch through +-90 deg without a singularity.
+
+The paper (Bach & Wingrove 1985, last sections) notes that the Euler-angle state model
+(Eqs. 13-15) breaks down as pitch approaches 90 deg and that quaternions were "under
+investigation". This module is that second state model, iterated with the same algorithm.
+
+State
+-----
+* attitude: the unit quaternion ``q_k`` (NED to body, :mod:`testbed.frames` convention), kept
+  on the manifold -- it is never a 4-vector with a norm constraint;
+* per body axis the chain ``[rho, omega, omega_dot]`` (``rho`` a rotation increment, see
+  below; ``omega`` = ``p``, ``q``, ``r``; ``omega_dot`` = ``p_dot`` ...), forcing
+  ``omega_ddot`` -- the attitude analogue of the Euler model's ``[a, a_dot, a_ddot]`` with
+  forcing ``a_dddot``, so the spectral densities ``forcing.phi/theta/psi`` of a config are
+  read as those of the body x / y / z axes (same units, (rad s-3)^2 s);
+* positions, velocities, accelerations per axis, winds (states or known inputs) and
+  appended constants exactly as in the Euler model (:mod:`.state_models`).
+
+Discrete model
+--------------
+The linear part is the Euler model's exactly discretized :class:`LinearStateModel` (Van
+Loan), with the attitude chain heads read as the rotation accumulated over one interval:
+
+    rho_{k+1} = [Phi x_k]_rho + d_rho,k        (the angle chain with its head reset to 0)
+    q_{k+1}   = q_k (x) exp(rho_{k+1} / 2)       (body-frame increment)
+
+so the forcing cost ``1/2 d' Qd^-1 d`` is the Euler model's, term for term; only the attitude
+kinematics is nonlinear. (``exp`` of the integrated rate neglects the coning term
+``~ |omega x omega_dot| dt^3 / 12``, which is part of the discrete model's definition.)
+
+Linearization
+-------------
+Error state ``dx = [dtheta (3), d(linear states)]`` with ``q = q_nom (x) exp(dtheta / 2)``.
+Along the nominal, ``dtheta_{k+1} = R(rho_k)' dtheta_k + J_r(rho_k) drho_{k+1}`` (``R`` the
+rotation matrix of ``rho``, ``J_r`` the right Jacobian of SO(3)): ``f_x`` (``Phi_k``) and the
+forcing matrix ``E_k`` are time varying. The backward information filter / forward pass of
+:mod:`.smack` is written here for general ``Phi_k, E_k`` (:func:`backward_pass`,
+:func:`forward_pass`); the update is retracted onto the manifold
+(``q0 <- q0 (x) exp(dtheta0 / 2)``), the nominal re-propagated from ``(q0, x0, d)`` and the
+step halved until J' falls, as in :func:`.smack.solve`.
+
+Euler-angle measurements
+------------------------
+When phi, theta and psi are fitted and sampled together they form one attitude
+measurement: the residual is the body-frame rotation vector ``r`` with
+``q_meas = q_model (x) exp(r / 2)``, weighted by ``C^-1``, ``C = E S E' + (0.1 sigma_min)^2 I``
+with ``E = body_rate_matrix`` at the measured angles and ``S = diag(sigma^2)`` -- the first-order
+image of independent Euler-angle noise. No ``1 / cos(theta)`` appears: at the vertical the
+combination ``phi + psi`` that the angles do not define falls in the null space of ``E``. The
+floor bounds the weight of the direction that the noise model calls exact at the vertical
+(it is exact only to first order). Away from the vertical ``r' C^-1 r`` equals the Euler
+model's ``sum ((z - y) / sigma)^2`` up to the floor. Samples with only some of the angles
+use scalar Euler-angle residuals (ill-conditioned near the vertical, as they must be).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import xarray as xr
+
+from testbed import frames
+
+from .config import EstimationConfig, EstimationConfigError
+from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, channel_value
+from .problem import build_problem
+from .smack import solve_initial_step, weak_directions
+from .state_models import LinearStateModel, build_euler_model, euler_chains
+
+__all__ = [
+    "ROT", "RATES", "RATE_DOTS", "EULER_TO_BODY",
+    "QuaternionKinematics", "QuaternionProblem", "QuaternionSolution",
+    "build_quaternion_problem", "right_jacobian", "left_jacobian_inverse",
+    "transitions", "backward_pass", "forward_pass", "solve", "smoothed_covariance",
+    "negative_log_likelihood", "estimate_quaternion", "LOOP_FORCING", "EULER_FLOOR", "attitude_error", "euler_errors",
+]
+
+#: Error-state names of the rotation (body axes) and of the body rate chains.
+ROT = ("rot_x", "rot_y", "rot_z")
+RATES = ("p", "q", "r")
+RATE_DOTS = ("p_dot", "q_dot", "r_dot")
+#: Euler-model chain state -> quaternion-model state (the chain heads become rotation increments).
+EULER_TO_BODY = {"phi": "rot_x", "phi_dot": "p", "phi_ddot": "p_dot",
+                 "theta": "rot_y", "theta_dot": "q", "theta_ddot": "q_dot",
+                 "psi": "rot_z", "psi_dot": "r", "psi_ddot": "r_dot"}
+_EULER_ATT = tuple(EULER_TO_BODY)
+#: Forcing weights for aggressive maneuvers (the 4-g loop): maximum marginal likelihood
+#: (:func:`negative_log_likelihood`) on a grid of decades and half-decades, F-16 loop, example-5
+#: sensors at 10 Hz, seed 1000. ``DEFAULT_FORCING`` (from a gentle analytic turn) is far too
+#: stiff there: the loop's jerk of ~5 m s-3 costs J' ~ 1e5 at q = 4e-2.
+LOOP_FORCING = {"phi": 1e-3, "theta": 1e-3, "psi": 1e-3, "north": 3.0, "east": 3.0, "h": 3.0}
+#: Floor of the Euler-angle attitude-measurement covariance, as a fraction of the smallest sigma.
+EULER_FLOOR = 0.1
+
+
+# -- SO(3) helpers -------------------------------------------------------------------------
+def _skew(v):
+    v = np.asarray(v, float)
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def right_jacobian(rv):
+    """Right Jacobian of SO(3): ``Exp(rv + d) ~ Exp(rv) Exp(J_r(rv) d)``.
+
+    Parameters
+    ----------
+    rv : ndarray, shape (..., 3)
+        Rotation vector. [rad]
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        ``I - (1 - cos a)/a^2 [rv x] + (a - sin a)/a^3 [rv x]^2`` (series below 1e-4 rad).
+    """
+    rv = np.asarray(rv, float)
+    a = np.linalg.norm(rv, axis=-1)
+    small = a < 1e-4
+    a_s = np.where(small, 1.0, a)
+    c1 = np.where(small, 0.5 - a * a / 24.0, (1.0 - np.cos(a_s)) / a_s ** 2)
+    c2 = np.where(small, 1.0 / 6.0 - a * a / 120.0, (a_s - np.sin(a_s)) / a_s ** 3)
+    S = _skew(rv)
+    return np.eye(3) - c1[..., None, None] * S + c2[..., None, None] * (S @ S)
+
+
+def left_jacobian_inverse(rv):
+    """Inverse left Jacobian of SO(3): ``Log(Exp(d) Exp(rv)) ~ rv + J_l^-1(rv) d``.
+
+    Parameters
+    ----------
+    rv : ndarray, shape (..., 3), ``|rv| < pi``. [rad]
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        ``I - 1/2 [rv x] + (1/a^2 - (1 + cos a) / (2 a sin a)) [rv x]^2``.
+    """
+    rv = np.asarray(rv, float)
+    a = np.linalg.norm(rv, axis=-1)
+    small = a < 1e-4
+    a_s = np.where(small, 1.0, a)
+    c2 = np.where(small, 1.0 / 12.0 + a * a / 720.0,
+                  1.0 / a_s ** 2 - (1.0 + np.cos(a_s)) / (2.0 * a_s * np.sin(a_s)))
+    S = _skew(rv)
+    return np.eye(3) - 0.5 * S + c2[..., None, None] * (S @ S)
+
+
+def _qexp(rv):
+    """Quaternion of a body rotation vector (no sign canonicalization needed below pi)."""
+    return frames.quat_from_rotation_vector(rv)
+
+
+def _qmul(a, b):
+    return frames.quat_multiply(a, b)
+
+
+# -- kinematics ----------------------------------------------------------------------------
+class QuaternionKinematics(EulerKinematics):
+    """Kinematic primitives of the quaternion model along a nominal history.
+
+    Translation, winds and their partials are the Euler model's (inherited); the attitude
+    comes from the quaternions, with partials with respect to the body rotation error
+    ``rot_x, rot_y, rot_z`` (``q = q_nom (x) exp(dtheta / 2)``), and the body rates are states.
+
+    Parameters
+    ----------
+    Q : ndarray, shape (N, 4)
+        Attitude quaternions (NED to body). [1]
+    X : ndarray, shape (N, n)
+        Linear states (the ``rot_*`` columns are not used).
+    names : list of str
+    wind_input : ndarray, shape (N, 3), optional
+    """
+
+    def __init__(self, Q, X, names, wind_input=None):
+        super().__init__(X, names, wind_input=wind_input)
+        self.Q = np.asarray(Q, float)
+
+    def dcm(self):
+        """``L`` (N, 3, 3) and ``{rot_i: dL/d rot_i = -[e_i x] L}``."""
+        if "dcm" not in self._memo:
+            L = frames.dcm_from_quat(self.Q)
+            dL = {nm: -np.einsum("ij,njk->nik", _skew(np.eye(3)[i]), L)
+                  for i, nm in enumerate(ROT) if self.has(nm)}
+            self._memo["dcm"] = (L, dL)
+        return self._memo["dcm"]
+
+    def _vec(self, names):
+        return self._linear_vec(names, (1.0, 1.0, 1.0))
+
+    def omega(self) -> Quantity:
+        return self._vec(RATES)
+
+    def omega_dot(self) -> Quantity:
+        return self._vec(RATE_DOTS)
+
+    def euler_all(self):
+        """Euler angles (N, 3) and ``d(phi, theta, psi)/d rot`` (N, 3, 3) = ``euler_rate_matrix``."""
+        if "euler" not in self._memo:
+            L, _ = self.dcm()
+            ang = np.stack(frames.euler_from_dcm(L), axis=1)
+            # A body-frame rotation increment dtheta moves the angles by H dtheta (H = E^-1,
+            # the Euler-rate matrix): unbounded as cos(theta) -> 0, which is the truth.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                H = frames.euler_rate_matrix(ang[:, 0], ang[:, 1])
+            self._memo["euler"] = (ang, H)
+        return self._memo["euler"]
+
+    def euler(self, name) -> Quantity:
+        ang, H = self.euler_all()
+        i = ("phi", "theta", "psi").index(name)
+        return Quantity(ang[:, i], {nm: H[:, i, j] for j, nm in enumerate(ROT) if self.has(nm)})
+
+
+def _quantity_states(name, names, geometry=None):
+    """States of ``names`` that quantity ``name`` depends on (probe at a generic state)."""
+    names = list(names)
+    X = (0.1 + np.arange(len(names)) / 100.0)[None, :].repeat(2, axis=0)
+    Q = frames.quat_from_euler(0.3, 0.2, 0.1)[None, :].repeat(2, axis=0)
+    k = QuaternionKinematics(Q, X, names, wind_input=None if "wind_n" in names else np.full((2, 3), 0.3))
+    g = Geometry(r_air=np.array([1.0, 0.2, 0.1]), r_acc=np.array([0.5, 0.1, 0.2]))
+    qv = channel_value(name, k, g)
+    return {s for s, d in qv.jac.items() if np.any(d != 0)}
+
+
+# -- the problem ---------------------------------------------------------------------------
+@dataclass
+class QuaternionProblem:
+    """The discretized estimation problem with the quaternion attitude model.
+
+    Same data as :class:`~testbed.estimation.problem.Problem` (``t, channels, z, sigma,
+    wind_input, geometry, config, source``); ``model`` is the linear part (Euler layout with
+    the attitude chains renamed, see :data:`EULER_TO_BODY`), ``rot`` the indices of the
+    rotation error in the error state.
+    """
+
+    t: np.ndarray
+    model: LinearStateModel
+    channels: list
+    z: np.ndarray
+    sigma: np.ndarray
+    wind_input: np.ndarray | None
+    geometry: Geometry
+    P0_inv: np.ndarray
+    x0_prior: np.ndarray
+    config: EstimationConfig
+    dropped: list = field(default_factory=list)
+    source: str = "<dataset>"
+    raw: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.dts = np.diff(self.t)
+        self.mask = np.isfinite(self.z)
+        self.rot = np.array([self.model.index(s) for s in ROT])
+        self._par = {c: tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
+                              for kind in ("bias", "scale_factor")) for c in self.channels}
+        self._eul = [self.channels.index(a) for a in ("phi", "theta", "psi")] \
+            if all(a in self.channels for a in ("phi", "theta", "psi")) else None
+        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        self._block = np.zeros(self.N, bool)
+        if self._eul is not None:
+            self._block = np.all(self.mask[:, self._eul], axis=1)
+            zm = self.z[self._block][:, self._eul]
+            self._q_meas = frames.quat_from_euler(zm[:, 0], zm[:, 1], zm[:, 2])
+            sig = self.sigma[self._eul]
+            E = frames.body_rate_matrix(zm[:, 0], zm[:, 1])
+            C = E @ np.diag(sig ** 2) @ np.swapaxes(E, 1, 2) + (EULER_FLOOR * sig.min()) ** 2 * np.eye(3)
+            # whitening W = chol(C)^-1, so that |W r|^2 = r' C^-1 r
+            self._W = np.linalg.inv(np.linalg.cholesky(C))
+        uniq, self._inv = np.unique(np.round(self.dts, 12), return_inverse=True)
+        self._disc = [self.model.discretize(u) for u in uniq]
+
+    @property
+    def N(self) -> int:
+        return len(self.t)
+
+    @property
+    def n(self) -> int:
+        return self.model.n
+
+    @property
+    def nd(self) -> int:
+        return self.model.nd
+
+    @property
+    def names(self) -> list:
+        return self.model.names
+
+    # -- dynamics ----------------------------------------------------------------------------
+    def propagate(self, q0, x0, d):
+        """Nominal history of ``(q0, x0, d)``: quaternions (N, 4), linear states (N, n), rho (N-1, 3).
+
+        ``X[:, rot]`` holds the accumulated rotation increments (only their differences,
+        the ``rho_k``, are used).
+        """
+        x0 = np.asarray(x0, float).copy()
+        x0[self.rot] = 0.0
+        X = self.model.propagate(x0, np.asarray(d, float), self.dts)
+        rho = np.diff(X[:, self.rot], axis=0)
+        dq = _qexp(rho)
+        Q = np.empty((self.N, 4))
+        q = frames.quat_normalize(q0)
+        Q[0] = q
+        for k in range(self.N - 1):
+            q = _qmul(q, dq[k])
+            Q[k + 1] = q
+        Q /= np.linalg.norm(Q, axis=1, keepdims=True)  # rounding only; each step is unit
+        return Q, X, rho
+
+    def kinematics(self, Q, X, sl=slice(None)):
+        wi = None if self.wind_input is None else self.wind_input[sl]
+        return QuaternionKinematics(Q[sl], X[sl], self.names, wind_input=wi)
+
+    # -- measurements --------------------------------------------------------------------------
+    def predict(self, Q, X, jacobian=False):
+        """Model of every fitted channel (N, m) and, optionally, ``dy/d(error state)`` (N, m, n)."""
+        N, m = self.N, len(self.channels)
+        k = self.kinematics(Q, X)
+        idx = {s: i for i, s in enumerate(self.names)}
+        y = np.empty((N, m))
+        H = np.zeros((N, m, self.n)) if jacobian else None
+        for j, c in enumerate(self.channels):
+            qv = channel_value(c, k, self.geometry)
+            ib, isc = self._par[c]
+            s = X[:, isc] if isc is not None else 0.0
+            b = X[:, ib] if ib is not None else 0.0
+            y[:, j] = (1.0 + s) * qv.val + b
+            if jacobian:
+                for st, dd in qv.jac.items():
+                    H[:, j, idx[st]] = dd
+                H[:, j, :] *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]
+                if isc is not None:
+                    H[:, j, isc] += qv.val
+                if ib is not None:
+                    H[:, j, ib] += 1.0
+        return y, H
+
+    def linearize(self, Q, X, jacobian=True):
+        """Whitened residuals ``r`` (N, m) and Jacobian ``H`` (N, m, n): data cost ``1/2 |r - H dx|^2``.
+
+        Rows of fully sampled Euler-angle triples hold the whitened rotation residual
+        (module docstring); other rows are ``(z - y) / sigma`` (angles wrapped).
+        """
+        y, H = self.predict(Q, X, jacobian=jacobian)
+        e = self.z - y
+        e[:, self._angle] = frames.wrap_angle(e[:, self._angle])
+        e = np.where(self.mask, e, 0.0)
+        r = e / self.sigma
+        if jacobian:
+            H = H * (self.mask / self.sigma)[:, :, None]
+        if self._eul is not None and self._block.any():
+            b = self._block
+            rv = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q[b]), self._q_meas))
+            r[np.ix_(b, self._eul)] = np.einsum("nij,nj->ni", self._W, rv)
+            if jacobian:
+                Hb = np.zeros((int(b.sum()), 3, self.n))
+                # q_meas = q (x) exp(r): a model error dtheta changes r by -J_l^-1(r) dtheta
+                Hb[:, :, self.rot] = np.einsum("nij,njk->nik", self._W, left_jacobian_inverse(rv))
+                Hsel = H[b]
+                Hsel[:, self._eul, :] = Hb
+                H[b] = Hsel
+        return r, H
+
+    # -- cost ----------------------------------------------------------------------------------
+    def forcing_whitened(self, d):
+        d = np.asarray(d, float)
+        out = np.empty_like(d)
+        for u_i, disc in enumerate(self._disc):
+            sel = self._inv == u_i
+            out[sel] = d[sel] @ disc[3].T
+        return out
+
+    def prior_whitened(self, x0):
+        sel = np.diag(self.P0_inv) > 0
+        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
+
+    def cost(self, q0, x0, d) -> float:
+        """J' of ``(q0, x0, d)``: a-priori + fitted samples + forcing (as Eq. 9, discretized)."""
+        Q, X, _ = self.propagate(q0, x0, d)
+        return self.cost_at(Q, X, x0, d)
+
+    def cost_at(self, Q, X, x0, d) -> float:
+        r, _ = self.linearize(Q, X, jacobian=False)
+        pw = self.prior_whitened(x0)
+        fw = self.forcing_whitened(d)
+        return 0.5 * float(np.sum(r * r) + pw @ pw + np.sum(fw * fw))
+
+
+def transitions(problem: QuaternionProblem, rho):
+    """Time-varying ``Phi_k`` (N-1, n, n) and ``E_k`` (N-1, n, nd) of the error state.
+
+    ``dtheta_{k+1} = R(rho_k)' dtheta_k + J_r(rho_k) (Phi_rho dx_lin,k + dd_rho,k)``; every
+    other row is the linear model's.
+    """
+    n, nd, rot = problem.n, problem.nd, problem.rot
+    R_T = frames.dcm_from_quat(_qexp(rho))          # R(rho)' (dcm = transpose of the rotation)
+    Jr = right_jacobian(rho)
+    Phi_lin = np.stack([problem._disc[i][0] for i in problem._inv])
+    Phi = Phi_lin.copy()
+    Phi[:, rot, :] = np.einsum("kij,kjl->kil", Jr, Phi_lin[:, rot, :])
+    Phi[:, rot[:, None], rot[None, :]] = R_T
+    E = np.zeros((len(rho), n, nd))
+    E[:, np.arange(nd), np.arange(nd)] = 1.0
+    E[:, rot[:, None], rot[None, :]] = Jr
+    return Phi, E
+
+
+# -- SMACK with time-varying Phi_k, E_k -------------------------------------------------------------
+def _info(problem, Q, X):
+    r, H = problem.linearize(Q, X)
+    return np.einsum("kmi,kmj->kij", H, H), np.einsum("kmi,km->ki", H, r)
+
+
+def backward_pass(problem, Y, yv, Phi, E, d, logdet=False):
+    """Backward information filter (discrete Eq. 10) with time-varying ``Phi_k``, ``E_k``.
+
+    ``S = Qd^-1 + E' M E``, ``K = S^-1 E' M``, ``kappa = S^-1 E' alpha``,
+    ``M~ = M - M E K``, ``alpha~ = alpha - M E kappa``, ``M_k = Y_k + Phi' M~ Phi``,
+    ``alpha_k = -y_k + Phi' (alpha~ - M~ E d_k)``. With ``E = [I; 0]`` this is
+    :func:`testbed.estimation.smack.backward_pass`.
+
+    Returns
+    -------
+    M0 (n, n), alpha0 (n,), K (N-1, nd, n), kappa (N-1, nd), logdet_S (float)
+    """
+    N, n, nd = problem.N, problem.n, problem.nd
+    K = np.zeros((N - 1, nd, n))
+    kappa = np.zeros((N - 1, nd))
+    M, a = Y[-1].copy(), -yv[-1]
+    lds = 0.0
+    for k in range(N - 2, -1, -1):
+        Ek = E[k]
+        ME = M @ Ek
+        S = problem._disc[problem._inv[k]][2] + Ek.T @ ME
+        Sinv = np.linalg.inv(S)
+        K[k] = Sinv @ ME.T
+        kappa[k] = Sinv @ (Ek.T @ a)
+        Mt = M - ME @ K[k]
+        at = a - ME @ kappa[k] - Mt @ (Ek @ d[k])
+        if logdet:
+            lds += np.linalg.slogdet(S)[1]
+        M = Y[k] + Phi[k].T @ Mt @ Phi[k]
+        M = 0.5 * (M + M.T)
+        a = -yv[k] + Phi[k].T @ at
+    return M, a, K, kappa, lds
+
+
+def forward_pass(problem, dx0, d, K, kappa, Phi, E):
+    """Forward pass (Eqs. 11-12): error states ``dX`` (N, n) and forcing change ``dd`` (N-1, nd)."""
+    N, n, nd = problem.N, problem.n, problem.nd
+    dX = np.empty((N, n))
+    dd = np.empty((N - 1, nd))
+    dx = np.asarray(dx0, float).copy()
+    dX[0] = dx
+    for k in range(N - 1):
+        xi = Phi[k] @ dx - E[k] @ d[k]
+        u = -(K[k] @ xi + kappa[k])
+        dd[k] = u - d[k]
+        dx = xi + E[k] @ u
+        dX[k + 1] = dx
+    return dX, dd
+
+
+@dataclass
+class QuaternionSolution:
+    """Result of :func:`solve` (the fields :func:`.output.estimate_dataset` readers expect, plus Q)."""
+
+    q0: np.ndarray
+    x0: np.ndarray
+    d: np.ndarray
+    Q: np.ndarray
+    X: np.ndarray
+    cost_history: list
+    converged: bool
+    message: str
+    iterations: int
+    unresolved: list = field(default_factory=list)
+    wall_time_s: float = 0.0
+    covariance: np.ndarray | None = None
+
+
+def _retract(problem, q0, x0, dx0, lam):
+    q0n = frames.quat_normalize(_qmul(q0, _qexp(lam * dx0[problem.rot])))
+    x0n = x0 + lam * dx0
+    x0n[problem.rot] = 0.0
+    return q0n, x0n
+
+
+def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1e-9):
+    """Iterate SMACK on the quaternion model from ``(q0, x0, d)`` until J' stops falling.
+
+    Parameters
+    ----------
+    problem : QuaternionProblem
+    q0 : ndarray, shape (4,)
+        Initial attitude quaternion.
+    x0 : ndarray, shape (n,)
+        Initial linear states (``rot`` entries ignored).
+    d : ndarray, shape (N-1, nd)
+        Discrete forcing.
+    max_iterations : int
+    rel_tol : float
+        Converged when an accepted step lowers J' by less than ``rel_tol * J'``.
+
+    Returns
+    -------
+    QuaternionSolution
+    """
+    t_start = time.perf_counter()
+    q0 = frames.quat_normalize(q0)
+    x0 = np.asarray(x0, float).copy()
+    x0[problem.rot] = 0.0
+    d = np.asarray(d, float).copy()
+    Q, X, rho = problem.propagate(q0, x0, d)
+    J = problem.cost_at(Q, X, x0, d)
+    hist = [J]
+    converged, message, it, unresolved = False, "", 0, []
+    if not np.isfinite(J):
+        return QuaternionSolution(q0, x0, d, Q, X, hist, False, "initial cost is not finite (check the "
+                                  "initial guess and the measurements)", 0, [], time.perf_counter() - t_start)
+    for it in range(1, max_iterations + 1):
+        Phi, E = transitions(problem, rho)
+        Y, yv = _info(problem, Q, X)
+        M0, a0, K, kappa, _ = backward_pass(problem, Y, yv, Phi, E, d)
+        A = problem.P0_inv + M0
+        b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
+        dx0 = solve_initial_step(A, b)
+        if it == 1:
+            unresolved = [desc for _, desc in weak_directions(A, problem.names)]
+        _, dd = forward_pass(problem, dx0, d, K, kappa, Phi, E)
+        lam, accepted = 1.0, False
+        while lam >= 2.0 ** -20:
+            q0n, x0n = _retract(problem, q0, x0, dx0, lam)
+            dn = d + lam * dd
+            Qn, Xn, rhon = problem.propagate(q0n, x0n, dn)
+            Jn = problem.cost_at(Qn, Xn, x0n, dn)
+            if np.isfinite(Jn) and Jn <= J:
+                accepted = True
+                break
+            lam *= 0.5
+        if not accepted:
+            q1, x1 = _retract(problem, q0, x0, dx0, 1.0)
+            converged = abs(problem.cost(q1, x1, d + dd) - J) <= 1e3 * rel_tol * max(J, 1e-300)
+            message = ("converged: no step lowers J' further" if converged else
+                       "not converged: no step along the Gauss-Newton direction lowers J' "
+                       "(the linearization does not describe the cost here; check the initial guess)")
+            it -= 1
+            break
+        fall = J - Jn
+        q0, x0, d, J, Q, X, rho = q0n, x0n, dn, Jn, Qn, Xn, rhon
+        hist.append(J)
+        if fall <= rel_tol * max(J, 1e-300):
+            converged = True
+            message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
+            break
+    else:
+        message = (f"not converged: J' still falling after {max_iterations} iterations "
+                   f"(last relative fall {(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})")
+    return QuaternionSolution(q0=q0, x0=x0, d=d, Q=Q, X=X, cost_history=hist, converged=converged,
+                              message=message, iterations=it, unresolved=unresolved,
+                              wall_time_s=time.perf_counter() - t_start)
+
+
+def _robust_inv(A):
+    from .smack import _robust_inv as inv  # the same guarded inverse as the Euler path
+    return inv(A)
+
+
+def smoothed_covariance(problem: QuaternionProblem, sol: QuaternionSolution) -> np.ndarray:
+    """Error-state covariance of the smoothed solution, ``P_k = (Lambda_k + M_k)^-1`` (N, n, n).
+
+    ``Lambda_k``: forward information filter from ``P0^-1`` and the samples before ``k``
+    (prediction through ``x_{k+1} = Phi_k x_k + E_k w``, ``w ~ N(0, Qd_k)``); ``M_k``: backward
+    filter (samples from ``k`` on). The rotation block is the covariance of ``dtheta`` (body
+    axes, rad^2).
+    """
+    N, n = problem.N, problem.n
+    _, rho = sol.Q, np.diff(sol.X[:, problem.rot], axis=0)
+    Phi, E = transitions(problem, rho)
+    Y, _ = _info(problem, sol.Q, sol.X)
+    Lam = np.empty((N, n, n))
+    Lm = problem.P0_inv.copy()
+    for k in range(N):
+        Lam[k] = Lm
+        if k == N - 1:
+            break
+        A = np.linalg.inv(Phi[k])
+        G = A.T @ (Lm + Y[k]) @ A
+        GE = G @ E[k]
+        S = problem._disc[problem._inv[k]][2] + E[k].T @ GE
+        G = G - GE @ np.linalg.solve(S, GE.T)
+        Lm = 0.5 * (G + G.T)
+    P = np.empty((N, n, n))
+    M = Y[-1].copy()
+    for k in range(N - 1, -1, -1):
+        if k < N - 1:
+            ME = M @ E[k]
+            S = problem._disc[problem._inv[k]][2] + E[k].T @ ME
+            Mt = M - ME @ np.linalg.solve(S, ME.T)
+            M = Y[k] + Phi[k].T @ Mt @ Phi[k]
+            M = 0.5 * (M + M.T)
+        Pk = _robust_inv(Lam[k] + M)
+        P[k] = 0.5 * (Pk + Pk.T)
+    return P
+
+
+def negative_log_likelihood(problem: QuaternionProblem, sol: QuaternionSolution) -> float:
+    """Laplace ``-log p(z | Q)`` at a solution, as :func:`.smack.negative_log_likelihood`."""
+    rho = np.diff(sol.X[:, problem.rot], axis=0)
+    Phi, E = transitions(problem, rho)
+    Y, yv = _info(problem, sol.Q, sol.X)
+    M0, _, _, _, lds = backward_pass(problem, Y, yv, Phi, E, sol.d, logdet=True)
+    from .smack import _scaled_eig
+    lam, _, D = _scaled_eig(problem.P0_inv + M0)
+    ld_A = float(np.sum(np.log(np.maximum(lam, 1e-300))) + 2.0 * np.sum(np.log(D)))
+    uniq, counts = np.unique(np.round(problem.dts, 12), return_counts=True)
+    ld_Q = sum(c * np.linalg.slogdet(problem.model.discretize(u)[1])[1] for u, c in zip(uniq, counts))
+    return float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
+
+
+# -- building the problem ---------------------------------------------------------------------
+def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
+                             source: str | None = None) -> QuaternionProblem:
+    """The :class:`QuaternionProblem` of one record and a config (``attitude`` may be either).
+
+    The data part (channels, SI values, sigmas, known winds, geometry, which translational
+    states the fit sees) is :func:`testbed.estimation.problem.build_problem`'s, so both
+    models read a file the same way; the full attitude chain is always carried.
+
+    Raises
+    ------
+    FlightDataError
+        As :func:`~testbed.estimation.problem.build_problem`.
+    EstimationConfigError
+        Time delays, bias / scale factor of an Euler-angle channel, or a-priori
+        information on attitude states (not supported by this model).
+    """
+    cfg = config
+    src = cfg.source
+    if cfg.delay:
+        raise EstimationConfigError(src, "parameters.delay", "the quaternion attitude model does not "
+                                    f"estimate time delays yet (got {list(cfg.delay)}); use attitude = 'euler'")
+    bad = [c for c in tuple(cfg.bias) + tuple(cfg.scale_factor) if c in ("phi", "theta", "psi")]
+    if bad:
+        raise EstimationConfigError(src, "parameters", f"the quaternion attitude model does not estimate "
+                                    f"bias or scale factor of Euler-angle channels (got {bad})")
+    att_prior = sorted(s for s in set(cfg.prior_sigma) | set(cfg.prior_mean) if s in _EULER_ATT)
+    if att_prior:
+        raise EstimationConfigError(src, "prior", f"a-priori information on Euler-model attitude states "
+                                    f"{att_prior} has no meaning in the quaternion model; remove it")
+    pb = build_problem(meas, cfg.with_(attitude="euler"), source)
+    winds = pb.model.has("wind_n")
+    keep = set(pb.model.names[: pb.model.nd]) | set(_EULER_ATT)
+    if winds:
+        keep |= {"wind_n", "wind_e", "wind_d"}
+    lin = build_euler_model(keep, cfg.parameter_names, cfg.forcing)
+    names = [EULER_TO_BODY.get(s, s) for s in lin.names]
+    model = LinearStateModel(names=names, F=lin.F, forcing_names=[
+        {"phi_dddot": "p_ddot", "theta_dddot": "q_ddot", "psi_dddot": "r_ddot"}.get(f, f)
+        for f in lin.forcing_names], G=lin.G, q=lin.q, dyn=lin.dyn, const=lin.const)
+    n = model.n
+    P0_inv = np.zeros((n, n))
+    x0_prior = np.zeros(n)
+    for s, i in zip(pb.names, range(pb.n)):
+        if model.has(s) and pb.P0_inv[i, i] > 0:
+            j = model.index(s)
+            P0_inv[j, j] = pb.P0_inv[i, i]
+            x0_prior[j] = pb.x0_prior[i]
+    full = [s for ch in euler_chains(winds) for s in ch]
+    dropped = [s for s in full if s not in keep]
+    return QuaternionProblem(t=pb.t, model=model, channels=list(pb.channels), z=pb.z, sigma=pb.sigma,
+                             wind_input=pb.wind_input, geometry=pb.geometry, P0_inv=P0_inv,
+                             x0_prior=x0_prior, config=cfg, dropped=dropped, source=pb.source, raw=pb.raw)
+
+
+# -- front door -----------------------------------------------------------------------------------
+def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | None = None):
+    """Estimate one record with the quaternion attitude model (what ``--attitude quaternion`` runs).
+
+    Parameters
+    ----------
+    meas : xarray.Dataset
+        One measurement record (no ``run`` dim).
+    cfg : EstimationConfig
+        Any ``attitude``; the method must be ``"smack"``.
+    source : str, optional
+
+    Returns
+    -------
+    testbed.estimation.api.EstimateResult
+        ``dataset`` per the contract (``attitude = "quaternion"``; phi, theta, psi and
+        qw..qz with sigmas), ``problem`` a :class:`QuaternionProblem`, ``solution`` a
+        :class:`QuaternionSolution` (with ``covariance``).
+    """
+    from .api import EstimateResult
+    from .quaternion_init import initial_guess
+    from .quaternion_output import estimate_dataset
+
+    t0 = time.perf_counter()
+    if cfg.method != "smack":
+        raise EstimationConfigError(cfg.source, "method", f"the quaternion attitude model is solved by "
+                                    f"'smack' only, got {cfg.method!r}")
+    source = source or str(meas.attrs.get("title", "<dataset>"))
+    qp = build_quaternion_problem(meas, cfg, source)
+    q0, x0, d, _ = initial_guess(qp)
+    sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
+    sol.covariance = smoothed_covariance(qp, sol)
+    sol.wall_time_s = time.perf_counter() - t0
+    ds = estimate_dataset(qp, sol)
+    ds.attrs["wall_time_s"] = time.perf_counter() - t0
+    return EstimateResult(ds, bool(sol.converged), sol.message, sol.iterations, list(sol.cost_history),
+                          cfg, qp, sol, time.perf_counter() - t0)
+
+
+# -- error measures ---------------------------------------------------------------------------------
+def attitude_error(q_est, q_true):
+    """Rotation angle of ``q_est^-1 (x) q_true`` (the attitude error, any attitude). [rad], shape (...)"""
+    e = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(q_est), q_true))
+    return np.linalg.norm(e, axis=-1)
+
+
+def euler_errors(est_angles, true_angles, *, vertical_deg=80.0):
+    """Euler-angle errors (estimate minus truth, wrapped), made meaningful at gimbal lock.
+
+    Parameters
+    ----------
+    est_angles, true_angles : tuple of 3 ndarray, shape (N,)
+        ``(phi, theta, psi)``. [rad]
+    vertical_deg : float
+        Where ``|theta_true|`` is above this, roll and yaw are not separately defined (an
+        attitude error ``e`` moves them by up to ``|e| / cos(theta)``): the returned phi / psi
+        errors there are those of the combination the DCM does define (``phi - psi`` nose
+        up, ``phi + psi`` nose down, wrapped). At the default 80 deg the magnification
+        ``1 / cos(theta)`` is 5.8: beyond it a per-angle roll / yaw number measures the
+        parametrization more than the estimate (use :func:`attitude_error` there). [deg]
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+        Errors of phi, theta, psi. [rad]
+    """
+    pe, te, se = (np.asarray(a, float) for a in est_angles)
+    pt, tt, st = (np.asarray(a, float) for a in true_angles)
+    err = np.stack([frames.wrap_angle(pe - pt), te - tt, frames.wrap_angle(se - st)], axis=1)
+    vert = np.abs(tt) > np.radians(vertical_deg)
+    if vert.any():
+        sgn = np.sign(tt[vert])
+        # nose up (theta = +90 deg) the DCM fixes phi - psi; nose down phi + psi
+        comb = frames.wrap_angle((pe[vert] - sgn * se[vert]) - (pt[vert] - sgn * st[vert]))
+        err[vert, 0] = comb
+        err[vert, 2] = comb
+    return err

@@ -1,0 +1,122 @@
+"""The estimate dataset of a quaternion-model solution (same variables as the Euler path's).
+
+Every quantity the model determines is written with ``X_sigma = sqrt(J P_k J')``, ``J`` its
+partials with respect to the error state (rotation error ``dtheta`` in body axes) and
+``P_k`` the smoothed error-state covariance. The Euler angles come from ``q`` and their
+sigmas from ``d(phi, theta, psi) = H dtheta`` (``H = euler_rate_matrix``): near the vertical
+the phi / psi sigmas grow as ``1 / cos(theta)`` -- honestly, since those angles are not
+defined there -- while ``qw..qz`` and their sigmas (``dq = 1/2 q (x) [0, dtheta]``) stay
+regular. ``attitude_error_sigma`` is the 1-sigma of the rotation error about the worst axis.
+"""
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from testbed import __version__, frames
+
+from .config import config_to_toml
+from .measurement import CHANNELS, channel_value
+from .output import OUTPUT_QUANTITIES
+from . import output as _euler_output
+from .quaternion import QuaternionKinematics, QuaternionProblem, QuaternionSolution, _quantity_states
+
+__all__ = ["estimate_dataset", "quat_jacobian"]
+
+_SI = {"angle": "rad", "angular_rate": "rad s-1", "acceleration": "m s-2", "velocity": "m s-1",
+       "length": "m"}
+
+
+def quat_jacobian(q):
+    """``dq / d dtheta`` (N, 4, 3) for ``q (x) exp(dtheta / 2)``: ``1/2 q (x) [0, dtheta]``."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return 0.5 * np.stack([np.stack([-x, -y, -z], 1), np.stack([w, -z, y], 1),
+                           np.stack([z, w, -x], 1), np.stack([-y, x, w], 1)], 1)
+
+
+def _determined(problem, name, full):
+    winds_state = problem.model.has("wind_n")
+    if name.startswith("wind") and not winds_state:
+        return problem.wind_input is not None
+    return _quantity_states(name, full) <= set(problem.names)
+
+
+def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.Dataset:
+    """Estimate dataset of a quaternion-model solution (module docstring)."""
+    from .quaternion import EULER_TO_BODY
+    from .state_models import euler_chains
+
+    N, n = problem.N, problem.n
+    winds_state = problem.model.has("wind_n")
+    full = [EULER_TO_BODY.get(s, s) for ch in euler_chains(winds_state) for s in ch]
+    P = sol.covariance
+    k = QuaternionKinematics(sol.Q, sol.X, problem.names, wind_input=problem.wind_input)
+    idx = {s: i for i, s in enumerate(problem.names)}
+    long = getattr(_euler_output, "_LONG", {})
+    data = {}
+    for q in OUTPUT_QUANTITIES:
+        if not _determined(problem, q, full):
+            continue
+        qv = channel_value(q, k, problem.geometry)
+        sig = np.full(N, np.nan)
+        if qv.jac:
+            J = np.zeros((N, n))
+            for s, dd in qv.jac.items():
+                J[:, idx[s]] = dd
+            with np.errstate(invalid="ignore"):
+                sig = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", J, P, J), 0.0))
+        v = qv.val
+        if q in ("psi", "bearing", "wind_from", "phi"):
+            v = frames.wrap_angle(v)
+        unit = _SI[CHANNELS[q]]
+        known = q.startswith("wind") and not winds_state
+        data[q] = (("time",), v, {"units": unit, "long_name": ("estimated " if not known else "known input: ")
+                                  + long.get(q, q)})
+        data[f"{q}_sigma"] = (("time",), sig, {"units": unit, "long_name": f"1-sigma of {q}" + (
+            " (known input, not estimated)" if known else " from the smoothed covariance")})
+    # quaternion, canonical sign qw >= 0
+    sgn = np.where(sol.Q[:, :1] < 0, -1.0, 1.0)
+    Qc = sol.Q * sgn
+    Jq = quat_jacobian(Qc)
+    Prot = P[:, problem.rot[:, None], problem.rot[None, :]]
+    qsig = np.sqrt(np.maximum(np.einsum("kij,kjl,kil->ki", Jq, Prot, Jq), 0.0))
+    for i, nm in enumerate(("qw", "qx", "qy", "qz")):
+        data[nm] = (("time",), Qc[:, i], {"units": "1", "long_name": f"estimated attitude quaternion "
+                                          f"NED to body, {'scalar part' if i == 0 else nm[1]}"})
+        data[f"{nm}_sigma"] = (("time",), qsig[:, i], {"units": "1", "long_name": f"1-sigma of {nm}"})
+    data["attitude_error_sigma"] = (("time",), np.sqrt(np.linalg.eigvalsh(Prot)[:, -1]),
+                                    {"units": "rad", "long_name": "1-sigma of the attitude error about "
+                                     "its worst axis (body rotation vector)"})
+    for i in problem.model.const:
+        nm = problem.names[i]
+        ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
+        unit = "1" if nm.endswith("_scale_factor") else _SI[CHANNELS[ch]]
+        data[nm] = ((), float(sol.X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
+        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P[0, i, i], 0.0))), {"units": unit})
+    y, _ = problem.predict(sol.Q, sol.X)
+    for j, c in enumerate(problem.channels):
+        e = problem.z[:, j] - y[:, j]
+        if CHANNELS[c] == "angle":
+            e = frames.wrap_angle(e)
+        data[f"residual_{c}"] = (("time",), np.where(problem.mask[:, j], e, np.nan),
+                                 {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
+                                  "sigma": float(problem.sigma[j])})
+    hist = np.asarray(sol.cost_history, float)
+    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution, per iteration"})
+    coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
+                                           "standard_name": "time"}),
+              "iteration": ("iteration", np.arange(len(hist)))}
+    cfg = problem.config
+    attrs = {
+        "Conventions": "CF-1.8", "featureType": "trajectory",
+        "title": f"estimate (smack, quaternion) of: {problem.source}",
+        "history": "testbed.estimation smack (quaternion attitude model)",
+        "source": f"testbed {__version__} testbed.estimation.quaternion",
+        "kind": "estimate", "method": "smack", "attitude": "quaternion", "example": int(cfg.example),
+        "converged": int(bool(sol.converged)), "iterations": int(sol.iterations), "message": str(sol.message),
+        "config": config_to_toml(cfg.with_(attitude="quaternion")), "fitted_channels": " ".join(problem.channels),
+        "unobserved_states": " ".join(problem.dropped),
+        "weakly_determined": "; ".join(sol.unresolved or []),
+        "wall_time_s": float(sol.wall_time_s), "gravity": float(problem.geometry.gravity),
+    }
+    return xr.Dataset(data, coords=coords, attrs=attrs)

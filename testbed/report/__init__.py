@@ -1,0 +1,52 @@
+"""Reports built from files: ``testbed report RUN_DIR`` (and ``testbed run``'s last stage).
+
+* :func:`build_report` -- ``RUN_DIR/report.html`` (self-contained) and ``RUN_DIR/report.pdf``
+  (A4) from the run's files alone (:mod:`testbed.report.run_report`).
+* :mod:`testbed.report.document` -- the document model and its HTML / PDF renderers.
+* :mod:`testbed.report.figures` -- the figures (matplotlib, Agg), A4 text width.
+
+Layout of a run directory and of the report: ``docs/report.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from testbed.report.run_report import build_report, load_run, run_document
+
+__all__ = ["build_report", "load_run", "run_document", "add_parser", "run", "main"]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``report`` verb to an argparse subparsers object (sets ``run``)."""
+    p = subparsers.add_parser(
+        "report", help="rebuild a run directory's report.html and report.pdf from its files",
+        description="Rebuild RUN_DIR/report.html and RUN_DIR/report.pdf from the run's files alone (truth.nc, "
+                    "measurements/, estimates/, run.json); nothing is flown or estimated.")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="run directory made by `testbed run`")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the ``report`` verb: 0 when both files were written."""
+    html_path, pdf_path = build_report(args.run_dir)
+    print(f"wrote {html_path} and {pdf_path}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """``python -m testbed.report RUN_DIR``."""
+    from testbed.config import ConfigError
+    from testbed.errors import FlightDataError
+
+    parser = argparse.ArgumentParser(prog="testbed-report")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["report", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.run(args)
+    except (ConfigError, FlightDataError) as exc:
+        print(f"testbed report: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,3 @@
+from testbed.report import main
+
+raise SystemExit(main())

@@ -1,0 +1,94 @@
+"""The ``sweep`` verb: ``testbed sweep STUDY.toml -o sweeps/NAME [--scheduler ADDRESS]``.
+
+Wire it with ``add_parser(subparsers)``; the parser sets ``run`` (returns the exit code):
+0 when every estimate of the study is in the result, 1 when tasks failed or methods are
+missing (run the same command again to complete it), 2 on a bad study (from the caller's
+ConfigError handler), 130 when interrupted (finished chunks kept; rerun to resume).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["add_parser", "run", "main"]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``sweep`` verb to an argparse subparsers object (sets ``run``)."""
+    p = subparsers.add_parser(
+        "sweep", help="run a sensor-error study (grid of settings x seeds x examples x methods) on dask",
+        description="Run STUDY.toml: every point of its grid of sensor-error settings, maneuvers and "
+                    "examples, estimated by each method for N noise seeds. Results go to "
+                    "OUT/result.nc as they finish (per-chunk files under OUT/chunks); running the "
+                    "same command again resumes and redoes nothing finished.")
+    p.add_argument("study", type=Path, help="study file (TOML; see docs/studies.md)")
+    p.add_argument("-o", "--output", type=Path, default=None,
+                   help="sweep directory (default sweeps/<study name>)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a running dask scheduler, tcp://HOST:PORT (default: a local cluster on this "
+                        "machine's cores)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="workers of the local cluster (default: the number of cores)")
+    p.add_argument("--seeds", type=int, default=None, metavar="N", help="override the study's seed count")
+    p.add_argument("--seeds-per-task", type=int, default=None, metavar="N",
+                   help="seeds per dask task (default: the study's, else automatic)")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="truth cache (default $TESTBED_CACHE or ~/.cache/testbed/truth)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the ``sweep`` verb."""
+    from testbed.config import ConfigError
+
+    from .engine import run_sweep
+    from .spec import load_study
+
+    study = load_study(args.study)
+    for flag, value in (("--seeds", args.seeds), ("--workers", args.workers),
+                        ("--seeds-per-task", args.seeds_per_task)):
+        if value is not None and value < 1:
+            raise ConfigError("<command line>", flag, f"expected a positive integer, got {value}")
+    out = args.output if args.output is not None else Path("sweeps") / study.name
+    try:
+        outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,
+                            seeds_per_task=args.seeds_per_task, cache_dir=args.cache_dir,
+                            progress=False if args.no_progress else None)
+    except KeyboardInterrupt:
+        print(f"testbed sweep: interrupted; finished chunks are kept in {out}/chunks and a partial "
+              f"{out}/result.nc written; run the same command again to resume", file=sys.stderr)
+        return 130
+    rate = (f", {outcome.estimates_per_s:.1f} estimates/s on {outcome.workers} workers"
+            if outcome.estimates_computed else "")
+    print(f"wrote {outcome.result_path}: {outcome.estimates_done} of {outcome.estimates_total} estimates "
+          f"({outcome.estimates_computed} computed now in {outcome.wall_time_s:.1f} s{rate})")
+    for f in outcome.failures:
+        print(f"testbed sweep: task failed: {f}", file=sys.stderr)
+    if not outcome.complete:
+        print("testbed sweep: the result is incomplete; run the same command again to complete it",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv=None) -> int:
+    """``python -m testbed.study.cli STUDY.toml -o sweeps/NAME``."""
+    from testbed.config import ConfigError
+    from testbed.errors import FlightDataError
+
+    parser = argparse.ArgumentParser(prog="testbed-sweep")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.run(args)
+    except (ConfigError, FlightDataError) as exc:
+        print(f"testbed sweep: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

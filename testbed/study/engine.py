@@ -1,0 +1,309 @@
+"""Running a study on dask.distributed: plan, submit, collect chunks as they finish, combine.
+
+The client (this process) flies each maneuver once (``fly_cached``: the workers read the
+truth file), expands the grid, works out what no chunk holds yet, and submits one task per
+(point, batch of seeds) with ``retries=2`` (a task whose worker dies is re-run elsewhere by
+the scheduler; an exception in the task is retried twice). Chunks are written by the client
+as futures complete, so the sweep directory always holds complete chunks only.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from testbed.config import ConfigError
+
+from . import store
+from .spec import Study, expand, maneuver_label
+from .tasks import TaskSpec, resolve_truth, run_task, warm_up
+
+__all__ = ["SweepOutcome", "plan", "pending_tasks", "run_sweep", "available_methods", "MAX_SEEDS_PER_TASK"]
+
+#: Upper bound of the automatic batch: a worker that dies loses at most this many seeds.
+MAX_SEEDS_PER_TASK = 10
+
+
+@dataclass
+class SweepOutcome:
+    """What :func:`run_sweep` did.
+
+    Attributes
+    ----------
+    out_dir, result_path : Path
+    estimates_total : int
+        Estimates of the study (points x methods x seeds).
+    estimates_done : int
+        Estimates the result holds (from this run and earlier ones).
+    estimates_computed : int
+        Estimates computed by this run.
+    tasks : int
+        Tasks submitted by this run.
+    failures : list of str
+        Tasks that failed after their retries (their chunks are missing; run again).
+    wall_time_s : float
+        Wall time of the compute phase (submit to last chunk).
+    workers : int
+        Workers of the cluster when the sweep started.
+    missing_methods : tuple of str
+        Methods of the study this testbed does not have (left as status -2).
+    worker_pids : set of int
+        Processes that computed this run's chunks.
+    """
+
+    out_dir: Path
+    result_path: Path
+    estimates_total: int = 0
+    estimates_done: int = 0
+    estimates_computed: int = 0
+    tasks: int = 0
+    failures: list = field(default_factory=list)
+    wall_time_s: float = 0.0
+    workers: int = 0
+    missing_methods: tuple = ()
+    worker_pids: set = field(default_factory=set)
+
+    @property
+    def estimates_per_s(self) -> float:
+        return self.estimates_computed / self.wall_time_s if self.wall_time_s > 0 else float("nan")
+
+    @property
+    def complete(self) -> bool:
+        return self.estimates_done == self.estimates_total
+
+
+def available_methods() -> tuple[str, ...]:
+    """Estimation methods this testbed registers (``testbed.estimation.api.METHODS``)."""
+    from testbed.estimation.api import METHODS
+
+    return tuple(METHODS)
+
+
+def plan(study: Study, cache_dir: Path | None = None):
+    """(points, truth refs by label): fly or validate every maneuver once, expand the grid."""
+    truths = {}
+    for spec in study.maneuvers:
+        label = maneuver_label(spec)
+        path = spec
+        if spec.endswith((".toml", ".nc")) and not Path(spec).is_absolute() and (study.base_dir / spec).is_file():
+            path = str(study.base_dir / spec)
+        try:
+            truths[label] = resolve_truth(path, label, cache_dir)
+        except ConfigError as exc:
+            raise ConfigError(study.source, "maneuvers", str(exc)) from None
+    points = expand(study, {k: t.key for k, t in truths.items()})
+    return points, truths
+
+
+def _contiguous_batches(seeds, size):
+    """Split sorted seeds into runs of consecutive numbers, then into pieces of ``size``."""
+    runs, cur = [], []
+    for s in sorted(seeds):
+        if cur and (s != cur[-1] + 1 or len(cur) == size):
+            runs.append(cur)
+            cur = []
+        cur.append(s)
+    if cur:
+        runs.append(cur)
+    return runs
+
+
+def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_task: int):
+    """Tasks for every (point, method, seed) no chunk holds; methods of a point share a task
+    when they miss the same seeds (the measurements are then sensed once for both)."""
+    tasks = []
+    wanted = study.seed_values
+    for p in points:
+        missing = {m: tuple(s for s in wanted if s not in done.get((p.key, m), ())) for m in methods}
+        groups: dict = {}
+        for m, seeds in missing.items():
+            if seeds:
+                groups.setdefault(seeds, []).append(m)
+        for seeds, ms in groups.items():
+            for batch in _contiguous_batches(seeds, seeds_per_task):
+                tasks.append(TaskSpec(point_key=p.key, truth=truths[p.maneuver], suite=p.suite,
+                                      example=p.example, methods=tuple(ms), seeds=tuple(batch),
+                                      quantities=study.quantities))
+    return tasks
+
+
+def tasks_needed(study, points, truths, done, methods) -> bool:
+    """True if some (point, method, seed) of the study has no chunk yet."""
+    wanted = set(study.seed_values)
+    return any(not wanted <= done.get((p.key, m), set()) for p in points for m in methods)
+
+
+def _auto_batch(study: Study, n_points: int, n_workers: int) -> int:
+    # Enough tasks for ~8 per worker (load balance, little lost on a worker's death), each
+    # as large as that allows: per-task overhead (~ms of scheduling, one truth lookup, one
+    # pickled suite) is then negligible against ~0.1-1 s per estimate.
+    per = math.ceil(n_points * study.seeds / max(1, 8 * n_workers))
+    return max(1, min(study.seeds, MAX_SEEDS_PER_TASK, per))
+
+
+def _open_client(scheduler, n_workers):
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler, timeout="30s"), None
+    n = n_workers or max(1, min(os.cpu_count() or 1, 64))
+    # One single-threaded process per core: the estimator is Python + small NumPy calls (GIL).
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                           dashboard_address=None, silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None, client=None,
+              n_workers: int | None = None, seeds: int | None = None, seeds_per_task: int | None = None,
+              cache_dir: str | Path | None = None, progress: bool | None = None, on_chunk=None,
+              log=None, timeout: float | None = None) -> SweepOutcome:
+    """Run (or resume) ``study`` into ``out_dir``.
+
+    Parameters
+    ----------
+    study : Study
+    out_dir : path
+        Sweep directory (created): ``chunks/``, ``study.toml``, ``result.nc``.
+    scheduler : str, optional
+        Address of a running dask scheduler (``tcp://HOST:PORT``); default: an embedded
+        local cluster of ``n_workers`` single-threaded worker processes.
+    client : distributed.Client, optional
+        An open client to use instead (not closed here).
+    n_workers : int, optional
+        Workers of the embedded cluster (default: the machine's cores).
+    seeds : int, optional
+        Overrides the study's seed count (``--seeds``).
+    seeds_per_task : int, optional
+        Seeds per task (default: the study's ``seeds_per_task``, else automatic).
+    cache_dir : path, optional
+        Truth cache (default ``$TESTBED_CACHE`` or ``~/.cache/testbed/truth``).
+    progress : bool, optional
+        Show a progress bar on stderr (default: when stderr is a terminal).
+    on_chunk : callable, optional
+        ``on_chunk(outcome, client)`` after each chunk is written (tests use it to kill a
+        worker mid-study).
+    log : file, optional
+        Where notes go (default stderr).
+    timeout : float, optional
+        Give up waiting for tasks after this many seconds of the compute phase
+        (TimeoutError; finished chunks are kept). Default: wait as long as it takes.
+
+    Returns
+    -------
+    SweepOutcome
+
+    Raises
+    ------
+    ConfigError
+        A bad study (names the file and key).
+    KeyboardInterrupt
+        After the finished chunks are kept and a partial ``result.nc`` written.
+    """
+    log = log or sys.stderr
+    if seeds is not None:
+        study = study.with_seeds(seeds)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if study.text:
+        (out_dir / "study.toml").write_text(study.text, encoding="utf-8")
+    points, truths = plan(study, Path(cache_dir) if cache_dir is not None else None)
+    have = available_methods()
+    missing_methods = tuple(m for m in study.methods if m not in have)
+    if missing_methods:
+        print(f"testbed sweep: note: method(s) {', '.join(missing_methods)} not available in this testbed "
+              f"(available: {', '.join(have)}); their entries stay status -2 (not run) and are computed "
+              "when the sweep is run again with a testbed that has them", file=log)
+    methods = [m for m in study.methods if m in have]
+    outcome = SweepOutcome(out_dir=out_dir, result_path=out_dir / store.RESULT_NAME,
+                           missing_methods=missing_methods)
+    done = store.scan_done(out_dir)
+
+    own_client = cluster = None
+    try:
+        if client is None and methods:
+            if tasks_needed(study, points, truths, done, methods):
+                own_client, cluster = _open_client(scheduler, n_workers)
+                client = own_client
+        if client is not None:
+            outcome.workers = len(client.scheduler_info().get("workers", {}))
+            if tasks_needed(study, points, truths, done, methods):
+                # imports and truth reads on every worker at once, outside the compute phase
+                client.run(warm_up, list(truths.values()))
+        batch = seeds_per_task or study.seeds_per_task or _auto_batch(study, len(points), max(1, outcome.workers))
+        tasks = pending_tasks(study, points, truths, done, methods, batch) if methods else []
+        _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk, log, timeout)
+    except KeyboardInterrupt:
+        _finish(study, points, out_dir, outcome, missing_methods)
+        raise
+    finally:
+        if own_client is not None:
+            own_client.close()
+        if cluster is not None:
+            cluster.close()
+    _finish(study, points, out_dir, outcome, missing_methods)
+    return outcome
+
+
+def _finish(study, points, out_dir, outcome, missing_methods):
+    ds = store.combine(study, points, out_dir, missing_methods=missing_methods)
+    store.write_result(ds, out_dir)
+    outcome.estimates_total = int(ds.attrs["estimates_total"])
+    outcome.estimates_done = int(ds.attrs["estimates_done"])
+
+
+def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk, log, timeout):
+    if not tasks:
+        return
+    from distributed import as_completed
+
+    by_key = {p.key: p for p in points}
+    n_methods = len([m for m in study.methods if m not in outcome.missing_methods])
+    total = len(points) * n_methods * study.seeds  # what this run can reach
+    todo = sum(len(t.seeds) * len(t.methods) for t in tasks)
+    bar = None
+    if progress is None:
+        progress = log.isatty() if hasattr(log, "isatty") else False
+    if progress:
+        from tqdm import tqdm
+
+        # initial = estimates earlier runs finished; the rate and time left count this run's.
+        bar = tqdm(total=total, initial=total - todo, unit="est", desc=f"sweep {study.name}", file=log,
+                   dynamic_ncols=True, smoothing=0.05)
+    outcome.tasks = len(tasks)
+    t0 = time.perf_counter()
+    futures = {}
+    for spec in tasks:
+        fut = client.submit(run_task, spec, pure=False, retries=2)
+        futures[fut] = spec
+    try:
+        for fut in as_completed(list(futures), timeout=timeout):
+            spec = futures.pop(fut)
+            if fut.status != "finished":
+                exc = fut.exception()
+                outcome.failures.append(f"point {spec.point_key} seeds {spec.seeds[0]}-{spec.seeds[-1]} "
+                                        f"({', '.join(spec.methods)}): {type(exc).__name__}: {exc}")
+                continue
+            res = fut.result()
+            point = by_key[spec.point_key]
+            for method, rec in res["methods"].items():
+                rec = dict(rec, pid=res["pid"])
+                store.write_chunk(out_dir, store.chunk_dataset(rec, point, method, study.name))
+                outcome.estimates_computed += len(rec["seed"])
+                if bar is not None:
+                    bar.update(len(rec["seed"]))
+            outcome.worker_pids.add(res["pid"])
+            outcome.wall_time_s = time.perf_counter() - t0
+            if on_chunk is not None:
+                on_chunk(outcome, client)
+    except BaseException:
+        for fut in futures:
+            fut.cancel()
+        raise
+    finally:
+        outcome.wall_time_s = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()

@@ -1,0 +1,344 @@
+"""Quaternion attitude model (testbed.estimation.quaternion): pitch through +-90 deg.
+
+Layers: SO(3) Jacobians and the time-varying error transition against finite differences;
+the SMACK step with time-varying Phi_k, E_k against a dense least-squares solve of the same
+linearized problem; noiseless data of an analytic loop give back the truth; the JSBSim F-16
+loop within 1 deg; the Euler model refuses the loop; the rising turn agrees with the Euler model.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from testbed import frames
+from testbed.estimation import estimate, example_config
+from testbed.estimation.config import EstimationConfigError
+from testbed.estimation.quaternion import (LOOP_FORCING, ROT, attitude_error, backward_pass,
+                                           build_quaternion_problem, estimate_quaternion, euler_errors,
+                                           forward_pass, left_jacobian_inverse, right_jacobian, solve,
+                                           transitions, _info, _qexp, _qmul)
+from testbed.estimation.quaternion_init import initial_guess, wahba
+from testbed.estimation.smack import solve_initial_step
+from testbed.io import validate_flight_data
+
+DEG = np.pi / 180.0
+EX5 = ("ax", "ay", "az", "p", "q", "r", "range", "bearing", "h")
+EX4 = ("ax", "ay", "az", "phi", "theta", "psi", "range", "bearing", "h")
+SIGMA = {"ax": 0.1, "ay": 0.1, "az": 0.1, "p": 0.1 * DEG, "q": 0.1 * DEG, "r": 0.1 * DEG,
+         "range": 10.0, "bearing": 0.01 * DEG, "h": 3.0, "phi": 0.1 * DEG, "theta": 0.1 * DEG,
+         "psi": 0.1 * DEG, "tas": 0.5, "alpha": 0.1 * DEG, "beta": 0.1 * DEG}
+UNITS = {"ax": "m s-2", "ay": "m s-2", "az": "m s-2", "p": "rad s-1", "q": "rad s-1", "r": "rad s-1",
+         "range": "m", "bearing": "rad", "h": "m", "phi": "rad", "theta": "rad", "psi": "rad",
+         "tas": "m s-1", "alpha": "rad", "beta": "rad", "wind_n": "m s-1", "wind_e": "m s-1",
+         "wind_d": "m s-1"}
+
+
+def analytic_loop(rate=10.0, duration=36.0, V=200.0, omega=0.15, heading=30 * DEG, wind=(5.0, -3.0, 0.0)):
+    """Exact truth of a vertical circle flown at constant speed and pitch rate (alpha = 0 in still air).
+
+    Flight-path angle = pitch = ``omega t``; it passes +90 deg at 10.5 s and -90 deg at 31.4 s.
+    Position ``n0 + R sin(g) [cos h, sin h]``, ``h0 + R (1 - cos g)``, ``R = V / omega``;
+    body rates ``[0, omega, 0]``; every channel from :mod:`testbed.frames`.
+    """
+    t = np.arange(0.0, duration + 1e-9, 1.0 / rate)
+    g = omega * t
+    R = V / omega
+    q = _qmul(frames.quat_from_euler(0.0, 0.0, heading)[None, :], _qexp(np.stack([0 * g, g, 0 * g], 1)))
+    L = frames.dcm_from_quat(q)
+    ch, sh = np.cos(heading), np.sin(heading)
+    north, east, h = 20000.0 + R * np.sin(g) * ch, 15000.0 + R * np.sin(g) * sh, 3000.0 + R * (1 - np.cos(g))
+    v = V * np.stack([np.cos(g) * ch, np.cos(g) * sh, -np.sin(g)], 1)
+    a = V * omega * np.stack([-np.sin(g) * ch, -np.sin(g) * sh, -np.cos(g)], 1)
+    f = frames.specific_force_body(L, a)
+    w = np.broadcast_to(np.asarray(wind, float), v.shape)
+    tas, alpha, beta = frames.air_data_from_body_velocity(frames.body_air_velocity(L, v, w))
+    phi, theta, psi = frames.euler_from_quat(q)
+    rng, brg = frames.radar_range_bearing(north, east, h)
+    z = np.zeros_like(t)
+    vals = {"ax": f[:, 0], "ay": f[:, 1], "az": f[:, 2], "p": z, "q": z + omega, "r": z, "range": rng,
+            "bearing": brg, "h": h, "phi": phi, "theta": theta, "psi": psi, "tas": tas, "alpha": alpha,
+            "beta": beta, "wind_n": w[:, 0], "wind_e": w[:, 1], "wind_d": w[:, 2]}
+    return t, vals, q
+
+
+def loop_measurements(channels, **kw):
+    """Noiseless measurement record of :func:`analytic_loop` (sigma attrs are the weights)."""
+    t, vals, q = analytic_loop(**kw)
+    data = {c: ("time", vals[c], {"units": UNITS[c], **({"sigma": SIGMA[c]} if c in SIGMA else {})})
+            for c in tuple(channels) + ("wind_n", "wind_e", "wind_d")}
+    ds = xr.Dataset(data, coords={"time": ("time", t, {"units": "s"})}, attrs={"kind": "measurements"})
+    return ds, q
+
+
+def config(fit, **forcing):
+    f = dict(example_config(5).forcing)
+    f.update(LOOP_FORCING)
+    f.update(forcing)
+    return example_config(5).with_(fit=tuple(fit), forcing=f, example=-1, source="<test>")
+
+
+def quats(ds):
+    return np.stack([ds[c].values for c in ("qw", "qx", "qy", "qz")], 1)
+
+
+# -- SO(3) ------------------------------------------------------------------------------------
+def test_right_jacobian_and_left_inverse_match_finite_differences():
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(5, 3))
+    # angles below pi, where Log is the inverse of Exp (and one in the small-angle series)
+    for rv in axes / np.linalg.norm(axes, axis=1, keepdims=True) * [[0.3], [1.0], [2.5], [1e-5], [0.05]]:
+        Jr, Jli = right_jacobian(rv), left_jacobian_inverse(rv)
+        eps = 1e-7
+        for i in range(3):
+            dv = np.zeros(3)
+            dv[i] = eps
+            # Exp(rv + d) = Exp(rv) Exp(Jr d)
+            col = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(_qexp(rv)), _qexp(rv + dv))) / eps
+            np.testing.assert_allclose(col, Jr[:, i], atol=2e-6)
+            # Log(Exp(d) Exp(rv)) = rv + Jl^-1 d
+            col = (frames.rotation_vector_from_quat(_qmul(_qexp(dv), _qexp(rv))) - rv) / eps
+            np.testing.assert_allclose(col, Jli[:, i], atol=2e-6)  # forward difference: O(eps) error
+
+
+def test_wahba_recovers_a_rotation():
+    rng = np.random.default_rng(0)
+    L0 = frames.dcm_ned_to_body(0.3, -1.2, 2.5)
+    u = rng.normal(size=(20, 3))
+    y = u @ L0 + np.array([1.0, -2.0, 3.0])  # rows: L0' u_k + c
+    np.testing.assert_allclose(wahba(u, y), L0, atol=1e-12)
+
+
+def test_euler_errors_use_the_defined_combination_at_the_vertical():
+    # Nose up, (phi, psi) = (10, 30) deg and (190, 210) deg are different angles of nearly the same
+    # attitude only through phi - psi: the same -20 deg. Errors: 0 there; a wrapped 360 deg is 0 too.
+    th = np.array([89.9, 10.0]) * DEG
+    est = (np.array([190.0, 359.5]) * DEG, th, np.array([210.0, 0.0]) * DEG)
+    tru = (np.array([10.0, -0.5]) * DEG, th, np.array([30.0, 0.0]) * DEG)
+    e = euler_errors(est, tru)
+    np.testing.assert_allclose(e, 0.0, atol=1e-12)
+    # and the rotation angle agrees that the first pair is one attitude (to 0.2 deg, from the 0.1 deg offset)
+    q1, q2 = frames.quat_from_euler(*(a[0] for a in est)), frames.quat_from_euler(*(a[0] for a in tru))
+    assert attitude_error(q1, q2) < 0.2 * DEG
+
+
+# -- linearization --------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small_problem():
+    meas, _ = loop_measurements(EX4 + ("tas", "alpha", "beta"), rate=2.0, duration=20.0)
+    qp = build_quaternion_problem(meas, config(EX4 + ("tas", "alpha", "beta")))
+    q0, x0, d, _ = initial_guess(qp)
+    return qp, q0, x0, d
+
+
+def test_error_transition_and_jacobian_match_finite_differences(small_problem):
+    qp, q0, x0, d = small_problem
+    Q, X, rho = qp.propagate(q0, x0, d)
+    Phi, E = transitions(qp, rho)
+    rng = np.random.default_rng(1)
+    eps = 1e-6
+    dx0 = rng.normal(size=qp.n) * eps
+    dd = rng.normal(size=d.shape) * eps
+    q0p = _qmul(q0, _qexp(dx0[qp.rot]))
+    Qp, Xp, _ = qp.propagate(q0p, x0 + dx0, d + dd)
+    lin = np.empty((qp.N, qp.n))
+    lin[0] = dx0
+    for k in range(qp.N - 1):
+        lin[k + 1] = Phi[k] @ lin[k] + E[k] @ dd[k]
+    act = Xp - X
+    act[:, qp.rot] = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q), Qp))
+    # second-order remainder ~ |dx|^2: far below 1e-3 of the first-order term, per state
+    scale = np.abs(lin).max(axis=0)
+    assert np.all(np.abs(act - lin).max(axis=0) <= 1e-3 * scale), np.abs(act - lin).max(axis=0) / scale
+    # measurement Jacobian: the remainder is second order (it falls 10x per decade of eps,
+    # checked by hand); the position states grow as t^3 along the record, so a small eps
+    eps = 1e-8
+    dx0 = rng.normal(size=qp.n) * eps
+    Qp, Xp, _ = qp.propagate(_qmul(q0, _qexp(dx0[qp.rot])), x0 + dx0, d + rng.normal(size=d.shape) * eps)
+    act = Xp - X
+    act[:, qp.rot] = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q), Qp))
+    r0, H = qp.linearize(Q, X)
+    r1, _ = qp.linearize(Qp, Xp, jacobian=False)
+    pred = np.einsum("kmi,ki->km", H, act)
+    scale = np.abs(pred).max(axis=0)
+    assert np.all(np.abs((r0 - r1) - pred).max(axis=0) <= 1e-3 * scale + 1e-12)
+
+
+def test_smack_step_equals_dense_gauss_newton_step(small_problem):
+    """The time-varying backward / forward recursion solves the linearized problem exactly."""
+    qp, q0, x0, d = small_problem
+    Q, X, rho = qp.propagate(q0, x0, d)
+    Phi, E = transitions(qp, rho)
+    Y, yv = _info(qp, Q, X)
+    M0, a0, K, kappa, _ = backward_pass(qp, Y, yv, Phi, E, d)
+    dx0 = solve_initial_step(qp.P0_inv + M0, qp.P0_inv @ (x0 - qp.x0_prior) + a0)
+    dX, dd = forward_pass(qp, dx0, d, K, kappa, Phi, E)
+    # dense: unknowns z = [dx0 (n), dd (N-1, nd)]; residual blocks r_k - H_k dx_k and C^-1 (d + dd)
+    n, nd, N = qp.n, qp.nd, qp.N
+    nz = n + (N - 1) * nd
+    T = np.zeros((N, n, nz))                       # dx_k = T_k z
+    T[0, :, :n] = np.eye(n)
+    for k in range(N - 1):
+        T[k + 1] = Phi[k] @ T[k]
+        T[k + 1, :, n + k * nd:n + (k + 1) * nd] += E[k]
+    r, H = qp.linearize(Q, X)
+    A = [np.einsum("kmi,kiz->kmz", H, T).reshape(-1, nz)]
+    b = [r.reshape(-1)]
+    Ci = np.stack([qp._disc[i][3] for i in qp._inv])
+    Fz = np.zeros((N - 1, nd, nz))
+    for k in range(N - 1):
+        Fz[k, :, n + k * nd:n + (k + 1) * nd] = Ci[k]
+    A.append(Fz.reshape(-1, nz))
+    b.append(-np.einsum("kij,kj->ki", Ci, d).reshape(-1))
+    z, *_ = np.linalg.lstsq(np.vstack(A), np.concatenate(b), rcond=None)
+    ref = np.concatenate([dx0, dd.reshape(-1)])
+    # the attitude rows of dx0 are absolute (rad) and the problem is well conditioned: 1e-6 relative
+    np.testing.assert_allclose(ref, z, atol=1e-6 * np.abs(z).max())
+
+
+# -- noiseless data give back the truth ----------------------------------------------------------------
+@pytest.mark.parametrize("fit", [EX5, EX4, EX4 + ("tas", "alpha", "beta")], ids=["ex5", "ex4", "ex4+air"])
+def test_noiseless_analytic_loop_gives_back_the_truth(fit):
+    meas, q_true = loop_measurements(fit, rate=10.0)
+    # Zero noise: what is left is the forcing the cubic position chains need to fly a circle,
+    # traded against the data at the preset sigmas. It shrinks as the position weight grows or the
+    # sigmas shrink (ex5, deg: 9e-3 at q = 3, 2e-4 at q = 300, 3e-5 with sigmas / 100), so it is
+    # that trade-off and not a bias; at q = 300 it is 500x below the sigmas.
+    res = estimate_quaternion(meas, config(fit, north=300.0, east=300.0, h=300.0))
+    assert res.success, res.message
+    err = attitude_error(quats(res.dataset), q_true)
+    assert np.degrees(err.max()) < 1e-3, np.degrees(err.max())
+    assert res.dataset.attrs["attitude"] == "quaternion"
+
+
+# -- JSBSim F-16 loop -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def loop_truth():
+    from testbed.sim.fly import fly_cached
+    return fly_cached("f16_loop")
+
+
+def _suite(example, rate):
+    from testbed.sensors import load_suite
+    s = load_suite(f"example{example}")
+    return dataclasses.replace(s, channels=tuple(dataclasses.replace(c, rate=rate) for c in s.channels))
+
+
+def _loop_errors(truth, ds):
+    tr = truth.interp(time=ds.time.values)
+    q_true = np.stack([tr[c].values for c in ("qw", "qx", "qy", "qz")], 1)
+    rot = attitude_error(quats(ds), q_true)
+    eul = euler_errors((ds.phi.values, ds.theta.values, ds.psi.values),
+                       (tr.phi.values, tr.theta.values, tr.psi.values))
+    return rot, eul, tr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("example,rate", [(5, 10.0), (4, 10.0), (4, 1.0), (1, 1.0)])
+def test_loop_quaternion_within_one_degree(loop_truth, example, rate):
+    from testbed.sensors import sense
+    meas = sense(loop_truth, _suite(example, rate), seed=1)
+    cfg = example_config(example)
+    cfg = cfg.with_(forcing={**cfg.forcing, **LOOP_FORCING})
+    res = estimate_quaternion(meas, cfg)
+    assert res.success, res.message
+    ds = res.dataset
+    rot, eul, tr = _loop_errors(loop_truth, ds)
+    assert np.degrees(np.abs(tr.theta.values).max()) > (89.0 if rate > 1 else 85.0)  # it is the loop
+    # The issue's bound: 1 deg throughout. Measured (seed 1): rotation 0.24 / 0.26 / 0.34 / 0.31 deg.
+    assert np.degrees(rot.max()) < 1.0
+    assert np.degrees(np.abs(eul).max()) < 1.0
+    validate_flight_data(ds, "quaternion estimate")
+    np.testing.assert_allclose(np.linalg.norm(quats(ds), axis=1), 1.0, atol=1e-12)
+    assert np.all(ds.qw.values >= 0)
+    if example == 5:
+        # without attitude measurements the phi / psi sigmas near the vertical are large
+        # (1/cos theta): honest, not a failure. (Measured Euler angles pin that direction.)
+        k = int(np.argmax(np.abs(tr.theta.values)))
+        assert ds.phi_sigma.values[k] > 3 * ds.theta_sigma.values[k]
+
+
+@pytest.mark.slow
+def test_loop_quaternion_at_one_hertz_strapdown_is_coarse_but_reported(loop_truth):
+    """Example 5 at 1 Hz cannot resolve the 0.25 s pitch-rate step at loop entry (0 -> 6 deg/s):
+    the error is ~2.6 deg, the sigma ~1 deg. Pinned so a change is noticed (see docs)."""
+    from testbed.sensors import sense
+    meas = sense(loop_truth, _suite(5, 1.0), seed=1)
+    cfg = example_config(5)
+    res = estimate_quaternion(meas, cfg.with_(forcing={**cfg.forcing, **LOOP_FORCING, "north": 10.0,
+                                                       "east": 10.0, "h": 10.0}))
+    assert res.success
+    rot, _, _ = _loop_errors(loop_truth, res.dataset)
+    assert np.degrees(rot.max()) < 4.0
+    assert (rot / res.dataset.attitude_error_sigma.values).max() < 6.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rate", [1.0, 10.0])
+def test_euler_model_refuses_the_loop_strapdown(loop_truth, rate):
+    from testbed.sensors import sense
+    meas = sense(loop_truth, _suite(5, rate), seed=1)
+    res = estimate(meas, example=5)
+    # refused either before iterating (pitch beyond the Euler limit) or after (the fit's
+    # residuals are hundreds of times their variance): never a silent wrong answer
+    assert not res.success
+    assert "quaternion" in res.message
+    assert res.dataset is None or res.dataset.attrs["converged"] == 0
+
+
+@pytest.mark.slow
+def test_euler_model_with_measured_angles_is_not_silently_wrong(loop_truth):
+    from testbed.sensors import sense
+    meas = sense(loop_truth, _suite(4, 1.0), seed=1)
+    res = estimate(meas, example=4)
+    if res.success:
+        ds = res.dataset
+        tr = loop_truth.interp(time=ds.time.values)
+        q_est = frames.quat_from_euler(ds.phi.values, ds.theta.values, ds.psi.values)
+        q_true = np.stack([tr[c].values for c in ("qw", "qx", "qy", "qz")], 1)
+        assert np.degrees(attitude_error(q_est, q_true).max()) < 1.0
+    else:
+        assert "quaternion" in res.message
+
+
+# -- rising turn: consistent with the Euler model --------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("example", [1, 5])
+def test_rising_turn_matches_euler_model(example):
+    from testbed.sensors import load_suite, sense
+    from testbed.sim.fly import fly_cached
+    truth = fly_cached()
+    meas = sense(truth, load_suite(f"example{example}"), seed=1)
+    ref = estimate(meas, example=example)
+    res = estimate_quaternion(meas, example_config(example))
+    assert ref.success and res.success, (ref.message, res.message)
+    tr = truth.interp(time=meas.time.values)
+    rms = []
+    for ds in (ref.dataset, res.dataset):
+        e = euler_errors((ds.phi.values, ds.theta.values, ds.psi.values), (tr.phi.values, tr.theta.values, tr.psi.values))
+        rms.append(np.sqrt(np.mean(e ** 2, axis=0)))
+    # Same config, but the weights mean Euler-angle jerk in one model and body-axis angular jerk
+    # in the other (tuned for the former), so not the same J'. Measured RMS (deg), Euler vs quaternion:
+    # ex1 [0.069 0.120 0.045] vs [0.069 0.152 0.078]; ex5 [0.150 0.263 0.367] vs [0.154 0.302 0.450].
+    assert np.all(rms[1] < 1.5 * rms[0] + 0.05 * DEG), (np.degrees(rms[0]), np.degrees(rms[1]))
+    # and the fits are of the same quality: J' within 30 %
+    assert abs(res.cost_history[-1] - ref.cost_history[-1]) < 0.3 * ref.cost_history[-1]
+
+
+# -- configuration errors ----------------------------------------------------------------------------
+def test_unsupported_configurations_are_refused():
+    meas, _ = loop_measurements(EX4, rate=2.0, duration=10.0)
+    with pytest.raises(EstimationConfigError, match="delay"):
+        build_quaternion_problem(meas, config(EX4).with_(delay=("ax",)))
+    with pytest.raises(EstimationConfigError, match="Euler-angle"):
+        build_quaternion_problem(meas, config(EX4).with_(bias=("phi",)))
+    with pytest.raises(EstimationConfigError, match="smack"):
+        estimate_quaternion(meas, config(EX4).with_(method="ekf-rts"))
+
+
+def test_rotation_error_state_names_are_in_the_model(small_problem):
+    qp = small_problem[0]
+    assert [qp.names[i] for i in qp.rot] == list(ROT)
+    assert {"p", "q", "r", "p_dot", "q_dot", "r_dot"} <= set(qp.names)

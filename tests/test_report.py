@@ -1,0 +1,353 @@
+"""The run report: built from files only; HTML renders in headless Chromium; PDF pages not blank.
+
+The run directory is made once per module from the analytic truth (60 s at 20 Hz, so the
+five estimates take seconds), through the real pipeline: the report sees exactly the files
+`testbed run` writes.
+"""
+from __future__ import annotations
+
+import html as htmllib
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.image as mpimg  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from testbed import pipeline  # noqa: E402
+from testbed.estimation import api  # noqa: E402
+from testbed.metrics import TABLE2_ROWS  # noqa: E402
+from testbed.report import build_report, load_run  # noqa: E402
+from testbed.report import figures as F  # noqa: E402
+from testbed.report.run_report import differs  # noqa: E402
+from testbed.synthetic import kinematic_truth  # noqa: E402
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+PDFTOPPM = shutil.which("pdftoppm")
+PDFTOTEXT = shutil.which("pdftotext")
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)")
+needs_poppler = pytest.mark.skipif(PDFTOPPM is None or PDFTOTEXT is None,
+                                   reason="poppler-utils is not installed (.ci/run installs it)")
+
+
+@pytest.fixture(scope="module")
+def truth():
+    # a 45-deg turn fits 60 s (the 180-deg default needs 152 s); estimates then take a second each
+    return kinematic_truth(duration=60.0, rate=20.0, turn_deg=45.0)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, truth):
+    out = tmp_path_factory.mktemp("run") / "synthetic"
+    pipeline.run_pipeline(truth=truth, out_dir=out, seed=0, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def nonconverged_dir(tmp_path_factory, truth):
+    """Example 3 stopped after one iteration (it needs three to converge on this record)."""
+    out = tmp_path_factory.mktemp("run") / "nonconverged"
+    pipeline.run_pipeline(truth=truth, out_dir=out, examples=(3,), methods=("smack",), max_iterations=1,
+                          progress=False)
+    return out
+
+
+def _ids(text: str) -> set:
+    return set(re.findall(r'\sid="([^"]+)"', text))
+
+
+def expected_ids(run_dir: Path) -> tuple[set, set]:
+    """Figure and table ids the report must hold, from the manifest alone."""
+    man = json.loads((run_dir / "run.json").read_text())
+    figs = {"fig-track", "fig-flight", "fig-wind"}
+    tables = {"status", "table2", "prov-run", "prov-versions", "prov-times"}
+    for n in man["examples"]:
+        if any(e["file"] for e in man["estimates"].values() if e["example"] == n):
+            figs |= {f"fig-ex{n}-hist{k}" for k in range((len(TABLE2_ROWS[n]) + 2) // 3)}
+            figs |= {f"fig-ex{n}-resid", f"fig-ex{n}-cost"}
+            tables.add(f"resid{n}")
+    if any(e["file"] for e in man["estimates"].values() if e["example"] == 2):
+        tables.add("params2")  # example 2 estimates air-data biases and a scale factor
+    return figs, tables
+
+
+# -- the run directory -----------------------------------------------------------------------
+def test_run_directory_holds_every_stage(run_dir):
+    man = json.loads((run_dir / "run.json").read_text())
+    assert man["status"] == "complete"
+    assert (run_dir / "truth.nc").is_file()
+    for n in pipeline.EXAMPLES:
+        assert pipeline.measurement_path(run_dir, n).is_file()
+        for m in pipeline.DEFAULT_METHODS:
+            e = man["estimates"][f"example{n}_{m}"]
+            if m in api.METHODS:
+                assert e["status"] in ("converged", "not converged", "error"), e
+            else:  # another engineer's method, not registered yet: recorded, not a crash
+                assert e["status"] == "unavailable" and e["file"] is None
+        assert man["estimates"][f"example{n}_smack"]["status"] == "converged"
+        assert pipeline.estimate_path(run_dir, n, "smack").is_file()
+    assert (run_dir / "report.html").stat().st_size > 0 and (run_dir / "report.pdf").stat().st_size > 0
+    stages = [s["stage"] for s in man["stages"]]
+    assert stages[0] == "truth" and stages[-1] == "report" and len(stages) == 1 + 5 * 3 + 1
+
+
+def test_report_reads_only_files(run_dir, tmp_path, monkeypatch):
+    """Rebuilding the report must not fly, sense or estimate: those entry points explode here."""
+    import importlib
+
+    import testbed.sensors
+    import testbed.sim.fly as fly_mod
+
+    sense_mod = importlib.import_module("testbed.sensors.sense")  # the package re-exports the function
+
+    def boom(*a, **k):
+        raise AssertionError("the report called the pipeline")
+
+    for mod, name in ((api, "estimate"), (fly_mod, "fly"), (fly_mod, "fly_cached"), (sense_mod, "sense"),
+                      (testbed.sensors, "sense")):
+        monkeypatch.setattr(mod, name, boom)
+    monkeypatch.setitem(api.METHODS, "smack", boom)
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    for f in ("report.html", "report.pdf"):
+        (copy / f).unlink()
+    html_path, pdf_path = build_report(copy)
+    assert html_path == copy / "report.html" and pdf_path == copy / "report.pdf"
+    figs, tables = expected_ids(copy)
+    assert figs | tables <= _ids(html_path.read_text())
+
+
+def test_report_without_manifest_uses_the_files(run_dir, tmp_path):
+    """A run directory without run.json (e.g. files gathered by hand) is read from the files."""
+    from testbed.report.run_report import _table2
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    (copy / "run.json").unlink()
+    rf = load_run(copy)
+    assert sorted(rf.measurements) == [1, 2, 3, 4, 5]
+    assert {k for k in rf.estimates} >= {(n, "smack") for n in range(1, 6)}
+    assert all(e.status == "converged" for (n, m), e in rf.estimates.items() if m == "smack")
+    table, stats = _table2(rf)
+    assert len(table.rows) == sum(len(r) for r in TABLE2_ROWS.values())
+    assert set(stats) >= {(n, "smack") for n in range(1, 6)}
+
+
+def test_missing_truth_is_a_clear_error(tmp_path):
+    from testbed.errors import FlightDataError
+    from testbed.report import main
+
+    with pytest.raises(FlightDataError, match=r"truth\.nc: missing"):
+        build_report(tmp_path)
+    assert main([str(tmp_path)]) == 2
+
+
+# -- HTML ----------------------------------------------------------------------------------
+def test_html_is_self_contained(run_dir):
+    text = (run_dir / "report.html").read_text()
+    # nothing fetched from anywhere: no scripts, stylesheets, frames, or non-data URLs
+    assert not re.search(r"<(script|link|iframe|object|embed)\b", text, re.I)
+    for attr in re.findall(r'\s(?:src|href)="([^"]*)"', text):
+        assert attr.startswith(("data:image/png;base64,", "#")), attr[:80]
+    assert "url(" not in text
+
+
+_CHECK = """<script>
+window.__errors = [];
+window.addEventListener('error', function (e) {
+  window.__errors.push(e.message ? String(e.message) : 'resource failed: ' + (e.target && e.target.tagName));
+}, true);
+(function () { var orig = console.error; console.error = function () {
+  window.__errors.push(Array.prototype.join.call(arguments, ' ')); orig.apply(console, arguments); }; })();
+window.addEventListener('load', function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var tables = Array.prototype.slice.call(document.querySelectorAll('table'));
+  var r = {images: imgs.length,
+           decoded: imgs.filter(function (i) { return i.complete && i.naturalWidth > 0; }).length,
+           shown: imgs.filter(function (i) { var b = i.getBoundingClientRect(); return b.width > 300 && b.height > 100; }).length,
+           tables: tables.length,
+           table_rows: tables.map(function (t) { return t.rows.length; }),
+           figure_ids: imgs.map(function (i) { return i.parentElement.id; }),
+           table_ids: tables.map(function (t) { return t.id; }),
+           errors: window.__errors};
+  document.body.setAttribute('data-check', JSON.stringify(r));
+});
+</script>"""
+
+
+def _chromium(args, tmp_path, timeout=120):
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           "--disable-dev-shm-usage", "--host-resolver-rules=MAP * ~NOTFOUND",  # offline: no name resolves
+           f"--user-data-dir={tmp_path / 'chromium-profile'}", "--enable-logging=stderr", "--v=0",
+           "--window-size=1000,1400", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+@needs_chromium
+def test_html_renders_in_chromium_with_every_figure_and_table(run_dir, tmp_path):
+    page = tmp_path / "checked.html"
+    page.write_text((run_dir / "report.html").read_text().replace("<head>", "<head>" + _CHECK, 1))
+    res = _chromium(["--virtual-time-budget=10000", "--dump-dom", page.as_uri()], tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    m = re.search(r'data-check="([^"]*)"', res.stdout)
+    assert m, "the page's load handler did not run: " + res.stderr[-2000:]
+    r = json.loads(htmllib.unescape(m.group(1)))
+    assert r["errors"] == []
+    # JavaScript errors would also appear in Chromium's log as "Uncaught ..." console lines
+    assert not [ln for ln in res.stderr.splitlines() if "CONSOLE" in ln and "Uncaught" in ln]
+    figs, tables = expected_ids(run_dir)
+    assert figs <= set(r["figure_ids"]) and tables <= set(r["table_ids"])
+    assert r["images"] == r["decoded"] == r["shown"] == len(r["figure_ids"])  # every figure decoded, laid out
+    assert all(n >= 2 for n in r["table_rows"])  # a header and at least one row each
+
+
+@needs_chromium
+def test_html_screenshot_is_not_blank(run_dir, tmp_path):
+    shot = tmp_path / "shot.png"
+    res = _chromium([f"--screenshot={shot}", (run_dir / "report.html").as_uri()], tmp_path)
+    assert res.returncode == 0 and shot.is_file(), res.stderr[-2000:]
+    img = mpimg.imread(shot)
+    assert img.shape[0] >= 1000 and img[..., :3].std() > 0.05
+
+
+# -- PDF -----------------------------------------------------------------------------------
+def _pages(pdf: Path, out: Path) -> list[np.ndarray]:
+    out.mkdir()
+    subprocess.run([PDFTOPPM, "-r", "50", "-png", str(pdf), str(out / "page")], check=True, timeout=120)
+    return [mpimg.imread(p) for p in sorted(out.glob("page-*.png"))]
+
+
+def _pdf_text(pdf: Path, first: int | None = None, last: int | None = None) -> str:
+    args = [PDFTOTEXT, "-layout"] + (["-f", str(first)] if first else []) + (["-l", str(last)] if last else [])
+    return subprocess.run(args + [str(pdf), "-"], check=True, capture_output=True, text=True, timeout=60).stdout
+
+
+@needs_poppler
+def test_pdf_pages_are_a4_and_not_blank(run_dir, tmp_path):
+    pages = _pages(run_dir / "report.pdf", tmp_path / "png")
+    assert len(pages) >= 8  # summary, maneuver, five examples, provenance: one page at least each
+    for k, img in enumerate(pages, 1):
+        h, w = img.shape[:2]
+        assert abs(h / w - 297 / 210) < 0.01, f"page {k} is not A4 portrait"
+        # a blank white page has std 0; a page with only its number has < 0.01
+        assert img[..., :3].std() > 0.03, f"page {k} is blank"
+
+
+@needs_poppler
+def test_pdf_has_the_same_sections_and_tables(run_dir):
+    text = _pdf_text(run_dir / "report.pdf")
+    for needle in ["Summary", "The maneuver", "Table 2: estimation errors", "Provenance", "Software versions",
+                   "Sensor settings, example 3"] + [f"Example {n}" for n in range(1, 6)]:
+        assert needle in text, needle
+    html = (run_dir / "report.html").read_text()
+    # every figure caption of the HTML is in the PDF (text is wrapped differently: compare word runs)
+    for cap in re.findall(r"<figcaption>(.*?)</figcaption>", html):
+        words = htmllib.unescape(cap).split()[:4]
+        assert re.search(r"\s+".join(map(re.escape, words)), text), words
+
+
+@needs_poppler
+def test_nonconverged_run_says_so_on_the_first_page(nonconverged_dir):
+    man = json.loads((nonconverged_dir / "run.json").read_text())
+    assert man["estimates"]["example3_smack"]["status"] == "not converged"
+    assert pipeline.run_status(nonconverged_dir) == 1
+    html = (nonconverged_dir / "report.html").read_text()
+    first_section = html.split('<section id="maneuver"')[0]
+    assert re.search(r'class="banner error" role="alert">Example 3, SMACK: the estimate DID NOT CONVERGE',
+                     first_section)
+    page1 = _pdf_text(nonconverged_dir / "report.pdf", 1, 1)
+    assert "DID NOT CONVERGE" in page1 and "Example 3, SMACK" in page1
+    # ... and a converged run carries no such banner
+    # (the module's full run: every SMACK estimate converged)
+
+
+def test_converged_run_has_no_failure_banner(run_dir):
+    html = (run_dir / "report.html").read_text()
+    assert 'class="banner error"' not in html
+    assert "Every available estimate converged." in html
+
+
+def test_unavailable_and_failing_methods_are_recorded(truth, tmp_path, monkeypatch):
+    def broken(problem, x0, d):
+        raise ZeroDivisionError("synthetic estimator bug")
+
+    monkeypatch.setitem(api.METHODS, "broken", broken)
+    out = pipeline.run_pipeline(truth=truth, out_dir=tmp_path / "r", examples=(3,),
+                                methods=("smack", "no-such-method", "broken"), progress=False)
+    est = json.loads((out / "run.json").read_text())["estimates"]
+    assert est["example3_no-such-method"]["status"] == "unavailable"
+    assert est["example3_broken"]["status"] == "error"
+    assert "ZeroDivisionError: synthetic estimator bug" in est["example3_broken"]["message"]
+    assert not pipeline.estimate_path(out, 3, "broken").exists()
+    html = (out / "report.html").read_text()
+    assert "Example 3, broken: the estimate FAILED" in html
+    assert "Method no-such-method was not available" in html
+
+
+# -- figures -------------------------------------------------------------------------------
+def _figures(run_dir):
+    rf = load_run(run_dir)
+    t = rf.truth
+    yield "track", F.fig_ground_track(t)
+    yield "flight", F.fig_flight_histories(t)
+    yield "wind", F.fig_wind(t)
+    for n in (1, 5):
+        ests = rf.available(n)
+        yield f"ex{n}", F.fig_example_histories(t, ests, TABLE2_ROWS[n][:3], f"Example {n}")
+        ch = [v[9:] for v in next(iter(ests.values())).data_vars if v.startswith("residual_")]
+        yield f"resid{n}", F.fig_residuals(ests, ch)
+        yield f"cost{n}", F.fig_cost(ests)
+
+
+def test_figures_are_readable_at_a4_width(run_dir):
+    import matplotlib.pyplot as plt
+
+    for name, fig in _figures(run_dir):
+        try:
+            w, h = fig.get_size_inches()
+            assert w <= 7.0 + 1e-9 and h <= 10.0, name  # fits the A4 text block
+            assert F.text_overlaps(fig) == [], name
+            fb = fig.bbox
+            for ax in fig.axes:
+                if not ax.get_visible():
+                    continue
+                assert "[" in ax.get_ylabel() or name == "track" and "km" in ax.get_ylabel(), (name, ax.get_ylabel())
+                if ax.xaxis.get_tick_params().get("labelbottom", True):  # shared x: labelled where ticks show
+                    assert "[" in ax.get_xlabel() or ax.get_xlabel() == "iteration", (name, ax.get_xlabel())
+                bb = ax.get_tightbbox(fig.canvas.get_renderer())
+                assert fb.x0 - 1 <= bb.x0 and bb.x1 <= fb.x1 + 1 and fb.y0 - 1 <= bb.y0 and bb.y1 <= fb.y1 + 1, name
+            if name.startswith(("ex", "resid", "cost")):
+                assert any(ax.get_legend() for ax in fig.axes) or fig.legends, name
+        finally:
+            plt.close(fig)
+
+
+def test_text_overlaps_detects_overlap():
+    """The overlap check itself: two labels at the same place overlap, apart they do not."""
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(4, 3))
+    fig.text(0.5, 0.5, "first label")
+    fig.text(0.52, 0.5, "second label")
+    fig.text(0.1, 0.1, "far away")
+    try:
+        assert F.text_overlaps(fig) == [("first label", "second label")]
+    finally:
+        plt.close(fig)
+
+
+# -- comparisons -------------------------------------------------------------------------------
+def test_differs_rule():
+    ref = (0.0, 1.0)
+    assert not differs((0.9, 1.0), ref)  # mean within the reference's deviation
+    assert differs((1.1, 1.0), ref)  # mean beyond it
+    assert not differs((0.0, 0.5), ref) and not differs((0.0, 2.0), ref)  # factor-2 band, inclusive
+    assert differs((0.0, 0.49), ref) and differs((0.0, 2.01), ref)
+    assert differs((np.nan, 1.0), ref)

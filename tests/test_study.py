@@ -1,0 +1,264 @@
+"""Study files, grid expansion, chunk store and report tables (no dask cluster, no JSBSim)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from testbed.config import ConfigError
+from testbed.sensors import load_suite
+from testbed.study import store
+from testbed.study.engine import _contiguous_batches, pending_tasks
+from testbed.study.report import sensitivity_rows, sensitivity_markdown, write_sweep_report, is_sweep
+from testbed.study.spec import apply_settings, expand, load_study, parse_study
+from testbed.study.tasks import TruthRef, score_estimate
+from testbed.synthetic import kinematic_truth
+from testbed.units import KNOT
+
+ROOT = Path(__file__).resolve().parents[1]
+
+STUDY = """
+name = "t"
+examples = [1]
+methods = ["smack"]
+seeds = 3
+
+[[axis]]
+name = "radar_rate"
+channels = ["range", "bearing"]
+field = "rate"
+values = [1.0, 0.1]
+
+[[axis]]
+name = "noise_scale"
+channels = "all"
+field = "sigma"
+mode = "scale"
+values = [1.0, 2.0, 4.0]
+
+[[axis]]
+name = "alpha_bias"
+channels = ["alpha"]
+field = "bias"
+units = "deg"
+values = [0.0, 0.5]
+"""
+
+
+def study(text=STUDY, source="t.toml"):
+    return parse_study(tomllib.loads(text), text=text, source=source)
+
+
+def points(s):
+    return expand(s, {m: "truthkey" for m in s.maneuvers})
+
+
+def test_dims_and_grid_size():
+    s = study()
+    assert s.dims == ("maneuver", "radar_rate", "noise_scale", "alpha_bias", "example", "method", "seed")
+    pts = points(s)
+    assert len(pts) == 1 * 2 * 3 * 2 * 1
+    assert len({p.key for p in pts}) == len(pts)  # every point has its own content key
+    assert pts[0].index == (0, 0, 0, 0, 0) and pts[-1].index == (0, 1, 2, 1, 0)
+
+
+def test_settings_are_applied_in_si():
+    s = study()
+    base = load_suite("example1")
+    suite = apply_settings(base, s, {"radar_rate": 0.1, "noise_scale": 2.0, "alpha_bias": 0.5})
+    assert suite.channel("range").rate == 0.1 and suite.channel("bearing").rate == 0.1
+    assert suite.channel("h").rate == 1.0  # not on the axis
+    for ch in base.channels:  # noise scale: every channel's sigma doubled
+        assert suite.channel(ch.name).sigma == pytest.approx(2.0 * ch.sigma, rel=1e-15)
+    # 0.5 deg = 0.5 * pi / 180 rad, written by hand
+    assert suite.channel("alpha").bias == pytest.approx(0.5 * math.pi / 180.0, rel=1e-15)
+    assert base.channel("alpha").bias == 0.0  # the base suite is untouched
+
+
+def test_measurement_set_axis_switches_channels_off():
+    s = study("""
+seeds = 1
+[[axis]]
+name = "mset"
+[axis.sets]
+full = []
+no_radar = ["range", "bearing"]
+""")
+    base = load_suite("example1")
+    full, no_radar = (p.suite for p in points(s))
+    assert full.names == base.names
+    assert no_radar.names == tuple(n for n in base.names if n not in ("range", "bearing"))
+
+
+def test_point_key_follows_content():
+    a = points(study())
+    b = points(study(STUDY.replace("[1.0, 2.0, 4.0]", "[1.0, 2.0, 3.0]")))
+    # points with noise 1 and 2 are the same content; noise 4 -> 3 changes the key
+    same = {p.key for p in a} & {p.key for p in b}
+    assert len(same) == 2 * 2 * 2
+    c = expand(study(), {"rising_turn_180": "othertruth"})
+    assert not ({p.key for p in a} & {p.key for p in c})
+
+
+@pytest.mark.parametrize("text, key, words", [
+    ("seeds = 2\ncolour = 1", "colour", "unknown key"),
+    ("examples = [1]", "seeds", "missing"),
+    ("seeds = 2\nexamples = [7]", "examples[0]", "1..5"),
+    ("seeds = 2\nmethods = ['kalman']", "methods[0]", "smack"),
+    ("seeds = 2\n[[axis]]\nname = 'seed'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]", "axis[0].name", "reserved"),
+    ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'colour'\nvalues = [1]", "axis[0].field", "expected one of"),
+    ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'rate'\nvalues = [1, 1]", "axis[0].values", "distinct"),
+    ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'rate'\nmode='scale'\nunits='deg'\nvalues = [1]", "axis[0].units", "factor"),
+    ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['rnge']\nfield = 'rate'\nvalues = [1]", "axis[0].channels[0]", "flight-data contract"),
+])
+def test_bad_study_names_file_and_key(text, key, words):
+    with pytest.raises(ConfigError) as e:
+        study(text, source="bad.toml")
+    assert e.value.source == "bad.toml" and e.value.key == key and words in e.value.problem
+
+
+def test_refused_settings_name_the_axis():
+    # p, q, r are not in example 1's suite
+    s = study("seeds = 1\n[[axis]]\nname = 'x'\nchannels = ['p']\nfield = 'sigma'\nvalues = [1]")
+    with pytest.raises(ConfigError, match=r"axis\[0\]\.channels: channel 'p' is not in the sensors"):
+        points(s)
+    # a phase of 0.5 s is refused at 4 Hz (phase must stay below the 0.25 s period)
+    text = "seeds = 1\nsensors = 'PHASED'\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'rate'\nvalues = [1, 4]"
+    s = study(text)
+    base = load_suite("example1")
+    phased = dataclasses.replace(base, channels=tuple(dataclasses.replace(c, phase=0.5) if c.name == "range"
+                                                      else c for c in base.channels))
+    with pytest.raises(ConfigError, match=r"axis\[0\]\.values: x = 4 is refused for channel 'range'"):
+        apply_settings(phased, s, {"x": 4.0})
+
+
+def test_shipped_studies_parse_and_expand():
+    for path in sorted((ROOT / "studies").glob("*.toml")):
+        s = load_study(path)
+        assert s.axes and s.seeds >= 1
+        assert len(points(s)) == math.prod(len(a.values) for a in s.axes) * len(s.examples) * len(s.maneuvers)
+
+
+def test_contiguous_batches_and_pending():
+    assert _contiguous_batches([0, 1, 2, 3, 4], 2) == [[0, 1], [2, 3], [4]]
+    assert _contiguous_batches([0, 1, 3, 4, 5], 5) == [[0, 1], [3, 4, 5]]
+    s = study()
+    pts = points(s)
+    ref = TruthRef("rising_turn_180", "file", "truthkey", "/nonexistent")
+    truths = {"rising_turn_180": ref}
+    done = {(pts[0].key, "smack"): {0, 1, 2}, (pts[1].key, "smack"): {1}}
+    tasks = pending_tasks(s, pts, truths, done, ["smack"], 2)
+    assert not any(t.point_key == pts[0].key for t in tasks)
+    assert [t.seeds for t in tasks if t.point_key == pts[1].key] == [(0,), (2,)]
+    assert sum(len(t.seeds) for t in tasks) == 3 * len(pts) - 3 - 1
+
+
+def test_chunk_names_round_trip():
+    name = store.chunk_name("abc123", "ekf-rts", [4, 5, 6])
+    assert name == "abc123.ekf-rts.s4-6.nc"
+    assert store.parse_chunk_name(name) == ("abc123", "ekf-rts", range(4, 7))
+    assert store.parse_chunk_name(".abc123.smack.s0-1.nc.x.tmp") is None  # a temporary file is not done
+    with pytest.raises(ValueError):
+        store.chunk_name("abc", "smack", [0, 2])
+
+
+def test_score_estimate_hand_values():
+    truth = kinematic_truth(duration=180.0, rate=2.0)
+    est = truth.copy(deep=True)
+    est["tas"] = est["tas"] + 2.0 * KNOT  # a constant 2 kt error
+    est["alpha_bias"] = xr.DataArray(0.01)
+    est["alpha_bias_sigma"] = xr.DataArray(0.001)
+    meas = xr.Dataset({"alpha": ("time", np.zeros(truth.sizes["time"]), {"sensor_bias": 0.008})})
+    values, units = score_estimate(est, meas, truth, ("tas", "phi"))
+    assert values["tas_error_mean"] == pytest.approx(2.0, rel=1e-12) and units["tas_error_mean"] == "kt"
+    assert values["tas_error_dev"] == pytest.approx(0.0, abs=1e-9)
+    assert values["tas_error_max"] == pytest.approx(2.0, rel=1e-12)
+    assert values["phi_error_max"] == pytest.approx(0.0, abs=1e-12)
+    # 0.002 rad = 0.002 * 180 / pi deg
+    assert values["alpha_bias_error"] == pytest.approx(0.002 * 180.0 / math.pi, rel=1e-9)
+    assert values["alpha_bias_true"] == pytest.approx(0.008 * 180.0 / math.pi, rel=1e-12)
+    assert values["alpha_bias_sigma"] == pytest.approx(0.001 * 180.0 / math.pi, rel=1e-12)
+
+
+def _fake_record(seeds, scale):
+    n = len(seeds)
+    return {"seed": list(seeds), "status": [1] * n, "iterations": [4] * n, "wall_time_s": [0.1] * n,
+            "message": ["ok"] * n, "values": {"wind_speed_error_dev": [scale * (1 + 0.01 * s) for s in seeds]},
+            "units": {"wind_speed_error_dev": "kt"}}
+
+
+def test_combine_places_chunks_and_marks_missing(tmp_path):
+    s = study()
+    pts = points(s)
+    for p in pts[:-1]:  # the last point is missing entirely
+        store.write_chunk(tmp_path, store.chunk_dataset(_fake_record([0, 1], p.index[2] + 1), p, "smack", "t"))
+    store.write_chunk(tmp_path, store.chunk_dataset(_fake_record([2], 7.0), pts[0], "smack", "t"))
+    ds = store.combine(s, pts, tmp_path)
+    assert ds.attrs["estimates_total"] == len(pts) * 3
+    assert ds.attrs["estimates_done"] == (len(pts) - 1) * 2 + 1 and ds.attrs["complete"] == 0
+    v = ds["wind_speed_error_dev"].isel(maneuver=0, example=0, method=0)
+    assert float(v.isel(radar_rate=1, noise_scale=2, alpha_bias=0, seed=1)) == pytest.approx(3 * 1.01)
+    assert float(v.isel(radar_rate=0, noise_scale=0, alpha_bias=0, seed=2)) == pytest.approx(7.0 * 1.02)
+    assert np.isnan(v.isel(radar_rate=1, noise_scale=2, alpha_bias=1).values).all()
+    assert (ds["status"].isel(radar_rate=1, noise_scale=2, alpha_bias=1) == store.STATUS_NOT_RUN).all()
+    assert (ds["status"].isel(radar_rate=0, noise_scale=0, alpha_bias=0) == 1).all()
+    store.write_result(ds, tmp_path)
+    assert is_sweep(tmp_path) and not is_sweep(tmp_path / "chunks")
+
+
+def _synthetic_result(tmp_path):
+    """A result where the wind error dev is exactly 0.3 * noise_scale (no radar-rate effect)."""
+    s = study(STUDY.replace('methods = ["smack"]', 'methods = ["smack", "ekf-rts"]'))
+    pts = points(s)
+    for p in pts:
+        noise = s.axes[1].values[p.index[2]]
+        for m, extra in (("smack", 1.0), ("ekf-rts", 1.5)):
+            rec = _fake_record([0, 1, 2], 0.0)
+            rec["values"] = {"wind_speed_error_dev": [0.3 * noise * extra] * 3}
+            store.write_chunk(tmp_path, store.chunk_dataset(rec, p, m, "t"))
+    return store.combine(s, pts, tmp_path)
+
+
+def test_sensitivity_table_hand_values(tmp_path):
+    ds = _synthetic_result(tmp_path)
+    rows = {(r["axis"], r["method"]): r for r in sensitivity_rows(ds) if r["quantity"] == "wind_speed_error_dev"}
+    noise = rows[("noise_scale", "smack")]
+    # error = 0.3 x scale: from 0.3 at x1 to 1.2 at x4, ratio 4, log-log slope exactly 1
+    assert noise["error_first"] == pytest.approx(0.3) and noise["error_last"] == pytest.approx(1.2)
+    assert noise["ratio"] == pytest.approx(4.0) and noise["loglog_slope"] == pytest.approx(1.0)
+    rate = rows[("radar_rate", "ekf-rts")]
+    # radar rate changes nothing here: ratio 1, slope 0; the level is the mean over noise
+    # scales (1, 2, 4) of 0.45 x scale = 0.45 * 7 / 3
+    assert rate["ratio"] == pytest.approx(1.0) and rate["loglog_slope"] == pytest.approx(0.0, abs=1e-12)
+    assert rate["error_first"] == pytest.approx(0.45 * 7 / 3)
+    assert "| noise_scale |" in sensitivity_markdown(list(rows.values()))
+
+
+def test_report_pages_written(tmp_path):
+    ds = _synthetic_result(tmp_path / "sweep")
+    pages = write_sweep_report(ds, tmp_path / "report")
+    names = sorted(p.name for p in pages.figures)
+    assert names == ["sweep_t_alpha_bias.png", "sweep_t_methods.png", "sweep_t_noise_scale.png",
+                     "sweep_t_radar_rate.png"]
+    assert all(p.stat().st_size > 10_000 for p in pages.figures)
+    text = pages.markdown.read_text()
+    assert "## Sensitivity" in text and "sweep_t_methods.png" in text
+
+
+def test_cli_parser_and_bad_study(tmp_path):
+    from testbed.study.cli import add_parser, run
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("seeds = 0\n")
+    args = parser.parse_args(["sweep", str(bad), "-o", str(tmp_path / "out"), "--seeds", "2"])
+    assert args.run is run and args.seeds == 2 and args.scheduler is None
+    with pytest.raises(ConfigError, match=r"bad.toml: seeds: expected a positive value"):
+        run(args)
