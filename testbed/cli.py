@@ -3,6 +3,8 @@
     testbed fly [MANEUVER] -o truth.nc              JSBSim flies a maneuver, truth per the contract
     testbed sense truth.nc --sensors S -o meas.nc   measurement records from truth
     testbed estimate meas.nc --example N -o est.nc  the SMACK smoother (or --method ekf-rts)
+    testbed run [MANEUVER] [-o reports/NAME]        fly, sense the five examples, estimate, report
+    testbed report RUN_DIR                          rebuild a run's (or a sweep's) report from its files
     testbed sweep STUDY.toml -o sweeps/NAME         a sensor-error study on dask.distributed
 """
 from __future__ import annotations
@@ -51,10 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
     from testbed.estimation.api import add_parser as add_estimate
     from testbed.sensors.sense import add_parser as add_sense
 
+    from testbed.pipeline import add_parser as add_run
+    from testbed.report import add_parser as add_report
     from testbed.study.cli import add_parser as add_sweep
 
     add_sense(sub)
     add_estimate(sub)
+    add_run(sub)
+    add_report(sub)
     add_sweep(sub)
     return parser
 

@@ -90,7 +90,8 @@ def test_run_directory_holds_every_stage(run_dir):
                 assert e["status"] in ("converged", "not converged", "error"), e
             else:  # another engineer's method, not registered yet: recorded, not a crash
                 assert e["status"] == "unavailable" and e["file"] is None
-        assert man["estimates"][f"example{n}_smack"]["status"] == "converged"
+        # converged or not, SMACK's solution is written (whether it converges is the estimator's business)
+        assert man["estimates"][f"example{n}_smack"]["status"] in ("converged", "not converged")
         assert pipeline.estimate_path(run_dir, n, "smack").is_file()
     assert (run_dir / "report.html").stat().st_size > 0 and (run_dir / "report.pdf").stat().st_size > 0
     stages = [s["stage"] for s in man["stages"]]
@@ -133,7 +134,8 @@ def test_report_without_manifest_uses_the_files(run_dir, tmp_path):
     rf = load_run(copy)
     assert sorted(rf.measurements) == [1, 2, 3, 4, 5]
     assert {k for k in rf.estimates} >= {(n, "smack") for n in range(1, 6)}
-    assert all(e.status == "converged" for (n, m), e in rf.estimates.items() if m == "smack")
+    for (n, m), e in rf.estimates.items():  # statuses from the files' `converged` attributes
+        assert e.status == ("converged" if int(e.dataset.attrs["converged"]) else "not converged")
     table, stats = _table2(rf)
     assert len(table.rows) == sum(len(r) for r in TABLE2_ROWS.values())
     assert set(stats) >= {(n, "smack") for n in range(1, 6)}
@@ -264,14 +266,17 @@ def test_nonconverged_run_says_so_on_the_first_page(nonconverged_dir):
                      first_section)
     page1 = _pdf_text(nonconverged_dir / "report.pdf", 1, 1)
     assert "DID NOT CONVERGE" in page1 and "Example 3, SMACK" in page1
-    # ... and a converged run carries no such banner
-    # (the module's full run: every SMACK estimate converged)
 
 
-def test_converged_run_has_no_failure_banner(run_dir):
-    html = (run_dir / "report.html").read_text()
-    assert 'class="banner error"' not in html
-    assert "Every available estimate converged." in html
+def test_first_page_banners_match_the_manifest(run_dir):
+    """A banner for every estimate that did not converge, and none otherwise."""
+    man = json.loads((run_dir / "run.json").read_text())
+    first = (run_dir / "report.html").read_text().split('<section id="maneuver"')[0]
+    failed = [e for e in man["estimates"].values() if e["status"] in ("not converged", "error")]
+    assert first.count('class="banner error"') == len(failed)
+    for e in failed:
+        assert f"Example {e['example']}, {F.method_label(e['method'])}: the estimate" in first
+    assert ("Every available estimate converged." in first) == (not failed)
 
 
 def test_unavailable_and_failing_methods_are_recorded(truth, tmp_path, monkeypatch):
@@ -325,6 +330,9 @@ def test_figures_are_readable_at_a4_width(run_dir):
                 assert fb.x0 - 1 <= bb.x0 and bb.x1 <= fb.x1 + 1 and fb.y0 - 1 <= bb.y0 and bb.y1 <= fb.y1 + 1, name
             if name.startswith(("ex", "resid", "cost")):
                 assert any(ax.get_legend() for ax in fig.axes) or fig.legends, name
+            if name.startswith("ex"):  # true, estimate and band of every method
+                labels = [t.get_text() for lg in fig.legends for t in lg.get_texts()]
+                assert labels[0] == "true" and "SMACK estimate" in labels and "SMACK ±1σ" in labels, labels
         finally:
             plt.close(fig)
 

@@ -50,7 +50,9 @@ def example_config(n: int, *, attitude: str = "euler", method: str = "smack",
     estimated = tuple(c for g, use in row.items() if use == "estimated" for c in GROUPS[g])
     extra = {}
     if n == 2:
-        extra = dict(bias=("alpha", "beta"), scale_factor=("tas",))
+        # heading is seen only through the wind's variation: the iteration follows a long,
+        # flat valley (curvilinear line search, smack.solve) and needs more iterations
+        extra = dict(bias=("alpha", "beta"), scale_factor=("tas",), max_iterations=150)
     return EstimationConfig(fit=fit, known_inputs=known, forcing=dict(forcing or DEFAULT_FORCING),
                             attitude=attitude, method=method, example=n, estimated=estimated,
                             source=f"--example {n}", **extra)

@@ -233,6 +233,63 @@ class Problem:
         H = H * (self.mask[sl] / self.sigma)[:, :, None]
         return Linearization(r=r, H=H)
 
+    # -- curvilinear update --------------------------------------------------------------
+    @property
+    def has_heading_retraction(self) -> bool:
+        """Whether :meth:`retract` acts: heading and horizontal velocity are states, and no
+        position or heading channel pins them (the inertial velocity is then seen only as
+        the air data rotated by the attitude, plus the wind)."""
+        names = set(self.names)
+        return ({"psi", "north_dot", "east_dot", "north_ddot", "east_ddot"} <= names and "north" not in names
+                and "psi" not in self.channels)
+
+    def retract(self, X, Xc) -> np.ndarray:
+        """A candidate state history ``Xc`` near the nominal ``X``, bent along the heading.
+
+        A Gauss-Newton step changes the heading by ``dpsi`` and the horizontal velocity by
+        ``dv`` to first order; the true valley of J' rotates the air-relative horizontal
+        velocity (and the acceleration) by ``dpsi``, whose second-order length change the
+        straight step leaves as a large airspeed residual (so step halving crawls along the
+        valley). The retraction keeps the step's first-order part and replaces the
+        rotation's linear part by the rotation::
+
+            va' = R(dpsi) va + (dva - dpsi J va),   J va = [-va_e, va_n]
+
+        It agrees with ``Xc`` to first order in the step, so the iteration's direction and
+        its fixed points are unchanged; only the path of the line search bends.
+        """
+        if not self.has_heading_retraction:
+            return Xc
+        ix = {s: i for i, s in enumerate(self.names)}
+        out = Xc.copy()
+        dpsi = Xc[:, ix["psi"]] - X[:, ix["psi"]]
+        c, s = np.cos(dpsi), np.sin(dpsi)
+        if self.model.has("wind_n"):
+            w0 = X[:, [ix["wind_n"], ix["wind_e"]]]
+            wc = Xc[:, [ix["wind_n"], ix["wind_e"]]]
+        else:
+            w0 = wc = self.wind_input[:, :2]
+        for (i_n, i_e), (b0, bc) in (((ix["north_dot"], ix["east_dot"]), (w0, wc)),
+                                     ((ix["north_ddot"], ix["east_ddot"]), (0.0, 0.0))):
+            va = X[:, [i_n, i_e]] - b0
+            dva = Xc[:, [i_n, i_e]] - bc - va
+            rot = np.stack([c * va[:, 0] - s * va[:, 1], s * va[:, 0] + c * va[:, 1]], 1)
+            lin = dpsi[:, None] * np.stack([-va[:, 1], va[:, 0]], 1)
+            new = rot + dva - lin + bc
+            out[:, i_n], out[:, i_e] = new[:, 0], new[:, 1]
+        return out
+
+    def forcing_of(self, X) -> np.ndarray:
+        """The forcing ``d`` (N-1, nd) whose propagation from ``X[0]`` is the history ``X``
+        (constants must be constant in ``X``)."""
+        d = np.empty((self.N - 1, self.nd))
+        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
+        for u_i, u in enumerate(uniq):
+            Phi = self.model.discretize(u)[0]
+            sel = np.nonzero(inv == u_i)[0]
+            d[sel] = (X[sel + 1] - X[sel] @ Phi.T)[:, :self.nd]
+        return d
+
     # -- cost -----------------------------------------------------------------------------
     def propagate(self, x0, d) -> np.ndarray:
         """State history (N, n) of initial state ``x0`` (n,) and forcing ``d`` (N-1, nd)."""

@@ -260,14 +260,30 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         dX, dd = forward_pass(problem, dx0, d, K, kappa, forcing=forcing)
         lam = 1.0
         accepted = False
+        bend = forcing and getattr(problem, "has_heading_retraction", False)
         while lam >= 2.0 ** -20:
             x0n = x0 + lam * dx0
             dn = d + lam * dd
+            if bend:
+                # curvilinear line search along the heading valley (Problem.retract)
+                Xr = problem.retract(X, problem.propagate(x0n, dn))
+                x0n, dn = Xr[0].copy(), problem.forcing_of(Xr)
             Jn = problem.cost(x0n, dn)
             if np.isfinite(Jn) and Jn <= J:
                 accepted = True
                 break
             lam *= 0.5
+        if accepted and bend and lam == 1.0:
+            # Along the heading valley the Gauss-Newton model is more curved than J' (weak
+            # information, large residual curvature): extend the step while J' keeps falling.
+            while lam < 64.0:
+                x0t, dt_ = x0 + 2.0 * lam * dx0, d + 2.0 * lam * dd
+                Xr = problem.retract(X, problem.propagate(x0t, dt_))
+                x0t, dt_ = Xr[0].copy(), problem.forcing_of(Xr)
+                Jt = problem.cost(x0t, dt_)
+                if not (np.isfinite(Jt) and Jt < Jn):
+                    break
+                lam, x0n, dn, Jn = 2.0 * lam, x0t, dt_, Jt
         if not accepted:
             # At the minimum rounding can make every step look uphill.
             if abs(Jn - J) <= 10 * rel_tol * max(J, 1e-300) or lam < 2.0 ** -20:

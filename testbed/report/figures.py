@@ -166,12 +166,13 @@ def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title:
         axe.set_title(f"{chr(97 + letter0 + i)}) {label}: estimate − true")
         for ax in (axv, axe):
             ax.grid(True, alpha=0.3)
-        if i == 0:
-            axv.legend(loc="best", framealpha=0.85)
-            axe.legend(loc="best", framealpha=0.85)
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")
-    fig.suptitle(title, fontsize=9.5)
+    # one legend above the panels, titled with the figure's title: inside an axes it would hide
+    # data of some panel, and a suptitle beside an outside legend is placed under it
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncols=min(len(labels), 5), framealpha=0.9,
+               title=title, title_fontproperties={"size": 9, "weight": "bold"})
     return fig
 
 

@@ -276,13 +276,11 @@ def _param_table(rf: RunFiles, n: int) -> Table | None:
                 mk.append("diff" if np.isfinite(z) and abs(z) > 3 else "")
         rows.append(row)
         marks.append(mk)
-    return Table(header, rows, f"Example {n}: constant instrument errors, applied and estimated", marks,
-                 align="ll",
-                 notes=
-                 "Applied: the truth of the sensor errors recorded in the measurement file (measured = (1 + s) "
-                 "true(t - delay) + bias + noise). Highlighted: the estimate is more than 3σ from the applied "
-                 "value. 'not estimated': an applied error the example's model does not estimate.",
-                 ident=f"params{n}")
+    notes = ("Applied: the truth of the sensor errors recorded in the measurement file (measured = (1 + s) "
+             "true(t - delay) + bias + noise). Highlighted: the estimate is more than 3σ from the applied value. "
+             "'not estimated': an applied error the example's model does not estimate.")
+    return Table(header, rows, f"Example {n}: constant instrument errors, applied and estimated", marks, notes,
+                 ident=f"params{n}", align="ll")
 
 
 def _residual_table(rf: RunFiles, n: int, channels) -> Table:
@@ -311,10 +309,10 @@ def _residual_table(rf: RunFiles, n: int, channels) -> Table:
             mk.append("diff" if np.isfinite(ratio) and not 0.5 <= ratio <= 2.0 else "")
         rows.append(row)
         marks.append(mk)
-    return Table(header, rows, f"Example {n}: residuals (measured minus model) per channel", marks, align="ll",
-                 notes=
-                 "RMS over the samples; RMS/σ near 1 means the fit leaves what the noise explains. Highlighted: "
-                 "RMS/σ outside [0.5, 2].", ident=f"resid{n}")
+    notes = ("RMS over the samples; RMS/σ near 1 means the fit leaves what the noise explains. Highlighted: "
+             "RMS/σ outside [0.5, 2].")
+    return Table(header, rows, f"Example {n}: residuals (measured minus model) per channel", marks, notes,
+                 ident=f"resid{n}", align="ll")
 
 
 def _status_rows(rf: RunFiles):
@@ -346,7 +344,7 @@ def _banners(rf: RunFiles) -> list:
         what = {"not converged": "DID NOT CONVERGE", "error": "FAILED", "missing": "IS MISSING"}[e.status]
         out.append(Banner(f"Example {e.example}, {F.method_label(e.method)}: the estimate {what}"
                           + (f" (after {e.iterations} iterations)" if e.status == "not converged" else "")
-                          + f": {e.message}", "error"))
+                          + f": {_why(e)}", "error"))
     if rf.manifest.get("examples"):
         missing = [n for n in rf.manifest["examples"] if n not in rf.measurements]
         if missing:
@@ -357,6 +355,15 @@ def _banners(rf: RunFiles) -> list:
         out.append(Banner(f"Method {F.method_label(m)} was not available in this installation: {msg}. Its columns "
                           "are empty.", "note"))
     return out
+
+
+def _why(e: EstimateEntry) -> str:
+    """The entry's message without a leading repetition of its status."""
+    msg = str(e.message).strip()
+    for prefix in (e.status + ":", e.status.upper() + ":"):
+        if msg.lower().startswith(prefix.lower()):
+            msg = msg[len(prefix):].strip()
+    return msg
 
 
 def _example_text(n: int, meas, ests: dict) -> str:
@@ -393,7 +400,7 @@ def _example_section(rf: RunFiles, n: int) -> Section:
     for m in rf.methods:
         e = rf.estimates.get((n, m))
         if e is not None and e.status != "converged":
-            sec.blocks.append(Banner(f"{F.method_label(m)}: {e.status}: {e.message}",
+            sec.blocks.append(Banner(f"{F.method_label(m)}: {e.status}: {_why(e)}",
                                      "note" if e.status == "unavailable" else "error"))
     if not ests:
         sec.blocks.append(Paragraph("No estimate of this example to show."))
