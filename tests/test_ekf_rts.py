@@ -14,13 +14,6 @@ from testbed.estimation.measurement import CHANNELS
 from testbed.sensors import load_suite, sense
 from testbed.synthetic import kinematic_truth
 
-if "ekf-rts" not in api.METHODS:  # until api.py registers the method itself
-    def _ekf_rts_method(problem, x0, d, check=None):
-        return ekf_rts.solve(problem, x0, d, max_iterations=problem.config.max_iterations,
-                             rel_tol=problem.config.rel_tol, check=check)
-
-    api.METHODS["ekf-rts"] = _ekf_rts_method
-
 WINDOW = slice(40, 70)  # 30 s at 1 Hz, inside the 180-deg turn (roll-in near 12-24 s)
 
 
@@ -49,7 +42,7 @@ def test_iterated_ekf_rts_reaches_the_smack_minimum(truth, example):
     # example 2 (heading seen only through the known winds) converges slowly in both
     cfg = example_config(example).with_(max_iterations=300)
     rs = estimate(meas, cfg)
-    re = estimate(meas, cfg, method="ekf-rts")
+    re = estimate(meas, cfg, method="iekf-rts")
     assert rs.success and re.success, (rs.message, re.message)
     Js, Je = rs.cost_history[-1], re.cost_history[-1]
     # Both stop when an iteration lowers J' by < 1e-9 J' (rel_tol); a Gauss-Newton iteration
@@ -67,7 +60,7 @@ def test_iterated_ekf_rts_reaches_the_smack_minimum(truth, example):
 
 def test_covariance_equals_the_smack_two_filter_covariance(truth):
     meas = _record(truth, 4)
-    re = estimate(meas, example=4, method="ekf-rts")
+    re = estimate(meas, example=4, method="iekf-rts")
     pb, sol = re.problem, re.solution
     Ps = smack.smoothed_covariance(pb, sol.X)
     # The RTS covariance and SMACK's (Lambda_k + M_k)^-1 are two factorizations of the same
@@ -76,7 +69,7 @@ def test_covariance_equals_the_smack_two_filter_covariance(truth):
     # linearization point (last-but-one vs final iterate, < 1e-6).
     np.testing.assert_allclose(_sigmas(sol.covariance), _sigmas(Ps), rtol=1e-3)
     ds = re.dataset
-    assert ds.attrs["method"] == "ekf-rts" and ds.attrs["converged"] == 1
+    assert ds.attrs["method"] == "iekf-rts" and ds.attrs["converged"] == 1
     assert np.all(np.isfinite(ds["tas_sigma"].values)) and np.all(ds["tas_sigma"].values > 0)
 
 
@@ -89,7 +82,7 @@ def test_covariance_is_honest_over_seeds(truth):
     """
     z = {c: [] for c in ("tas", "alpha", "beta", "theta", "north", "h", "wind_n", "wind_e", "wind_d")}
     for seed in range(8):
-        res = estimate(_record(truth, 1, seed=seed), example=1, method="ekf-rts")
+        res = estimate(_record(truth, 1, seed=seed), example=1, method="iekf-rts")
         assert res.success, res.message
         ds = res.dataset
         tr = truth.interp(time=ds.time)
@@ -117,9 +110,11 @@ def test_linear_measurements_single_pass_is_the_exact_minimizer(truth):
     one = ekf_rts.solve(pb, x0, d, max_iterations=1)
     it = ekf_rts.solve(pb, x0, d, rel_tol=1e-12)
     J = sm.cost_history[-1]
-    # the only approximation of the single pass is the diffuse pseudo-prior of 1/(10 s)^2:
-    # its pull on x0 costs O((sigma0_data / (10 s))^2) of J', well below 1e-6 here
-    assert 0 <= one.cost_history[-1] - J <= 1e-6 * J
+    # the only approximation of the single pass is the diffuse pseudo-prior 1/(10 s)^2: it
+    # pulls x0 by ~(sigma_data / (10 s))^2 of its offset from the guess; for the acceleration
+    # states (s = 1 m s-2 floor, sigma_data ~0.1) that is ~1e-4, costing ~1e-6..1e-5 of J'
+    # (measured 3e-6); 1e-4 bounds it, and the iterated pass removes it (next asserts)
+    assert 0 <= one.cost_history[-1] - J <= 1e-4 * J
     assert it.converged and it.iterations <= 4
     assert abs(it.cost_history[-1] - J) <= 1e-10 * J
     # the smoothed states equal the least-squares states (Gauss-Markov), per posterior sigma
@@ -138,7 +133,7 @@ def test_missing_samples_are_skipped_per_channel(truth):
         v = meas[c].values.copy()
         v[rng.random(v.size) < 0.3] = np.nan  # random dropouts on one channel at a time
         meas[c] = (meas[c].dims, v, meas[c].attrs)
-    re = estimate(meas, example=4, method="ekf-rts")
+    re = estimate(meas, example=4, method="iekf-rts")
     rs = estimate(meas, example=4)
     assert re.success, re.message
     assert abs(re.cost_history[-1] - rs.cost_history[-1]) <= 1e-7 * rs.cost_history[-1]
@@ -182,7 +177,7 @@ def test_noiseless_record_returns_the_truth(truth):
     ds = truth[chans].isel(time=slice(0, None, 20))
     for c in chans[:9]:
         ds[c].attrs["sigma"] = 1e-3 if CHANNELS[c] == "angle" else 0.05
-    res = estimate(ds, example=4, method="ekf-rts")
+    res = estimate(ds, example=4, method="iekf-rts")
     assert res.success, res.message
     e = res.dataset
     tr = truth.interp(time=e.time)
@@ -200,3 +195,17 @@ def test_euler_singularity_check_stops_the_iteration(truth):
     x0, d, _ = initial_guess(pb)
     sol = ekf_rts.solve(pb, x0, d, check=lambda X: "not converged: test check")
     assert not sol.converged and sol.message == "not converged: test check" and sol.iterations == 1
+
+
+@pytest.mark.parametrize("example", [1, 4, 5])
+def test_single_pass_method_is_the_papers_alternative(truth, example):
+    """``--method ekf-rts`` is one classical EKF pass and its RTS smoother: it completes,
+    and its J' can only be at or above SMACK's minimum of the same cost."""
+    meas = _record(truth, example)
+    rs = estimate(meas, example=example)
+    re = estimate(meas, example=example, method="ekf-rts")
+    assert re.success, re.message
+    assert re.iterations == 1 and "one EKF-RTS pass" in re.message
+    assert re.dataset.attrs["method"] == "ekf-rts"
+    # SMACK stops within rel_tol 1e-9 of its minimum; the pass cannot go below that
+    assert re.cost_history[-1] >= rs.cost_history[-1] * (1 - 1e-8)

@@ -237,6 +237,24 @@ def test_converged_cost_equals_generic_least_squares_minimum(truth):
     np.testing.assert_allclose(np.sqrt(np.diag(P[0])), np.sqrt(np.diag(Hinv)), rtol=2e-3)
 
 
+def test_chunked_passes_equal_the_single_block(meas1, monkeypatch):
+    """Checkpointed backward/forward passes and covariance (memory O(CHUNK)) give the same
+    iteration and covariances as one block: same arithmetic, regrouped."""
+    pb = build_problem(meas1, example_config(1))
+    x0, d, _ = initial_guess(pb)
+    one = smack.solve(pb, x0, d)
+    P1 = smack.smoothed_covariance(pb, one.X)
+    monkeypatch.setattr(smack, "CHUNK", 16)   # 181 samples: 12 chunks, a short last one
+    many = smack.solve(pb, x0, d)
+    Pm = smack.smoothed_covariance(pb, one.X)
+    assert one.iterations == many.iterations
+    np.testing.assert_allclose(many.cost_history, one.cost_history, rtol=1e-10)
+    scale = np.abs(one.X).max(axis=0) + 1e-12
+    np.testing.assert_allclose(many.X / scale, one.X / scale, rtol=0, atol=1e-8)
+    sd1, sdm = np.sqrt(np.einsum("kii->ki", P1)), np.sqrt(np.einsum("kii->ki", Pm))
+    np.testing.assert_allclose(sdm, sd1, rtol=1e-8)
+
+
 def test_no_forcing_special_case_runs_same_code(truth):
     chans = ["phi", "theta", "psi", "range", "bearing", "h"]
     ds = _noiseless(truth, chans + ["wind_n", "wind_e", "wind_d"]).isel(time=slice(0, 30))
@@ -280,6 +298,7 @@ def test_check_names_the_weak_directions(truth):
     m = sense(truth, load_suite("example2"), seed=1)
     rep = estimate(m, example=2, check_only=True)
     assert "north, east, h" in rep.message and "psi" in rep.message and "alpha_bias" in rep.message
+    assert "heading (psi): 1-sigma" in rep.message and "VARIATION" in rep.message
 
 
 def load_config_text(tmp_path, text):

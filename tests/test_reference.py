@@ -61,7 +61,8 @@ def test_analytic_jacobian_matches_finite_differences(truth):
     assert rs.jacobian_check(u) < 1e-6
 
 
-@pytest.mark.parametrize("example", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("example", [1, 3, 4, pytest.param(2, marks=pytest.mark.slow),
+                                     pytest.param(5, marks=pytest.mark.slow)])
 def test_smack_minimum_equals_the_generic_least_squares_minimum(truth, example):
     meas = _record(truth, example)
     cfg = example_config(example).with_(rel_tol=1e-12, max_iterations=300)
@@ -82,19 +83,35 @@ def test_smack_minimum_equals_the_generic_least_squares_minimum(truth, example):
     assert J_ref == pytest.approx(pb.cost(xr, dr), rel=1e-14)
 
 
+@pytest.mark.parametrize("example", [4, pytest.param(1, marks=pytest.mark.slow),
+                                     pytest.param(2, marks=pytest.mark.slow),
+                                     pytest.param(3, marks=pytest.mark.slow),
+                                     pytest.param(5, marks=pytest.mark.slow)])
+def test_sparse_direct_reference_on_the_full_record(truth, example):
+    """180 s at 1 Hz: the sparse Levenberg-Marquardt path (too long for a dense Jacobian)."""
+    meas = sense(truth, load_suite(f"example{example}"), seed=1)
+    res = estimate(meas, example_config(example).with_(rel_tol=1e-12, max_iterations=300))
+    assert res.success, res.message
+    pb = res.problem
+    x0, d, _ = initial_guess(pb)
+    _, _, J_ref = solve_reference(pb, x0, d)  # default: sparse-direct at this size
+    J = res.cost_history[-1]
+    assert abs(J - J_ref) <= 1e-6 * J_ref  # measured <= 1e-12 on all five examples
+
+
 def test_the_check_can_fail(truth):
     """An unconverged SMACK (one iteration) sits measurably above the reference minimum."""
-    pb = build_problem(_record(truth, 5), example_config(5))
+    pb = build_problem(_record(truth, 5), example_config(5))  # 5: ~10 iterations to converge
     x0, d, _ = initial_guess(pb)
     one = smack.solve(pb, x0, d, max_iterations=1)
-    _, _, J_ref = solve_reference(pb, x0, d)
+    _, _, J_ref = solve_reference(pb, x0, d, tr_solver="sparse-direct")
     assert one.cost_history[-1] - J_ref > 1e-6 * J_ref
 
 
-def test_sparse_and_dense_subproblem_solvers_agree(truth):
+def test_dense_and_sparse_direct_solvers_agree(truth):
     pb = build_problem(_record(truth, 4, window=slice(40, 60)), example_config(4))
     x0, d, _ = initial_guess(pb)
     _, _, J_exact = solve_reference(pb, x0, d, tr_solver="exact")
-    _, _, J_lsmr = solve_reference(pb, x0, d, tr_solver="lsmr")
-    # LSMR solves the trust-region subproblem to 1e-14 (atol, btol): same minimum
-    assert J_lsmr == pytest.approx(J_exact, rel=1e-9)
+    _, _, J_sparse = solve_reference(pb, x0, d, tr_solver="sparse-direct")
+    # two different algorithms converged to 1e-15 tolerances: the same minimum to rounding
+    assert J_sparse == pytest.approx(J_exact, rel=1e-10)

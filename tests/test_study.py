@@ -15,7 +15,7 @@ from testbed.config import ConfigError
 from testbed.sensors import load_suite
 from testbed.study import store
 from testbed.study.engine import _contiguous_batches, pending_tasks
-from testbed.study.report import sensitivity_rows, sensitivity_markdown, write_sweep_report, is_sweep
+from testbed.study.report import is_sweep, sensitivity_rows, sensitivity_table
 from testbed.study.spec import apply_settings, expand, load_study, parse_study
 from testbed.study.tasks import TruthRef, score_estimate
 from testbed.synthetic import kinematic_truth
@@ -237,18 +237,8 @@ def test_sensitivity_table_hand_values(tmp_path):
     # scales (1, 2, 4) of 0.45 x scale = 0.45 * 7 / 3
     assert rate["ratio"] == pytest.approx(1.0) and rate["loglog_slope"] == pytest.approx(0.0, abs=1e-12)
     assert rate["error_first"] == pytest.approx(0.45 * 7 / 3)
-    assert "| noise_scale |" in sensitivity_markdown(list(rows.values()))
-
-
-def test_report_pages_written(tmp_path):
-    ds = _synthetic_result(tmp_path / "sweep")
-    pages = write_sweep_report(ds, tmp_path / "report")
-    names = sorted(p.name for p in pages.figures)
-    assert names == ["sweep_t_alpha_bias.png", "sweep_t_methods.png", "sweep_t_noise_scale.png",
-                     "sweep_t_radar_rate.png"]
-    assert all(p.stat().st_size > 10_000 for p in pages.figures)
-    text = pages.markdown.read_text()
-    assert "## Sensitivity" in text and "sweep_t_methods.png" in text
+    table = sensitivity_table(list(rows.values()))
+    assert [r[0] for r in table.rows].count("noise_scale") == 2  # one row per method
 
 
 def test_cli_parser_and_bad_study(tmp_path):

@@ -44,7 +44,33 @@ def _smack_method(problem, x0, d, check=None):
                        rel_tol=problem.config.rel_tol, check=check)
 
 
-METHODS = {"smack": _smack_method}
+def _ekf_rts_method(problem, x0, d, check=None):
+    """The paper's alternative: one extended-Kalman-filter pass and its RTS smoother.
+
+    Linearized about the filter's own predictions and not iterated -- the "much-used"
+    method the paper compares SMACK with, an approximate solution of the two-point
+    boundary-value problem.  Completing the pass is its success; the goodness-of-fit check
+    of :func:`estimate` still applies.
+    """
+    from . import ekf_rts
+
+    sol = ekf_rts.solve(problem, x0, d, max_iterations=1, rel_tol=problem.config.rel_tol, check=check)
+    if np.isfinite(sol.cost_history[-1]) and not sol.message.startswith("not converged: the EKF pass gives"):
+        sol.converged = True
+        sol.message = f"one EKF-RTS pass (not iterated): J' = {sol.cost_history[-1]:.6g}"
+    return sol
+
+
+def _iterated_ekf_rts_method(problem, x0, d, check=None):
+    """EKF-RTS relinearized about its own smoothed trajectory until J' stops falling: a
+    Gauss-Newton iteration on the same cost as SMACK, hence the same minimum."""
+    from . import ekf_rts
+
+    return ekf_rts.solve(problem, x0, d, max_iterations=problem.config.max_iterations,
+                         rel_tol=problem.config.rel_tol, check=check)
+
+
+METHODS = {"smack": _smack_method, "ekf-rts": _ekf_rts_method, "iekf-rts": _iterated_ekf_rts_method}
 
 
 @dataclass
@@ -160,7 +186,7 @@ def _estimate_one(meas, cfg, source, check_only=False):
     if msg:
         J = pb.cost(x0, d)
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
-    sol = METHODS[cfg.method](pb, x0, d, check=check) if cfg.method == "smack" else METHODS[cfg.method](pb, x0, d)
+    sol = METHODS[cfg.method](pb, x0, d, check=check)
     wall = time.perf_counter() - t0
     sol.wall_time_s = wall
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,
@@ -243,7 +269,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="paper example N (Table 1): fit its measured channels, estimate the rest")
     g.add_argument("--config", type=Path, metavar="EST.toml", help="estimation file (see docs/estimation.md)")
     p.add_argument("-o", "--output", type=Path, default=None, help="estimate file to write (NetCDF)")
-    p.add_argument("--method", choices=sorted(set(METHODS) | {"ekf-rts"}), default=None)
+    p.add_argument("--method", choices=sorted(METHODS), default=None,
+                   help="smack (default), ekf-rts (one EKF pass + RTS smoother, the paper's alternative) "
+                        "or iekf-rts (EKF-RTS iterated to the minimum)")
     p.add_argument("--attitude", choices=["euler", "quaternion"], default=None)
     p.add_argument("--check", action="store_true",
                    help="report which states/parameters the data determine, then stop (no iteration)")

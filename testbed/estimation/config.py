@@ -73,7 +73,7 @@ DEFAULT_FORCING_PROVENANCE = {
     "nll": 4473.02,
 }
 KNOWN_INPUTS = frozenset(WIND_STATES)
-METHOD_NAMES = ("smack", "ekf-rts")
+METHOD_NAMES = ("smack", "ekf-rts", "iekf-rts")
 ATTITUDE_MODELS = ("euler", "quaternion")
 EARTH_MODELS = ("auto", "round", "flat")
 

@@ -24,7 +24,11 @@ One filter-smoother pass:
 
 The first pass is the classical EKF: each sample is linearized about the filter's own
 prediction (``xlin_k = x-_k``), the approximate solution of the two-point boundary-value
-problem the paper refers to. Later passes (the iterated EKF-RTS, or iterated Kalman
+problem the paper refers to (``max_iterations=1`` returns it). When iterating, a second
+first pass linearized about the caller's nominal trajectory ``propagate(x0, d)`` is also
+run and the iteration continues from the one of lower J' (``first_pass="best"``): the EKF
+uses only ``x0`` of the guess, and where attitude is weakly observable (example 2: heading
+only through the known winds) it can settle in another basin. Later passes (the iterated EKF-RTS, or iterated Kalman
 smoother) relinearize every sample about the previous smoothed trajectory; on this
 linear-Gaussian model the RTS smoother returns the exact minimizer of the linearized
 J', i.e. a Gauss-Newton step on the same cost. The smoothed trajectory is converted to the
@@ -41,12 +45,15 @@ information start with a large but finite variance ``(prior_scale * s_i)^2`` abo
 mean ``m_i``: ``s_i`` is the scale of state ``i`` in the problem (the RMS over the record of
 the initial-guess history of that state, floored by a unit-sized scale of its kind: 1 for
 chain states in SI, 10 sigma of the channel for a bias, 0.1 for a scale factor, 1 s for a
-delay) and ``prior_scale = 1e3``. The mean is the current linearization point ``x0``
+delay) and ``prior_scale = 10``. The mean is the current linearization point ``x0``
 (the caller's initial guess in the first pass, the previous iterate afterwards). This
 pseudo-prior is therefore a proximal (Levenberg-Marquardt-like) term centred on the
 current iterate: it damps a pass by a relative ``~1 / (1 + prior_scale^2 s^2 M)`` (``M`` the
 data information) and vanishes at a fixed point, where the iterate satisfies the
-stationarity condition of the *diffuse* J' exactly. It is never part of the reported
+stationarity condition of the *diffuse* J' exactly. ``prior_scale`` is a compromise: larger
+values lose accuracy in the covariance-form filter (1e3: the fixed point is off by ~1e-7
+of J'; 1e4: the filter loses positive definiteness), smaller ones slow the weakly
+determined directions (example 2 takes ~2-4x SMACK's iterations at 10). It is never part of the reported
 J' (``problem.cost``). States with a-priori information use the problem's ``P0`` and
 ``xbar0`` unchanged. The single-pass result carries the (small) bias of the finite
 variance; the iterated result does not.

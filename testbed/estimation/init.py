@@ -20,13 +20,44 @@ through the guess exactly.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
+from functools import lru_cache
 from scipy.optimize import least_squares
 
 from testbed import frames
 
 __all__ = ["initial_guess", "smooth_series"]
 
+
+
+@lru_cache(maxsize=64)
+def _cubic_window_maps(win: int, h: float, max_deriv: int):
+    """``E[d]`` (win, win): data of a window -> derivative ``d`` of its least-squares cubic
+    at each point of the window (Savitzky-Golay with the edge fits of scipy's mode="interp")."""
+    x = (np.arange(win) - win // 2) * h
+    V = np.vander(x, 4, increasing=True)                      # 1, x, x^2, x^3
+    P = np.linalg.pinv(V)                                     # (4, win) coefficients
+    maps = []
+    for d in range(max_deriv + 1):
+        D = np.zeros((win, 4))
+        for j in range(d, 4):
+            D[:, j] = np.prod(np.arange(j - d + 1, j + 1)) * x ** (j - d)
+        maps.append(D @ P)
+    return maps
+
+
+def _savgol(yg, win, h, max_deriv):
+    """Values and derivatives of local cubic fits over ``win`` samples of a uniform series."""
+    E = _cubic_window_maps(win, float(h), max_deriv)
+    half = win // 2
+    windows = np.lib.stride_tricks.sliding_window_view(yg, win)
+    out = []
+    for Ed in E:
+        v = np.empty_like(yg)
+        v[half:len(yg) - half] = windows @ Ed[half]
+        v[:half] = Ed[:half] @ yg[:win]
+        v[len(yg) - half:] = Ed[half + 1:] @ yg[-win:]
+        out.append(v)
+    return out
 
 
 def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
@@ -71,13 +102,11 @@ def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
     yg = np.interp(grid, tt, yy)
     win = max(7, int(round(window_s / h)) | 1)
     win = min(win, ng if ng % 2 else ng - 1)
-    out = []
-    for dv in range(derivatives + 1):
-        if win >= 5:
-            sg = savgol_filter(yg, win, 3, deriv=dv, delta=h, mode="interp")
-        else:
-            sg = yg if dv == 0 else np.gradient(out[-1], t)
-        out.append(np.interp(t, grid, sg) if win >= 5 else sg)
+    if win >= 5:
+        return [np.interp(t, grid, v) for v in _savgol(yg, win, h, derivatives)]
+    out = [yg]
+    for _ in range(derivatives):
+        out.append(np.gradient(out[-1], t))
     return out
 
 

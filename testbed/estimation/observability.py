@@ -47,6 +47,7 @@ class ObservabilityReport:
     sigma0: dict
     weak: list = field(default_factory=list)
     rel_tol: float = 1e-12
+    notes: list = field(default_factory=list)
 
     @property
     def full_rank(self) -> bool:
@@ -66,6 +67,7 @@ class ObservabilityReport:
         lines.append("1-sigma of initial states and parameters (with forcing):")
         for k, v in self.sigma0.items():
             lines.append(f"  {k:18s} {v:.4g}")
+        lines += self.notes
         return "\n".join(lines)
 
 
@@ -113,4 +115,19 @@ def check_observability(problem, X, d, *, rel_tol=1e-12, n_weak=5) -> Observabil
     sigma0 = {nm: float(np.sqrt(max(P[i, i], 0.0))) for i, nm in enumerate(problem.names)}
     return ObservabilityReport(names=list(problem.names), dropped=list(problem.dropped), rank=rank,
                                rank_deterministic=rank_d, condition=cond, condition_deterministic=cond_d,
-                               sigma0=sigma0, weak=weak, rel_tol=rel_tol)
+                               sigma0=sigma0, weak=weak, rel_tol=rel_tol, notes=_heading_notes(problem, sigma0))
+
+
+def _heading_notes(problem, sigma0):
+    """What determines the heading when neither it nor a position is measured."""
+    if "psi" not in problem.names or "psi" in problem.channels:
+        return []
+    if {"range", "bearing", "north", "east", "vn", "ve"} & set(problem.channels):
+        return [f"heading (psi): 1-sigma {np.degrees(sigma0['psi']):.2g} deg, from the measured "
+                "horizontal track (radar/position/velocity) through the air data and winds"]
+    return [f"heading (psi): 1-sigma {np.degrees(sigma0['psi']):.2g} deg at this nominal. Nothing measures "
+            "it directly: the air data rotated to NED plus the wind must integrate like the rotated "
+            "accelerometers, and a heading error changes that only through the wind's VARIATION along "
+            "the flight ((I - R(dpsi)) dw/dt) and the Coriolis term (2 Omega x v, ~0.03 m/s2). The cost is "
+            "flat and curved in heading, so this Gauss-Newton sigma understates the real spread (example 2 "
+            "on the default flight with the preset noise: ~15 deg seed to seed)."]

@@ -75,7 +75,7 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
                 J = np.zeros((k1 - k0, n))
                 for s, dd in qv.jac.items():
                     J[:, idx[s]] = dd
-                sig[q][k0:k1] = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", J, P, J), 0.0))
+                sig[q][k0:k1] = np.sqrt(np.maximum(np.sum((J[:, None, :] @ P)[:, 0, :] * J, axis=1), 0.0))
         if k0 == 0:
             P0["P"] = P[0]
 

@@ -33,6 +33,9 @@ from .state_models import POSITION_AXES, LinearStateModel, WIND_STATES, build_eu
 
 __all__ = ["Problem", "build_problem", "channel_si", "Linearization", "earth_model_of"]
 
+#: Samples per block when a whole history is evaluated (memory of the partials).
+_BLOCK = 4096
+
 
 def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | None:
     """The specific-force Earth model a record and a config choice call for (None: flat).
@@ -182,6 +185,14 @@ class Problem:
         Xs = X[sl]
         Nb = Xs.shape[0]
         m = len(self.channels)
+        if not jacobian and Nb > _BLOCK:
+            # the channel models build their partials anyway: bound their memory by blocks
+            idx = np.arange(self.N)[sl]
+            y = np.empty((Nb, m))
+            for b0 in range(0, Nb, _BLOCK):
+                b1 = min(Nb, b0 + _BLOCK)
+                y[b0:b1] = self.predict(X, slice(idx[b0], idx[b1 - 1] + 1))[0]
+            return y, None
         y = np.empty((Nb, m))
         H = np.zeros((Nb, m, self.n)) if jacobian else None
         base = self.kinematics(Xs, sl)

@@ -31,8 +31,8 @@ from scipy.optimize import least_squares
 
 __all__ = ["solve_reference", "ReferenceSystem", "DENSE_LIMIT"]
 
-#: Above this many Jacobian entries (rows x columns) the trust-region subproblem is solved
-#: with LSMR on the sparse Jacobian, below it exactly (dense SVD).
+#: Up to this many Jacobian entries (rows x columns) the default is least_squares with the
+#: exact (dense SVD) subproblem solver; above it the sparse direct Levenberg-Marquardt.
 DENSE_LIMIT = 4_000_000
 
 
@@ -157,6 +157,47 @@ class ReferenceSystem:
         return float(np.max(np.abs(Ja - Jn)) / np.max(np.abs(Ja)))
 
 
+def _sparse_levenberg_marquardt(sysm, u0, tol, max_iterations=200):
+    """Levenberg-Marquardt with Jacobi column scaling and a sparse direct augmented-system solve.
+
+    The step minimizes ``|r + J s|^2 + mu |D s|^2`` (``D`` the column norms of ``J``, as
+    ``x_scale="jac"``) through the sparse LU of ``[[I, -J D^-1], [D^-1 J', mu I]]`` (Bjorck's
+    augmented system: the conditioning of ``J``, not of ``J'J``). ``mu`` falls by 3 after an
+    accepted step and rises by 4 after a rejected one. Stops when an accepted step changes
+    the cost by at most ``tol`` relative, or the scaled step is below ``tol``.
+    """
+    from scipy.sparse.linalg import splu
+
+    u = u0.copy()
+    r = sysm.residuals(u)
+    cost = 0.5 * float(r @ r)
+    mu = 1e-8
+    nr = len(r)
+    for _ in range(max_iterations):
+        J = sysm.jacobian(u)
+        D = np.sqrt(np.asarray(J.multiply(J).sum(axis=0)).ravel())
+        D[D == 0] = 1.0
+        Js = J @ sp.diags(1.0 / D)
+        while True:
+            K = sp.bmat([[sp.identity(nr), -Js], [Js.T, mu * sp.identity(sysm.n_u)]], format="csc")
+            sol = splu(K).solve(np.concatenate([r, np.zeros(sysm.n_u)]))
+            step = sol[nr:] / D  # y = r + J s (first block), scaled step D s (second)
+            un = u + step
+            rn = sysm.residuals(un)
+            cn = 0.5 * float(rn @ rn)
+            if np.isfinite(cn) and cn <= cost:
+                break
+            mu *= 4.0
+            if mu > 1e12:
+                return u, cost
+        fall = cost - cn
+        u, r, cost = un, rn, cn
+        mu = max(mu / 3.0, 1e-14)
+        if fall <= tol * max(cost, 1e-300) or np.max(np.abs(step * D)) <= tol * (1.0 + np.max(np.abs(u * D))):
+            break
+    return u, cost
+
+
 def solve_reference(problem, x0, d, *, tol=1e-15, max_nfev=None, tr_solver=None, verbose=0):
     """Minimize ``problem.cost`` with a generic sparse trust-region least-squares solver.
 
@@ -170,8 +211,13 @@ def solve_reference(problem, x0, d, *, tol=1e-15, max_nfev=None, tr_solver=None,
     tol : float
         ``ftol = xtol = gtol`` of :func:`scipy.optimize.least_squares`.
     max_nfev : int, optional
-    tr_solver : {"exact", "lsmr"}, optional
-        Default: "exact" when the dense Jacobian has at most :data:`DENSE_LIMIT` entries.
+    tr_solver : {"exact", "lsmr", "sparse-direct"}, optional
+        "exact" and "lsmr" are :func:`scipy.optimize.least_squares` (trf) with the dense SVD
+        or LSMR subproblem solver; "sparse-direct" is :func:`_sparse_levenberg_marquardt`
+        (same scaling, sparse LU of the augmented system), for records too long for a dense
+        Jacobian: LSMR stalls on the ill-conditioned examples (example 2, 30 s: 0.5 % above
+        the minimum after 2000 evaluations). Default: "exact" up to :data:`DENSE_LIMIT`
+        Jacobian entries, else "sparse-direct".
     verbose : int
 
     Returns
@@ -184,7 +230,11 @@ def solve_reference(problem, x0, d, *, tol=1e-15, max_nfev=None, tr_solver=None,
     sysm = ReferenceSystem(problem)
     u0 = sysm.to_u(x0, d)
     if tr_solver is None:
-        tr_solver = "exact" if sysm.n_res * sysm.n_u <= DENSE_LIMIT else "lsmr"
+        tr_solver = "exact" if sysm.n_res * sysm.n_u <= DENSE_LIMIT else "sparse-direct"
+    if tr_solver == "sparse-direct":
+        u, _ = _sparse_levenberg_marquardt(sysm, u0, tol)
+        x0r, dr = sysm.to_x0_d(u)
+        return x0r, dr, problem.cost(x0r, dr)
     if tr_solver == "exact":
         jac = lambda u: sysm.jacobian(u).toarray()  # noqa: E731
     else:

@@ -36,6 +36,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import lapack
 
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
            "smoothed_covariance", "weak_directions", "CHUNK"]
@@ -82,7 +83,8 @@ def _intervals(problem):
     return disc, inv
 
 
-def _chunks_backward(N, chunk=CHUNK):
+def _chunks_backward(N, chunk=None):
+    chunk = chunk or CHUNK
     k1 = N
     while k1 > 0:
         k0 = max(0, k1 - chunk)
@@ -90,11 +92,58 @@ def _chunks_backward(N, chunk=CHUNK):
         k1 = k0
 
 
+def _spd_solve(S, B):
+    """``S^-1 B`` for symmetric positive definite ``S`` (LAPACK posv: one Cholesky, little
+    call overhead -- these are the per-step solves of the sweeps); LU if not SPD."""
+    _, x, info = lapack.dposv(S, B)
+    if info != 0:
+        return np.linalg.solve(S, B)
+    return x
+
+
 def _info_blocks(problem, X, k0, k1):
     lin = problem.linearize(X, slice(k0, k1))
-    Y = np.einsum("kmi,kmj->kij", lin.H, lin.H)
-    y = np.einsum("kmi,km->ki", lin.H, lin.r)
+    Ht = np.swapaxes(lin.H, 1, 2)
+    Y = Ht @ lin.H                                   # batched H'H (matmul, not einsum: 5x faster)
+    y = (Ht @ lin.r[:, :, None])[:, :, 0]
     return Y, y
+
+
+def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None, kappa=None,
+                logdet=False, info=None):
+    """Backward information filter over samples ``k1-1 ... k0``.
+
+    ``(M, a)`` is the information of the samples from ``k1`` on (None when ``k1 == N``).
+    ``K``/``kappa`` (shape (k1-k0, nd, n) / (k1-k0, nd)), when given, receive the gains of the
+    intervals ``k0 ... k1-1`` (the last one, ``k1-1 -> k1``, only if ``k1 < N``).
+    Returns ``(M, a, sum log det S)`` at sample ``k0``.
+    """
+    nd = problem.nd
+    Y, yv = info if info is not None else _info_blocks(problem, X, k0, k1)
+    lds = 0.0
+    for k in range(k1 - 1, k0 - 1, -1):
+        if M is None:
+            M, a = Y[k - k0].copy(), -yv[k - k0]
+            continue
+        Phi, _, Qd_inv, _ = disc[inv[k]]
+        if forcing:
+            S = Qd_inv + M[:nd, :nd]
+            # one factorization for the gain and the offset: S^-1 [E'M, E'a]
+            G = _spd_solve(S, np.concatenate([M[:nd, :], a[:nd, None]], axis=1))
+            Kk, kk = G[:, :-1], G[:, -1]
+            if K is not None:
+                K[k - k0], kappa[k - k0] = Kk, kk
+            ME = M[:, :nd]
+            Mt = M - ME @ Kk
+            at = a - ME @ kk - Mt[:, :nd] @ d[k]
+            if logdet:
+                lds += np.linalg.slogdet(S)[1]
+        else:
+            Mt, at = M, a
+        M = Y[k - k0] + Phi.T @ Mt @ Phi
+        M = 0.5 * (M + M.T)
+        a = -yv[k - k0] + Phi.T @ at
+    return M, a, lds
 
 
 def backward_pass(problem, X, d, *, forcing=True, logdet=False):
@@ -111,34 +160,71 @@ def backward_pass(problem, X, d, *, forcing=True, logdet=False):
     """
     N, n, nd = problem.N, problem.n, problem.nd
     disc, inv = _intervals(problem)
-    K = np.zeros((N - 1, nd, n))
-    kappa = np.zeros((N - 1, nd))
-    M = None
-    a = None
+    K = np.zeros((N, nd, n))
+    kappa = np.zeros((N, nd))
+    M = a = None
     lds = 0.0
     for k0, k1 in _chunks_backward(N):
-        Y, yv = _info_blocks(problem, X, k0, k1)
-        for k in range(k1 - 1, k0 - 1, -1):
-            if M is None:
-                M, a = Y[k - k0].copy(), -yv[k - k0]
-                continue
-            Phi, _, Qd_inv, _ = disc[inv[k]]
-            if forcing:
-                S = Qd_inv + M[:nd, :nd]
-                Sinv = np.linalg.inv(S)
-                Kk = Sinv @ M[:nd, :]
-                kk = Sinv @ a[:nd]
-                K[k], kappa[k] = Kk, kk
-                Mt = M - M[:, :nd] @ Kk
-                at = a - M[:, :nd] @ kk - Mt[:, :nd] @ d[k]
-                if logdet:
-                    lds += np.linalg.slogdet(S)[1]
-            else:
-                Mt, at = M, a
-            M = Y[k - k0] + Phi.T @ Mt @ Phi
-            M = 0.5 * (M + M.T)
-            a = -yv[k - k0] + Phi.T @ at
-    return M, a, K, kappa, lds
+        M, a, l_ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, forcing=forcing, K=K[k0:k1],
+                               kappa=kappa[k0:k1], logdet=logdet)
+        lds += l_
+    return M, a, K[:N - 1], kappa[:N - 1], lds
+
+
+def _backward_checkpoints(problem, X, d, disc, inv):
+    """Backward filter storing only the information at chunk starts, and the gains of the
+    first chunk (the forward pass needs them first). Memory O(CHUNK n^2 + N/CHUNK n^2)."""
+    N = problem.N
+    ck = {}
+    M = a = None
+    first = None
+    for k0, k1 in _chunks_backward(N):
+        ck[k1] = (M, a)
+        if k0 == 0:
+            K = np.zeros((k1, problem.nd, problem.n))
+            kap = np.zeros((k1, problem.nd))
+            M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap)
+            first = (k1, K, kap)
+        else:
+            M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a)
+    return M, a, ck, first
+
+
+def _forward_chunked(problem, X, d, disc, inv, dx0, ck, first):
+    """Forward pass (Eqs. 11-12) recomputing each later chunk's gains from its checkpoint."""
+    N = problem.N
+    dX = np.empty((N, problem.n))
+    dd = np.zeros((N - 1, problem.nd))
+    dx = np.asarray(dx0, float).copy()
+    dX[0] = dx
+    k0 = 0
+    while k0 < N - 1:
+        if k0 == 0:
+            k1, K, kap = first
+        else:
+            k1 = min(N, k0 + CHUNK)
+            K = np.zeros((k1 - k0, problem.nd, problem.n))
+            kap = np.zeros((k1 - k0, problem.nd))
+            M, a = ck[k1]
+            _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap)
+        dx = _forward_steps(problem, disc, inv, dx, d, K, kap, k0, min(k1, N - 1), dX, dd)
+        k0 = k1
+    return dX, dd
+
+
+def _forward_steps(problem, disc, inv, dx, d, K, kappa, k0, k1, dX, dd, forcing=True):
+    nd = problem.nd
+    for k in range(k0, k1):
+        Phi = disc[inv[k]][0]
+        y = Phi @ dx
+        if forcing:
+            y[:nd] -= d[k]
+            W = -(K[k - k0] @ y + kappa[k - k0])
+            dd[k] = W - d[k]
+            y[:nd] += W
+        dx = y
+        dX[k + 1] = dx
+    return dx
 
 
 def forward_pass(problem, dx0, d, K, kappa, *, forcing=True):
@@ -149,16 +235,7 @@ def forward_pass(problem, dx0, d, K, kappa, *, forcing=True):
     dd = np.zeros((N - 1, nd))
     dx = np.asarray(dx0, float).copy()
     dX[0] = dx
-    for k in range(N - 1):
-        Phi = disc[inv[k]][0]
-        y = Phi @ dx
-        if forcing:
-            y[:nd] -= d[k]
-            W = -(K[k] @ y + kappa[k])
-            dd[k] = W - d[k]
-            y[:nd] += W
-        dx = y
-        dX[k + 1] = dx
+    _forward_steps(problem, disc, inv, dx, d, K, kappa, 0, N - 1, dX, dd, forcing=forcing)
     return dX, dd
 
 
@@ -251,13 +328,20 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
                 message = msg
                 it -= 1
                 break
-        M0, a0, K, kappa, _ = backward_pass(problem, X, d, forcing=forcing)
+        if forcing:
+            disc, inv = _intervals(problem)
+            M0, a0, ck, first = _backward_checkpoints(problem, X, d, disc, inv)
+        else:
+            M0, a0, K, kappa, _ = backward_pass(problem, X, d, forcing=False)
         A = problem.P0_inv + M0
         b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
         dx0 = solve_initial_step(A, b)
         if it == 1:
             unresolved = [desc for _, desc in weak_directions(A, problem.names)]
-        dX, dd = forward_pass(problem, dx0, d, K, kappa, forcing=forcing)
+        if forcing:
+            dX, dd = _forward_chunked(problem, X, d, disc, inv, dx0, ck, first)
+        else:
+            dX, dd = forward_pass(problem, dx0, d, K, kappa, forcing=False)
         lam = 1.0
         accepted = False
         bend = forcing and getattr(problem, "has_heading_retraction", False)
@@ -332,8 +416,39 @@ def _robust_inv(A):
     return Pi / np.outer(D, D)
 
 
+def _robust_inv_batch(A):
+    """:func:`_robust_inv` of a stack (B, n, n): batched Cholesky of the Jacobi-scaled
+    matrices, the eigen fallback only for the ones that fail or are ill conditioned."""
+    diag = np.einsum("kii->ki", A)
+    out = np.empty_like(A)
+    good = np.all(diag > 0, axis=1)
+    idx = np.nonzero(good)[0]
+    if len(idx):
+        D = np.sqrt(diag[idx])
+        As = A[idx] / (D[:, :, None] * D[:, None, :])
+        ok = np.ones(len(idx), bool)
+        try:
+            Ls = np.linalg.cholesky(As)
+        except np.linalg.LinAlgError:
+            Ls = None
+        if Ls is None:
+            good[:] = False
+        else:
+            ok = np.min(np.einsum("kii->ki", Ls), axis=1) ** 2 > 1e-12
+            Li = np.linalg.inv(Ls[ok])
+            out[idx[ok]] = (np.swapaxes(Li, 1, 2) @ Li) / (D[ok][:, :, None] * D[ok][:, None, :])
+            good[idx[~ok]] = False
+    for k in np.nonzero(~good)[0]:
+        out[k] = _robust_inv(A[k])
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
 def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
     """Covariance of the smoothed states, ``P_k = (Lambda_k + M_k)^-1``, at a solution ``X``.
+
+    Memory is O(CHUNK n^2) whatever N when a ``consumer`` is given: the forward filter keeps
+    its information only at chunk starts and is re-run over each chunk as the backward
+    filter reaches it; the inversions are batched per chunk.
 
     Parameters
     ----------
@@ -353,29 +468,54 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
     disc, inv = _intervals(problem)
     Ainv = {i: problem.model.transition(-float(np.round(u, 12))) for i, u in
             enumerate(np.unique(np.round(problem.dts, 12)))}
-    # forward information filter (prior and samples before k)
-    Lam = np.empty((N, n, n))
-    Lm = problem.P0_inv.copy()
-    for k0 in range(0, N, CHUNK):
-        k1 = min(N, k0 + CHUNK)
-        Y, _ = _info_blocks(problem, X, k0, k1)
+    chunks = [(k0, min(N, k0 + CHUNK)) for k0 in range(0, N, CHUNK)]
+    infos = {}
+
+    def info(k0, k1):
+        if (k0, k1) in infos:
+            return infos.pop((k0, k1))
+        return _info_blocks(problem, X, k0, k1)
+
+    def forward(k0, k1, Lm, Lam=None, Yy=None):
+        """Forward information filter (prior and samples before k) over [k0, k1)."""
+        Y, _ = Yy if Yy is not None else info(k0, k1)
         for k in range(k0, k1):
-            Lam[k] = Lm
+            if Lam is not None:
+                Lam[k - k0] = Lm
             if k == N - 1:
                 break
             Lp = Lm + Y[k - k0]
             A = Ainv[inv[k]]
             G = A.T @ Lp @ A
             if forcing:
-                Qd_inv = disc[inv[k]][2]
-                S = Qd_inv + G[:nd, :nd]
-                G = G - G[:, :nd] @ np.linalg.solve(S, G[:nd, :])
+                S = disc[inv[k]][2] + G[:nd, :nd]
+                G = G - G[:, :nd] @ _spd_solve(S, G[:nd, :])
             Lm = 0.5 * (G + G.T)
+        return Lm
+
+    starts = {}
+    Lm = problem.P0_inv.copy()
+    last_Lam = None
+    for k0, k1 in chunks:
+        starts[k0] = Lm
+        if k1 == N:
+            # the backward sweep starts here: keep this chunk's filter and linearization
+            Yy = info(k0, k1)
+            last_Lam = np.empty((k1 - k0, n, n))
+            forward(k0, k1, Lm, last_Lam, Yy)
+            infos[(k0, k1)] = Yy
+        else:
+            Lm = forward(k0, k1, Lm)
     out = np.empty((N, n, n)) if consumer is None else None
     M = None
-    for k0, k1 in _chunks_backward(N):
-        Y, _ = _info_blocks(problem, X, k0, k1)
-        P = np.empty((k1 - k0, n, n))
+    for k0, k1 in reversed(chunks):
+        Y, _ = info(k0, k1)
+        if k1 == N:
+            Lam = last_Lam
+        else:
+            Lam = np.empty((k1 - k0, n, n))
+            forward(k0, k1, starts[k0], Lam, (Y, None))
+        Atot = np.empty((k1 - k0, n, n))
         for k in range(k1 - 1, k0 - 1, -1):
             if M is None:
                 M = Y[k - k0].copy()
@@ -383,13 +523,13 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
                 Phi, _, Qd_inv, _ = disc[inv[k]]
                 if forcing:
                     S = Qd_inv + M[:nd, :nd]
-                    Mt = M - M[:, :nd] @ np.linalg.solve(S, M[:nd, :])
+                    Mt = M - M[:, :nd] @ _spd_solve(S, M[:nd, :])
                 else:
                     Mt = M
                 M = Y[k - k0] + Phi.T @ Mt @ Phi
                 M = 0.5 * (M + M.T)
-            Pk = _robust_inv(Lam[k] + M)
-            P[k - k0] = 0.5 * (Pk + Pk.T)
+            Atot[k - k0] = Lam[k - k0] + M
+        P = _robust_inv_batch(Atot)
         if consumer is None:
             out[k0:k1] = P
         else:

@@ -117,9 +117,35 @@ class LinearStateModel:
     def has(self, name: str) -> bool:
         return name in self.names
 
+    def _blocks(self):
+        """Index sets of the independent chains (connected components of ``F``): ``F`` and
+        ``G Q G'`` are block diagonal over them, so every matrix exponential splits."""
+        if "blocks" not in self._cache:
+            parent = list(range(self.n))
+
+            def find(i):
+                while parent[i] != i:
+                    parent[i] = parent[parent[i]]
+                    i = parent[i]
+                return i
+            for i, j in zip(*np.nonzero(self.F)):
+                parent[find(i)] = find(j)
+            groups = {}
+            for i in range(self.n):
+                groups.setdefault(find(i), []).append(i)
+            self._cache["blocks"] = [np.array(g) for g in groups.values()]
+        return self._cache["blocks"]
+
     def transition(self, dt: float) -> np.ndarray:
         """``Phi = expm(F dt)`` (any sign of ``dt``; ``dt < 0`` propagates backward). [1]"""
-        return expm(self.F * float(dt))
+        key = ("Phi", round(float(dt), 12))
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = np.zeros((self.n, self.n))
+            for b in self._blocks():
+                hit[np.ix_(b, b)] = expm(self.F[np.ix_(b, b)] * float(dt)) if len(b) > 1 else 1.0
+            self._cache[key] = hit
+        return hit.copy()
 
     def discretize(self, dt: float):
         """Exact discretization over one interval, cached per ``dt``.
@@ -146,14 +172,21 @@ class LinearStateModel:
         if hit is not None:
             return hit
         n = self.n
-        # Van Loan (1978): expm([[-F, G Q G'], [0, F']] dt) = [[., Phi^-1 Qd], [0, Phi']].
-        A = np.zeros((2 * n, 2 * n))
-        A[:n, :n] = -self.F
-        A[:n, n:] = self.G @ np.diag(self.q) @ self.G.T
-        A[n:, n:] = self.F.T
-        B = expm(A * key)
-        Phi = B[n:, n:].T
-        Qd_full = Phi @ B[:n, n:]
+        GQG = self.G @ np.diag(self.q) @ self.G.T
+        Phi = np.zeros((n, n))
+        Qd_full = np.zeros((n, n))
+        # Van Loan (1978): expm([[-F, G Q G'], [0, F']] dt) = [[., Phi^-1 Qd], [0, Phi']],
+        # chain by chain (F and G Q G' are block diagonal over the chains).
+        for b in self._blocks():
+            m = len(b)
+            A = np.zeros((2 * m, 2 * m))
+            A[:m, :m] = -self.F[np.ix_(b, b)]
+            A[:m, m:] = GQG[np.ix_(b, b)]
+            A[m:, m:] = self.F[np.ix_(b, b)].T
+            B = expm(A * key)
+            Pb = B[m:, m:].T
+            Phi[np.ix_(b, b)] = Pb
+            Qd_full[np.ix_(b, b)] = Pb @ B[:m, m:]
         Qd = 0.5 * (Qd_full + Qd_full.T)[np.ix_(self.dyn, self.dyn)]
         C = np.linalg.cholesky(Qd)
         C_inv = np.linalg.solve(C, np.eye(self.nd))

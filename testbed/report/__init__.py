@@ -21,17 +21,25 @@ __all__ = ["build_report", "load_run", "run_document", "add_parser", "run", "mai
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``report`` verb to an argparse subparsers object (sets ``run``)."""
     p = subparsers.add_parser(
-        "report", help="rebuild a run directory's report.html and report.pdf from its files",
-        description="Rebuild RUN_DIR/report.html and RUN_DIR/report.pdf from the run's files alone (truth.nc, "
-                    "measurements/, estimates/, run.json); nothing is flown or estimated.")
-    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="run directory made by `testbed run`")
+        "report", help="rebuild a run's (or a sweep's) report.html and report.pdf from its files",
+        description="Rebuild DIR/report.html and DIR/report.pdf from the files alone; nothing is flown or "
+                    "estimated. DIR is a run directory made by `testbed run` (truth.nc, measurements/, "
+                    "estimates/, run.json) or a sweep directory made by `testbed sweep` (result.nc).")
+    p.add_argument("run_dir", type=Path, metavar="DIR",
+                   help="run directory made by `testbed run`, or sweep directory (or its result.nc) made by "
+                        "`testbed sweep`")
     p.set_defaults(run=run)
     return p
 
 
 def run(args) -> int:
     """Run the ``report`` verb: 0 when both files were written."""
-    html_path, pdf_path = build_report(args.run_dir)
+    from testbed.study.report import build_sweep_report, is_sweep
+
+    if is_sweep(args.run_dir):
+        html_path, pdf_path = build_sweep_report(args.run_dir)
+    else:
+        html_path, pdf_path = build_report(args.run_dir)
     print(f"wrote {html_path} and {pdf_path}")
     return 0
 

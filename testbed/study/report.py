@@ -1,34 +1,44 @@
-"""Report pages of a sweep, from its ``result.nc`` alone: figures, a sensitivity table.
+"""The report of a sweep, from its ``result.nc`` alone: ``SWEEP_DIR/report.html`` and ``report.pdf``.
 
-Entry point for ``testbed report`` (or anyone)::
+Entry point for ``testbed report SWEEP_DIR`` (or anyone)::
 
-    from testbed.study.report import is_sweep, write_sweep_report
+    from testbed.study.report import build_sweep_report, is_sweep
     if is_sweep(path):                       # a sweep directory or its result.nc
-        pages = write_sweep_report(path, out_dir)
-        pages.markdown                       # out_dir/sweep_<name>.md (embeds the figures)
-        pages.figures                        # [Path] PNG files
-        pages.tables                         # {"sensitivity": markdown text, ...}
+        html_path, pdf_path = build_sweep_report(path)
+
+The pages are a :class:`testbed.report.document.Document` (:func:`sweep_document`), rendered
+by the same :func:`~testbed.report.document.render_html` (one self-contained file) and
+:func:`~testbed.report.document.render_pdf` (A4) as a run's report. Nothing is estimated:
+every number comes from the result file.
 
 What is shown
 -------------
-* **Error against each swept setting**: per scored quantity, the median over seeds of the
-  error's standard deviation over the record (``*_error_dev``), with the 16th-84th
-  percentile band over seeds, one line per method; when the study has exactly one other
-  axis (of at most 6 values) one line per value of that axis as well, otherwise the other
-  axes are held at their first value (list the baseline first in the study file).
-  Estimated constants (``alpha_bias`` ...) are shown as the median absolute error.
-  Statistics use converged estimates only; the last panel is the fraction that converged.
+* **Summary** (the first page): the study, what was swept, seeds, methods, the status of
+  every estimate per method; a red banner when any estimate failed (the estimator raised),
+  did not converge, or was not run (an interrupted sweep, a method not available), with a
+  table of the points concerned and the estimators' messages.
+* **Error against each swept setting** (one section per axis): per scored quantity, the
+  median over seeds of the error's standard deviation over the record (``*_error_dev``),
+  with the 16th-84th percentile band over seeds, one line per method; when the study has
+  exactly one other axis (of at most 6 values) one line per value of that axis as well,
+  otherwise the other axes are held at their first value (list the baseline first in the
+  study file). Estimated constants (``alpha_bias`` ...) are shown as the median absolute
+  error. Statistics use converged estimates only; the last panel is the fraction that
+  converged. Then the axis's **sensitivity table**: per quantity, method and example, the
+  error deviation at the axis's smallest and largest values (first and last label of a
+  measurement-set axis) (median over seeds, then mean over the other axes), their ratio,
+  and the log-log slope ``d ln(err) / d ln(setting)`` when every value is positive.
 * **Method against method**: per quantity, each (point, seed)'s error deviation of one
-  method against another's, with the line y = x.
-* **Sensitivity table**: per axis, quantity, method and example, the error deviation at the
-  axis's smallest and largest values (first and last label of a measurement-set axis) (median over seeds, then mean over the other axes), their
-  ratio, and the log-log slope ``d ln(err) / d ln(setting)`` when every value is positive.
+  method against the first method's, with the line y = x (converged estimates of both).
+* **Provenance**: the result file, the study file as run (text), the software versions
+  the result records, the estimators' wall times.
 """
 from __future__ import annotations
 
+import json
 import math
 import warnings
-from dataclasses import dataclass, field
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -37,11 +47,17 @@ import xarray as xr
 from testbed.errors import FlightDataError
 from testbed.metrics import QUANTITIES
 
-__all__ = ["is_sweep", "load_sweep", "SweepPages", "write_sweep_report", "error_vs_setting_figure",
-           "method_comparison_figure", "sensitivity_rows", "sensitivity_markdown", "seed_summary",
-           "scored_variables"]
+__all__ = ["is_sweep", "load_sweep", "error_vs_setting_figure", "method_comparison_figure",
+           "sensitivity_rows", "sensitivity_table", "seed_summary", "scored_variables", "status_counts",
+           "sweep_document", "build_sweep_report", "STATUS_TEXT", "PANELS_PER_FIGURE"]
 
 _BAND = (16.0, 84.0)  # percentiles of the band: +-1 sigma of a normal spread
+
+#: Meaning of the result's ``status`` values (``testbed.study.store``).
+STATUS_TEXT = {1: "converged", 0: "not converged", -1: "failed", -2: "not run"}
+#: Panels of one error-against-setting figure (two columns): more scored variables make
+#: more figures, so each stays within an A4 page at the text width.
+PANELS_PER_FIGURE = 6
 
 
 def _result_path(path) -> Path:
@@ -114,19 +130,66 @@ def _log_axis(values) -> bool:
     return v.size > 2 and np.all(v > 0) and v.max() / v.min() >= 10
 
 
-def error_vs_setting_figure(ds: xr.Dataset, axis: str):
-    """Figure: each scored variable (and the converged fraction) against ``axis``."""
+def _method_label(method) -> str:
+    from testbed.report.figures import method_label
+
+    return method_label(str(method))
+
+
+def _unit(ds: xr.Dataset, name: str) -> str:
+    return str(ds[name].attrs.get("units", ""))
+
+
+def _figure(size_in):
+    """A figure outside pyplot (nothing to close) with constrained layout and an Agg canvas."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    scored = scored_variables(ds)
+    fig = Figure(figsize=size_in, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _panel_text(ds: xr.Dataset, name: str) -> tuple[str, str]:
+    """(panel title, y label with unit) of a scored variable: the label is short enough for a panel."""
+    unit = _unit(ds, name) or "1"
+    if name.endswith("_error_dev"):
+        q = name[: -len("_error_dev")]
+        return (QUANTITIES[q][0] if q in QUANTITIES else q), f"error deviation [{unit}]"
+    return f"{name[: -len('_error')]} (estimated constant)", f"|estimate - applied| [{unit}]"
+
+
+def error_vs_setting_figure(ds: xr.Dataset, axis: str, variables=None, converged_panel: bool = True):
+    """Figure: scored variables (and the converged fraction) against ``axis``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep result (:func:`load_sweep`).
+    axis : str
+        One of the result's swept axes (its ``axes`` attribute).
+    variables : list of (name, label), optional
+        The panels, from :func:`scored_variables` (default: all of them).
+    converged_panel : bool
+        Add a last panel with the fraction of run estimates that converged.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        ``TEXT_WIDTH_IN`` wide (A4 text width), two panels a row, legend below.
+    """
+    from testbed.report.document import TEXT_WIDTH_IN
+
+    scored = list(scored_variables(ds) if variables is None else variables)
     others = [a for a in _axes(ds) if a != axis]
     split = others[0] if len(others) == 1 and ds.sizes[others[0]] <= 6 else None
     fixed = {a: 0 for a in others if a != split}
     ok = ds["status"] == 1
-    n = len(scored) + 1
-    ncol = min(3, n)
+    panels = scored + ([("converged", "fraction converged")] if converged_panel else [])
+    n = len(panels)
+    ncol = min(2, n)
     nrow = math.ceil(n / ncol)
-    fig = Figure(figsize=(4.2 * ncol, 3.2 * nrow), layout="constrained")
+    fig = _figure((TEXT_WIDTH_IN, 2.3 * nrow + 0.7))
     axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
     coord = ds[axis]
     categorical = coord.dtype.kind in "OUS"
@@ -134,61 +197,90 @@ def error_vs_setting_figure(ds: xr.Dataset, axis: str):
     order = np.arange(coord.size) if categorical else np.argsort(coord.values.astype(float), kind="stable")
     x = np.arange(coord.size) if categorical else coord.values.astype(float)[order]
     styles = ["-", "--", ":", "-."]
-    colors = [f"C{i}" for i in range(10)]
-    sel0 = {a: i for a, i in fixed.items()}
-    for k, (name, label) in enumerate(scored + [("converged", "fraction converged")]):
+    n_ex = ds.sizes["example"]
+    legend = {}
+    for k, (name, label) in enumerate(panels):
         ax = axes[k]
         for im, method in enumerate(ds["method"].values):
             for ie, example in enumerate(ds["example"].values):
                 for iv in range(ds.sizes[split] if split else 1):
-                    sel = dict(sel0, method=im, example=ie, maneuver=0)
+                    sel = dict(fixed, method=im, example=ie, maneuver=0)
                     if split:
                         sel[split] = iv
                     part = ds.isel(sel).isel({axis: order})
-                    tag = f"{method}" + (f" ex{example}" if ds.sizes["example"] > 1 else "") + \
-                          (f", {split}={ds[split].values[iv]}" if split else "")
-                    color = colors[iv % 10] if split else colors[(im * ds.sizes["example"] + ie) % 10]
+                    tag = _method_label(method) + (f" ex{example}" if n_ex > 1 else "") + \
+                        (f", {split} = {ds[split].values[iv]}" if split else "")
+                    color = f"C{iv % 10}" if split else f"C{(im * n_ex + ie) % 10}"
                     style = styles[im % len(styles)]
                     if name == "converged":
-                        done = part["status"] >= 0
-                        frac = (part["status"] == 1).sum("seed") / done.sum("seed").where(done.sum("seed") > 0)
-                        ax.plot(x, frac.values, style, color=color, marker="o", ms=3, label=tag)
-                        ax.set_ylim(-0.05, 1.05)
+                        # failed estimates (status -1) count as not converged; not run (-2) do not count
+                        done = (part["status"] != -2).sum("seed")
+                        frac = (part["status"] == 1).sum("seed") / done.where(done > 0)
+                        if not np.isfinite(frac.values).any():
+                            continue
+                        line, = ax.plot(x, frac.values, style, color=color, marker="o", ms=3, label=tag)
+                        legend.setdefault(tag, line)
                         continue
                     med, lo, hi = seed_summary(part[name], ok.isel(sel).isel({axis: order}),
                                                absolute=name.endswith("_error"))
                     if not np.isfinite(med.values).any():
                         continue
-                    ax.plot(x, med.values, style, color=color, marker="o", ms=3, label=tag)
+                    line, = ax.plot(x, med.values, style, color=color, marker="o", ms=3, label=tag)
                     ax.fill_between(x, lo.values, hi.values, color=color, alpha=0.15, linewidth=0)
-        ax.set_ylabel(label)
-        unit = ds[axis].attrs.get("units", "")
-        ax.set_xlabel(f"{axis}" + (f" [{unit}]" if unit and unit not in ("1",) else ""))
+                    legend.setdefault(tag, line)
+        if name == "converged":
+            ax.set_ylim(-0.05, 1.05)
+            ax.set_title("estimates that converged", fontsize="small")
+            ax.set_ylabel("fraction [1]")
+        else:
+            title, ylabel = _panel_text(ds, name)
+            ax.set_title(title, fontsize="small")
+            ax.set_ylabel(ylabel)
+        ax.set_xlabel(_axis_label(ds, axis))
         if categorical:
-            ax.set_xticks(x, [str(v) for v in coord.values], rotation=20)
+            ax.set_xticks(x, [str(v) for v in coord.values], rotation=15)
         elif _log_axis(x):
             ax.set_xscale("log")
         ax.grid(True, alpha=0.3)
     for ax in axes[n:]:
         ax.set_visible(False)
-    handles, labels = axes[0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="outside lower center", ncols=min(4, len(labels)), fontsize="small")
-    held = ", ".join(f"{a} = {ds[a].values[0]}" for a in fixed)
-    fig.suptitle(f"sweep {ds.attrs.get('study', '')}: error vs {axis} (median, {_BAND[0]:g}-{_BAND[1]:g}% "
-                 f"over seeds)" + (f"; {held}" if held else ""), fontsize="medium")
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=min(3, len(legend)),
+                   fontsize="small")
     return fig
+
+
+def _axis_label(ds: xr.Dataset, axis: str) -> str:
+    unit = str(ds[axis].attrs.get("units", ""))
+    if ds[axis].attrs.get("sweep_mode") == "scale":
+        return f"{axis} [x base value]"
+    return f"{axis}" + (f" [{unit}]" if unit else "")
+
+
+def _methods_with_results(ds: xr.Dataset) -> list[str]:
+    return [str(m) for m in ds["method"].values if (ds["status"].sel({"method": m}) == 1).any()]
 
 
 def method_comparison_figure(ds: xr.Dataset, methods: tuple[str, str] | None = None):
     """Figure: per scored variable, method B's error against method A's (each point and seed).
 
-    Returns None when fewer than two methods have results.
-    """
-    from matplotlib.figure import Figure
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep result.
+    methods : (A, B), optional
+        Default: the first two methods with converged estimates.
 
-    have = [str(m) for m in ds["method"].values if (ds["status"].sel({"method": m}) >= 0).any()]
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        ``TEXT_WIDTH_IN`` wide; None when fewer than two methods have converged estimates
+        or nothing is scored.
+    """
+    from testbed.report.document import TEXT_WIDTH_IN
+
     if methods is None:
+        have = _methods_with_results(ds)
         if len(have) < 2:
             return None
         methods = (have[0], have[1])
@@ -196,30 +288,34 @@ def method_comparison_figure(ds: xr.Dataset, methods: tuple[str, str] | None = N
     scored = scored_variables(ds)
     if not scored:
         return None
-    ncol = min(3, len(scored))
+    ncol = min(2, len(scored))
     nrow = math.ceil(len(scored) / ncol)
-    fig = Figure(figsize=(3.8 * ncol, 3.6 * nrow), layout="constrained")
+    fig = _figure((TEXT_WIDTH_IN, 2.9 * nrow))
     axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
+    ok = (ds["status"].sel({"method": a}) == 1) & (ds["status"].sel({"method": b}) == 1)
     for k, (name, label) in enumerate(scored):
         ax = axes[k]
-        ok = (ds["status"].sel({"method": a}) == 1) & (ds["status"].sel({"method": b}) == 1)
         xa = ds[name].sel({"method": a}).where(ok).values.ravel()
         xb = ds[name].sel({"method": b}).where(ok).values.ravel()
         if name.endswith("_error"):
             xa, xb = np.abs(xa), np.abs(xb)
         m = np.isfinite(xa) & np.isfinite(xb)
-        ax.plot(xa[m], xb[m], ".", ms=4, alpha=0.6)
+        ax.plot(xa[m], xb[m], ".", ms=4, alpha=0.6, color="C0")
         if m.any():
-            lim = [0.0, 1.05 * max(xa[m].max(), xb[m].max())]
+            top = 1.05 * max(xa[m].max(), xb[m].max())
+            lim = [0.0, top if top > 0 else 1.0]
             ax.plot(lim, lim, "k--", lw=0.8)
             worse = float(np.mean(xb[m] > xa[m]))
-            ax.set_title(f"{b} worse in {100 * worse:.0f}% of {m.sum()}", fontsize="small")
-        ax.set_xlabel(f"{a}: {label}", fontsize="small")
-        ax.set_ylabel(f"{b}", fontsize="small")
+            ax.text(0.03, 0.97, f"{_method_label(b)} larger in {100 * worse:.0f}% of {int(m.sum())}",
+                    transform=ax.transAxes, ha="left", va="top", fontsize="small")
+        unit = _unit(ds, name) or "1"
+        title, ylabel = _panel_text(ds, name)
+        ax.set_title(f"{title}: {ylabel.split(' [')[0]}", fontsize="small")
+        ax.set_xlabel(f"{_method_label(a)} [{unit}]")
+        ax.set_ylabel(f"{_method_label(b)} [{unit}]")
         ax.grid(True, alpha=0.3)
     for ax in axes[len(scored):]:
         ax.set_visible(False)
-    fig.suptitle(f"sweep {ds.attrs.get('study', '')}: {b} against {a} (converged estimates)", fontsize="medium")
     return fig
 
 
@@ -258,64 +354,347 @@ def sensitivity_rows(ds: xr.Dataset) -> list[dict]:
     return rows
 
 
-def sensitivity_markdown(rows: list[dict]) -> str:
-    """The sensitivity table as Markdown text."""
-    head = ("| axis | quantity | method | ex | setting low -> high | error at low | error at high "
-            "| ratio | d ln err / d ln setting |\n|---|---|---|---|---|---|---|---|---|\n")
-    lines = []
+def _g(x) -> str:
+    """A number for a table: 4 significant digits, an em dash when there is none."""
+    return f"{x:.4g}" if x is not None and np.isfinite(x) else "—"
+
+
+def _slope_text(x) -> str:
+    # rounded first, so that a slope of -1e-17 reads 0.00, not -0.00
+    return f"{round(x, 2) + 0.0:.2f}" if np.isfinite(x) else "—"
+
+
+def sensitivity_table(rows: list[dict], axis: str | None = None):
+    """The sensitivity rows (of one ``axis``, or all) as a document :class:`Table`.
+
+    A ratio cell is highlighted ("diff") when the error changes by a factor of 2 or more
+    between the axis's ends.
+    """
+    from testbed.report.document import Table
+
+    if axis is not None:
+        rows = [r for r in rows if r["axis"] == axis]
+    header = (["axis"] if axis is None else []) + ["quantity", "method", "ex", "setting low → high",
+                                                    "error at low", "error at high", "ratio",
+                                                    "d ln err / d ln setting"]
+    body, marks = [], []
     for r in rows:
-        slope = "" if not np.isfinite(r["loglog_slope"]) else f"{r['loglog_slope']:.2f}"
-        lines.append(f"| {r['axis']} | {r['label']} | {r['method']} | {r['example']} | {r['first_value']} -> "
-                     f"{r['last_value']} | {r['error_first']:.4g} | {r['error_last']:.4g} | {r['ratio']:.3g} "
-                     f"| {slope} |")
-    return head + "\n".join(lines) + "\n"
+        strong = np.isfinite(r["ratio"]) and not 0.5 < r["ratio"] < 2.0
+        body.append(([r["axis"]] if axis is None else [])
+                    + [r["label"], _method_label(r["method"]), str(r["example"]),
+                       f"{r['first_value']} → {r['last_value']}", _g(r["error_first"]), _g(r["error_last"]),
+                       _g(r["ratio"]), _slope_text(r["loglog_slope"])])
+        marks.append([""] * (len(header) - 2) + ["diff" if strong else "", ""])
+    return Table(header, body, f"Sensitivity to {axis}" if axis else "Sensitivity", marks,
+                 notes="Error at the axis's smallest and largest setting (first and last label of a measurement "
+                       "set): median over seeds of converged estimates, then mean over the other axes. The slope "
+                       "is the least-squares fit of ln(error) against ln(setting) over every value. Highlighted: "
+                       "the error changes by a factor of 2 or more.",
+                 ident=f"sens-{axis}" if axis else "sensitivity", align="lll")
 
 
-@dataclass
-class SweepPages:
-    """Files :func:`write_sweep_report` wrote."""
+def status_counts(ds: xr.Dataset) -> dict:
+    """{(method, example): {status: count}} over every point and seed (keys of :data:`STATUS_TEXT`)."""
+    out = {}
+    for method in ds["method"].values:
+        for example in ds["example"].values:
+            st = ds["status"].sel({"method": method, "example": example}).values.ravel()
+            out[(str(method), int(example))] = {s: int(np.count_nonzero(st == s)) for s in STATUS_TEXT}
+    return out
 
-    markdown: Path
-    figures: list = field(default_factory=list)
-    tables: dict = field(default_factory=dict)
+
+def _point_text(ds: xr.Dataset, index: dict) -> str:
+    """``noise_scale = 2, measurement_set = no_radar`` (and the maneuver when there are several)."""
+    parts = [f"{a} = {ds[a].values[index[a]]}" for a in _axes(ds)]
+    if ds.sizes["maneuver"] > 1:
+        parts.insert(0, f"maneuver {ds['maneuver'].values[index['maneuver']]}")
+    return ", ".join(parts) or "—"
 
 
-def write_sweep_report(source, out_dir, *, dpi: int = 110) -> SweepPages:
-    """Write a sweep's report pages (figures as PNG, a Markdown page) into ``out_dir``.
+def _seed_text(seeds: list) -> str:
+    seeds = sorted(seeds)
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return " ".join(map(str, seeds))
+
+
+_MAX_PROBLEM_ROWS = 40
+
+
+def _problem_blocks(ds: xr.Dataset, statuses=(0, -1)) -> list:
+    """A table of the (point, method) entries with a status in ``statuses``, and their messages."""
+    from testbed.report.document import Preformatted, Table
+
+    st = ds["status"]
+    dims = st.dims
+    groups: dict = defaultdict(list)
+    messages: dict = {}
+    for idx in np.argwhere(np.isin(st.values, statuses)):
+        index = dict(zip(dims, (int(i) for i in idx)))
+        status = int(st.values[tuple(idx)])
+        msg = str(ds["message"].values[tuple(idx)]).strip() or "(no message)"
+        num = messages.setdefault(msg, len(messages) + 1)
+        key = (_point_text(ds, index), str(ds["method"].values[index["method"]]),
+               int(ds["example"].values[index["example"]]), status, num)
+        groups[key].append(int(ds["seed"].values[index["seed"]]))
+    if not groups:
+        return []
+    rows, marks = [], []
+    for (point, method, example, status, num), seeds in list(groups.items())[:_MAX_PROBLEM_ROWS]:
+        rows.append([point, _method_label(method), str(example), STATUS_TEXT[status], _seed_text(seeds), f"[{num}]"])
+        marks.append(["", "", "", "bad", "", ""])
+    more = len(groups) - len(rows)
+    table = Table(["point", "method", "ex", "status", "seeds", "message"], rows,
+                  "Estimates that failed or did not converge", marks,
+                  notes=(f"... and {more} more (point, method) entries. " if more > 0 else "")
+                  + "Messages below, by number.", ident="problems", align="lllll")
+    text = "\n".join(f"[{k}] {m}" for m, k in messages.items())
+    return [table, Preformatted("Estimators' messages", text)]
+
+
+def _banners(ds: xr.Dataset) -> list:
+    from testbed.report.document import Banner
+
+    st = ds["status"].values
+    total = st.size
+    out = []
+    n_fail, n_nc, n_not = (int(np.count_nonzero(st == s)) for s in (-1, 0, -2))
+    unavailable = str(ds.attrs.get("methods_unavailable", "")).split()
+    if n_not:
+        why = []
+        for m in unavailable:
+            if m in ds["method"].values:
+                k = int((ds["status"].sel({"method": m}) == -2).sum())
+                why.append(f"method {_method_label(m)} was not available when the sweep ran ({k} estimates)")
+        rest = n_not - sum(int((ds["status"].sel({"method": m}) == -2).sum()) for m in unavailable
+                           if m in ds["method"].values)
+        if rest:
+            why.append(f"{rest} estimates of available methods have no result (an interrupted sweep or failed "
+                       "tasks)")
+        out.append(Banner(f"INCOMPLETE SWEEP: {n_not} of {total} estimates were NOT RUN: " + "; ".join(why)
+                          + ". Running the same `testbed sweep` command again computes only the missing ones.",
+                          "error"))
+    if n_fail:
+        out.append(Banner(f"{n_fail} of {total} estimates FAILED (the estimator raised) -- see the table of "
+                          "failed points below.", "error"))
+    if n_nc:
+        out.append(Banner(f"{n_nc} of {total} estimates DID NOT CONVERGE -- see the table below; the figures and "
+                          "tables use converged estimates only.", "error"))
+    return out
+
+
+def _values_text(ds: xr.Dataset, axis: str) -> str:
+    return ", ".join(str(v) for v in ds[axis].values)
+
+
+def _summary_section(ds: xr.Dataset, source: Path | None):
+    from testbed.report.document import Paragraph, Section, Table
+
+    sec = Section("Summary", ident="summary")
+    banners = _banners(ds)
+    sec.blocks.extend(banners)
+    if not banners:
+        sec.blocks.append(Paragraph("Every estimate of the sweep was run and converged."))
+    seeds = [int(s) for s in ds["seed"].values]
+    methods = [str(m) for m in ds["method"].values]
+    unavailable = str(ds.attrs.get("methods_unavailable", "")).split()
+    rows = [["study", str(ds.attrs.get("study", "—"))],
+            ["description", str(ds.attrs.get("description", "")) or "—"],
+            ["study file", str(ds.attrs.get("study_source", "—"))],
+            ["maneuvers", ", ".join(map(str, ds["maneuver"].values))],
+            ["examples", ", ".join(str(int(e)) for e in ds["example"].values)],
+            ["methods", ", ".join(_method_label(m) + (" (not available when run)" if m in unavailable else "")
+                                  for m in methods)],
+            ["seeds", f"{len(seeds)} ({_seed_text(seeds)}), the same at every point"],
+            ["scored quantities", ", ".join(QUANTITIES[q][0] if q in QUANTITIES else q
+                                            for q in str(ds.attrs.get("quantities", "")).split()) or "—"],
+            ["estimates", f"{int(ds.attrs.get('estimates_done', 0))} of {int(ds.attrs.get('estimates_total', 0))} "
+                          "run"]]
+    sec.blocks.append(Table(["item", "value"], rows, "The study", ident="study", align="ll"))
+    axes = _axes(ds)
+    if axes:
+        arows = [[a, str(ds[a].attrs.get("long_name", "")), _values_text(ds, a),
+                  str(ds[a].attrs.get("units", "")) or "—"] for a in axes]
+        sec.blocks.append(Table(["axis", "what it changes", "values (first: baseline)", "unit"], arows,
+                                "What was swept", ident="axes", align="llll"))
+    crow, cmark = [], []
+    for (method, example), c in status_counts(ds).items():
+        n = sum(c.values())
+        crow.append([_method_label(method), str(example)] + [str(c[s]) for s in (1, 0, -1, -2)] + [str(n)])
+        cmark.append(["", "", "ok" if c[1] == n else ""] + ["bad" if c[s] else "" for s in (0, -1, -2)] + [""])
+    sec.blocks.append(Table(["method", "ex", "converged", "not converged", "failed", "not run", "estimates"], crow,
+                            "Completeness: estimates per method (every point and seed)", cmark,
+                            ident="completeness", align="ll"))
+    have = _methods_with_results(ds)
+    if ds.sizes["method"] > 1 and len(have) < 2:
+        missing = [_method_label(m) for m in ds["method"].values if str(m) not in have]
+        sec.blocks.append(Paragraph("No method-against-method comparison: " + ", ".join(missing)
+                                    + (" have" if len(missing) > 1 else " has") + " no converged estimate."))
+    sec.blocks.extend(_problem_blocks(ds))
+    return sec
+
+
+def _axis_section(ds: xr.Dataset, axis: str, sens_rows: list):
+    from testbed.report.document import FigureBlock, Paragraph, Section
+
+    sec = Section(f"Error against {axis}", ident=f"axis-{axis}")
+    others = [a for a in _axes(ds) if a != axis]
+    split = others[0] if len(others) == 1 and ds.sizes[others[0]] <= 6 else None
+    held = [a for a in others if a != split]
+    text = f"{axis}: {ds[axis].attrs.get('long_name', '')}; values {_values_text(ds, axis)}."
+    if split:
+        text += f" One line per method and per value of {split}."
+    if held:
+        text += " The other axes are held at their first value: " + ", ".join(
+            f"{a} = {ds[a].values[0]}" for a in held) + "."
+    if ds.sizes["maneuver"] > 1:
+        text += f" Maneuver {ds['maneuver'].values[0]} (the table averages over every maneuver)."
+    sec.blocks.append(Paragraph(text))
+    scored = scored_variables(ds)
+    chunks = [scored[i:i + PANELS_PER_FIGURE] for i in range(0, len(scored), PANELS_PER_FIGURE)] or [[]]
+    for k, part in enumerate(chunks):
+        last = k == len(chunks) - 1
+        fig = error_vs_setting_figure(ds, axis, part, converged_panel=last)
+        what = "Error statistics" if part else "Fraction converged"
+        sec.blocks.append(FigureBlock(
+            fig, f"{what} against {axis}" + (f" ({k + 1} of {len(chunks)})" if len(chunks) > 1 else "")
+            + f": median over seeds (lines) and the {_BAND[0]:g}th-{_BAND[1]:g}th percentile band over seeds, "
+              "converged estimates only; quantities: standard deviation over the record of estimate minus truth; "
+              "constants: absolute estimate minus applied value."
+            + (" Last panel: fraction of the run estimates that converged." if last and part else ""),
+            ident=f"fig-{axis}-{k}"))
+    if any(r["axis"] == axis for r in sens_rows):
+        sec.blocks.append(sensitivity_table(sens_rows, axis))
+    else:
+        sec.blocks.append(Paragraph(f"No sensitivity to {axis}: no converged estimate has a scored error."))
+    return sec
+
+
+def _methods_section(ds: xr.Dataset):
+    from testbed.report.document import FigureBlock, Section
+
+    sec = Section("Method against method", ident="methods")
+    have = _methods_with_results(ds)
+    for b in have[1:]:
+        fig = method_comparison_figure(ds, (have[0], b))
+        if fig is None:
+            continue
+        sec.blocks.append(FigureBlock(
+            fig, f"{_method_label(b)} against {_method_label(have[0])}: the error of each (point, seed) both "
+                 "methods converged on, with the line y = x; above it, the second method's error is larger.",
+            ident=f"fig-methods-{b}"))
+    return sec
+
+
+def _provenance_section(ds: xr.Dataset, source: Path | None):
+    from testbed.report.document import Preformatted, Section, Table
+
+    sec = Section("Provenance", ident="provenance")
+    rows = [["result file", str(source) if source else "—"],
+            ["study file", str(ds.attrs.get("study_source", "—"))],
+            ["history", str(ds.attrs.get("history", "—"))],
+            ["conventions", str(ds.attrs.get("Conventions", "—"))]]
+    sec.blocks.append(Table(["item", "value"], rows, "Sweep", ident="prov-sweep", align="ll"))
+    versions = _versions(ds)
+    if versions:
+        sec.blocks.append(Table(["software", "version"], [[k, v] for k, v in versions.items()], "Software versions",
+                                ident="prov-versions", align="ll"))
+    else:
+        sec.blocks.append(Table(["software", "version"], [["(all)", "not recorded in result.nc"]],
+                                "Software versions", ident="prov-versions", align="ll"))
+    wall = ds["wall_time_s"]
+    trows = []
+    for method in ds["method"].values:
+        for example in ds["example"].values:
+            w = wall.sel({"method": method, "example": example}).values.ravel()
+            w = w[np.isfinite(w)]
+            trows.append([_method_label(method), str(int(example)), str(w.size),
+                          f"{w.sum():.1f} s" if w.size else "—", f"{np.median(w):.2f} s" if w.size else "—",
+                          f"{w.max():.2f} s" if w.size else "—"])
+    w = wall.values[np.isfinite(wall.values)]
+    trows.append(["all", "", str(w.size), f"{w.sum():.1f} s" if w.size else "—",
+                  f"{np.median(w):.2f} s" if w.size else "—", f"{w.max():.2f} s" if w.size else "—"])
+    sec.blocks.append(Table(["method", "ex", "estimates timed", "total", "median", "largest"], trows,
+                            "Estimator wall times", notes="Wall time of each estimate on its worker (the "
+                            "sweep's elapsed time is shorter on several workers).", ident="prov-times", align="ll"))
+    if ds.attrs.get("study_config"):
+        sec.blocks.append(Preformatted("Study file (as run)", str(ds.attrs["study_config"]).strip("\n")))
+    return sec
+
+
+def _versions(ds: xr.Dataset) -> dict:
+    """Software versions the result records: a ``versions`` JSON attribute, or ``*_version`` attributes."""
+    out = {}
+    raw = ds.attrs.get("versions")
+    if raw:
+        try:
+            out.update({str(k): str(v) for k, v in json.loads(raw).items()})
+        except (ValueError, AttributeError):
+            out["versions"] = str(raw)
+    for k, v in ds.attrs.items():
+        if k.endswith("_version"):
+            out.setdefault(k[: -len("_version")], str(v))
+    return out
+
+
+def sweep_document(ds: xr.Dataset, source=None):
+    """The report of a sweep as a :class:`~testbed.report.document.Document`.
 
     Parameters
     ----------
-    source : path or xarray.Dataset
-        A sweep directory, its ``result.nc``, or the loaded result.
-    out_dir : path
-        Created if needed.
+    ds : xarray.Dataset
+        The sweep result (:func:`load_sweep`).
+    source : path, optional
+        The result file it came from (shown in the provenance).
     """
-    ds = source if isinstance(source, xr.Dataset) else load_sweep(source)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from testbed.report.document import Document
+
+    st = ds["status"].values
     name = ds.attrs.get("study", "sweep")
-    figures = []
-    parts = [f"# Sweep `{name}`\n", f"{ds.attrs.get('description', '')}\n",
-             f"{int(ds.attrs.get('estimates_done', 0))} of {int(ds.attrs.get('estimates_total', 0))} estimates; "
-             f"{int((ds['status'] == 1).sum())} converged, {int((ds['status'] == 0).sum())} not converged, "
-             f"{int((ds['status'] == -1).sum())} failed. Seeds: {ds.sizes['seed']}. Methods: "
-             f"{', '.join(map(str, ds['method'].values))}"
-             + (f" ({ds.attrs['methods_unavailable']} not available when run)" if ds.attrs.get("methods_unavailable")
-                else "") + ".\n"]
-    for axis in _axes(ds):
-        fig = error_vs_setting_figure(ds, axis)
-        path = out / f"sweep_{name}_{axis}.png"
-        fig.savefig(path, dpi=dpi)
-        figures.append(path)
-        parts.append(f"\n## Error against {axis} ({ds[axis].attrs.get('long_name', '')})\n\n![{axis}]({path.name})\n")
-    fig = method_comparison_figure(ds)
-    if fig is not None:
-        path = out / f"sweep_{name}_methods.png"
-        fig.savefig(path, dpi=dpi)
-        figures.append(path)
-        parts.append(f"\n## Method against method\n\n![methods]({path.name})\n")
-    table = sensitivity_markdown(sensitivity_rows(ds))
-    parts.append("\n## Sensitivity\n\nMedian over seeds of the error, mean over the other axes.\n\n" + table)
-    md = out / f"sweep_{name}.md"
-    md.write_text("\n".join(parts), encoding="utf-8")
-    return SweepPages(markdown=md, figures=figures, tables={"sensitivity": table})
+    axes = _axes(ds)
+    doc = Document(f"testbed sweep: {name}",
+                   (f"{ds.attrs['description']} -- " if ds.attrs.get("description") else "")
+                   + f"swept {', '.join(axes) or 'nothing'}; {ds.sizes['seed']} seeds; methods "
+                   f"{', '.join(_method_label(m) for m in ds['method'].values)}; "
+                   f"{int(np.count_nonzero(st == 1))} of {st.size} estimates converged.")
+    src = Path(source) if source is not None else None
+    doc.sections.append(_summary_section(ds, src))
+    rows = sensitivity_rows(ds)
+    for axis in axes:
+        doc.sections.append(_axis_section(ds, axis, rows))
+    if len(_methods_with_results(ds)) > 1:
+        doc.sections.append(_methods_section(ds))
+    doc.sections.append(_provenance_section(ds, src))
+    return doc
+
+
+def build_sweep_report(sweep, out_dir=None) -> tuple[Path, Path]:
+    """Build ``report.html`` and ``report.pdf`` of a sweep from its ``result.nc`` alone.
+
+    Parameters
+    ----------
+    sweep : path
+        A sweep directory (made by ``testbed sweep``) or its ``result.nc``.
+    out_dir : path, optional
+        Where the two files go (created if needed); default: the sweep directory.
+
+    Returns
+    -------
+    (html_path, pdf_path)
+
+    Raises
+    ------
+    FlightDataError
+        ``sweep`` is not a sweep result (names the file and what was expected).
+    """
+    from testbed.report.document import render_html, render_pdf
+    from testbed.report.run_report import _write_text_atomic
+
+    path = _result_path(sweep)
+    ds = load_sweep(path)
+    out = Path(out_dir) if out_dir is not None else path.parent
+    out.mkdir(parents=True, exist_ok=True)
+    doc = sweep_document(ds, path.resolve())
+    html_path = _write_text_atomic(render_html(doc), out / "report.html")
+    pdf_path = render_pdf(doc, out / "report.pdf")
+    return html_path, pdf_path
