@@ -375,3 +375,42 @@ def test_delay_bias_and_scale_factor_are_recovered(truth):
     assert abs(float(e.alpha_bias) - np.radians(0.5)) < np.radians(0.15)
     assert abs(float(e.tas_scale_factor) - 0.02) < 1e-3
     assert abs(float(e.alpha_delay) - 0.2) < 0.15
+
+
+# -- the Q rule ------------------------------------------------------------------------------
+def test_q_rule_recovers_the_intensity_of_a_simulated_random_walk():
+    """Maximum marginal likelihood on a record whose forcing intensity is known: winds that
+    are random walks of q = 0.02 (horizontal, tied) and 4e-3 (vertical) (m/s2)^2 s, measured
+    at 1 Hz with 0.3 m/s noise. With a correlation time sigma/sqrt(q) of 2-5 s, 600 samples
+    are ~150 independent ones per axis: ln q has a standard error of ~0.2 (vertical), ~0.1
+    (horizontal, two axes tied). Measured ratios on seeds 11-13: 0.91-0.97 horizontal,
+    0.79-1.35 vertical; a factor 1.6 is ~2.5 standard errors."""
+    from testbed.estimation.tuning import ISOTROPIC_GROUPS, tune_forcing
+    rng = np.random.default_rng(11)
+    n = 600
+    t = np.arange(n, dtype=float)
+    q = {"wind_n": 0.02, "wind_e": 0.02, "wind_d": 4e-3}
+    ds = xr.Dataset(coords={"time": t})
+    for w, qi in q.items():
+        x = np.cumsum(rng.normal(0.0, np.sqrt(qi), n))
+        ds[w] = ("time", x + rng.normal(0.0, 0.3, n), {"units": "m s-1", "sigma": 0.3})
+    cfg = EstimationConfig(fit=("wind_n", "wind_e", "wind_d"),
+                           forcing={**example_config(1).forcing, "wind_n": 1e-3, "wind_e": 1e-3, "wind_d": 1e-2})
+    res = tune_forcing(ds, cfg, groups=ISOTROPIC_GROUPS, max_evaluations=80)
+    f = res["forcing"]
+    assert f["wind_n"] == f["wind_e"]
+    assert 1 / 1.6 < f["wind_n"] / 0.02 < 1.6, f
+    assert 1 / 1.6 < f["wind_d"] / 4e-3 < 1.6, f
+
+
+def test_default_forcing_has_its_provenance():
+    from testbed.estimation.config import DEFAULT_FORCING, DEFAULT_FORCING_PROVENANCE
+    from pathlib import Path
+    prov = DEFAULT_FORCING_PROVENANCE
+    assert prov["seeds"] == (1000, 1001) and "tuning_turn.toml" in prov["maneuver"]
+    assert (Path(__file__).resolve().parents[1] / "maneuvers" / "tuning_turn.toml").is_file()
+    # the tuning flight is not the scored one
+    assert "rising_turn_180" not in prov["maneuver"].split("(")[0]
+    # isotropic ties of the rule hold in the stored values
+    assert DEFAULT_FORCING["north"] == DEFAULT_FORCING["east"]
+    assert DEFAULT_FORCING["wind_n"] == DEFAULT_FORCING["wind_e"]

@@ -186,8 +186,25 @@ def combine(study, points, out_dir: Path, *, missing_methods=()) -> xr.Dataset:
         "methods_unavailable": " ".join(missing_methods),
         "history": f"{_dt.datetime.now(_dt.timezone.utc):%Y-%m-%dT%H:%M:%SZ} testbed sweep",
         "Conventions": "CF-1.8",
+        **_versions(),
     }
     return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def _versions() -> dict:
+    """Software versions of the process that combines the chunks (for the report's provenance)."""
+    import dask
+    import distributed
+    import jsbsim
+    import numpy
+    import scipy
+
+    import testbed
+
+    return {"testbed_version": testbed.__version__, "jsbsim_version": jsbsim.__version__,
+            "numpy_version": numpy.__version__, "scipy_version": scipy.__version__,
+            "xarray_version": xr.__version__, "dask_version": dask.__version__,
+            "distributed_version": distributed.__version__}
 
 
 def _labels(study):
