@@ -280,7 +280,7 @@ def test_first_page_banners_match_the_manifest(run_dir):
 
 
 def test_unavailable_and_failing_methods_are_recorded(truth, tmp_path, monkeypatch):
-    def broken(problem, x0, d):
+    def broken(problem, x0, d, check=None):
         raise ZeroDivisionError("synthetic estimator bug")
 
     monkeypatch.setitem(api.METHODS, "broken", broken)

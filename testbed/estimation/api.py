@@ -4,7 +4,7 @@
     result = estimate(meas, "my_case.toml")            # any measurement set
     result.dataset.to_netcdf(...); result.success; result.message; result.cost_history
 
-``METHODS`` maps a method name to a callable ``method(problem, x0, d) -> solution`` where the
+``METHODS`` maps a method name to a callable ``method(problem, x0, d, check=None) -> solution`` where the
 solution has ``x0, d, X, cost_history, converged, message, iterations`` (and optionally
 ``covariance`` (N, n, n) and ``unresolved``); another engineer registers ``"ekf-rts"``.
 """
@@ -167,9 +167,26 @@ def goodness_of_fit(problem, cost: float) -> tuple[float, str | None]:
     return chi2, None
 
 
+def _call_method(method, problem, x0, d, check):
+    """``method(problem, x0, d)`` (the registry contract), with ``check=`` only for a method
+    that takes it (SMACK, EKF-RTS: the Euler-singularity check of a nominal)."""
+    import inspect
+    try:
+        params = inspect.signature(method).parameters
+    except (TypeError, ValueError):
+        params = {}
+    takes = "check" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    return method(problem, x0, d, check=check) if takes else method(problem, x0, d)
+
+
 def _estimate_one(meas, cfg, source, check_only=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
+        if check_only:
+            raise EstimationConfigError(cfg.source, "attitude", "--check is implemented for the Euler "
+                                        "attitude model only; run it with --attitude euler (the "
+                                        "observability of a measurement set does not depend on the "
+                                        "attitude parametrization away from the vertical)")
         from .quaternion import estimate_quaternion
 
         return estimate_quaternion(meas, cfg, source)
@@ -186,7 +203,7 @@ def _estimate_one(meas, cfg, source, check_only=False):
     if msg:
         J = pb.cost(x0, d)
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
-    sol = METHODS[cfg.method](pb, x0, d, check=check)
+    sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
     wall = time.perf_counter() - t0
     sol.wall_time_s = wall
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,

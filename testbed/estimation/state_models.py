@@ -226,9 +226,9 @@ class LinearStateModel:
             cols = np.nonzero(np.any(Phis[:, i, i + 1:] != 0.0, axis=0))[0] + i + 1
             inc = D[:, i].copy()
             if len(cols):
-                inc += np.einsum("kj,kj->k", Phis[inv][:, i, cols] if len(uniq) > 1
-                                 else np.broadcast_to(Phis[0, i, cols], (N - 1, len(cols))),
-                                 X[:-1, cols])
+                # row i of each interval's Phi, (N-1, len(cols)): never an (N-1, n, n) gather
+                rows = Phis[:, i, cols][inv] if len(uniq) > 1 else Phis[0, i, cols][None, :]
+                inc += np.sum(rows * X[:-1, cols], axis=1)
             X[1:, i] = x0[i] + np.cumsum(inc)
         return X
 

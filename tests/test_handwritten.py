@@ -1,0 +1,93 @@
+"""`estimate` accepts a file written by hand from real data: plain netCDF4, the units people
+use (degree, kt, ft, g), jittered sample instants, gaps, a radar that reports every 10 s,
+and none of the testbed's own attributes."""
+import netCDF4
+import numpy as np
+import pytest
+
+from testbed.cli import main as cli_main
+from testbed.io import read_flight_data
+from testbed.metrics import table2
+from testbed.synthetic import kinematic_truth
+from testbed.units import FOOT, KNOT
+
+G = 9.80665
+
+
+def _write(path, truth, rng):
+    t = np.arange(0.0, 120.0, 1.0) + rng.uniform(-0.2, 0.2, 120)
+    t[0] = 0.0
+    tr = truth.interp(time=t)
+    n = len(t)
+    with netCDF4.Dataset(path, "w") as nc:
+        nc.Conventions = "CF-1.8"
+        nc.title = "record typed in from a flight recorder and an ATC radar"
+        nc.createDimension("time", n)
+        v = nc.createVariable("time", "f8", ("time",))
+        v.units = "s"
+        v[:] = t
+
+        def put(name, values, units, sigma):
+            x = nc.createVariable(name, "f8", ("time",), fill_value=np.nan)
+            x.units, x.sigma = units, sigma
+            x[:] = values
+
+        deg = np.degrees
+        phi = deg(tr["phi"].values) + rng.normal(0, 0.1, n)
+        phi[rng.random(n) < 0.05] = np.nan  # recorder dropouts
+        put("phi", phi, "degree", 0.1)
+        put("theta", deg(tr["theta"].values) + rng.normal(0, 0.1, n), "degree", 0.1)
+        put("psi", deg(tr["psi"].values) + rng.normal(0, 0.1, n), "degree", 0.1)
+        every10 = np.zeros(n, bool)
+        every10[::10] = True
+        rng_ft = np.where(every10, tr["range"].values / FOOT + rng.normal(0, 30, n), np.nan)
+        put("range", rng_ft, "ft", 30.0)
+        put("bearing", np.where(every10, deg(tr["bearing"].values) + rng.normal(0, 0.05, n), np.nan), "deg", 0.05)
+        put("h", tr["h"].values / FOOT + rng.normal(0, 10, n), "ft", 10.0)
+        for c in ("wind_n", "wind_e", "wind_d"):
+            put(c, tr[c].values / KNOT + rng.normal(0, 1.0, n), "kt", 1.0)
+        for c in ("ax", "ay", "az"):
+            put(c, tr[c].values / G + rng.normal(0, 0.01, n), "g", 0.01)
+
+
+@pytest.fixture(scope="module")
+def flat_truth():
+    tr = kinematic_truth(duration=130.0, rate=20.0, turn_deg=90.0)
+    for a in ("origin_lat", "origin_lon", "origin_alt"):  # analytic, flat: no Earth terms
+        tr.attrs.pop(a, None)
+    return tr
+
+
+def test_hand_written_record_is_read_in_si(tmp_path, flat_truth):
+    path = tmp_path / "hand.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    ds = read_flight_data(path)
+    assert ds["range"].attrs["units"] == "m" and ds["ax"].attrs["units"] == "m s-2"
+    assert ds["range"].attrs["sigma"] == pytest.approx(30 * FOOT)
+    assert ds["wind_n"].attrs["sigma"] == pytest.approx(KNOT)
+    assert np.isnan(ds["range"].values).sum() == 120 - 12
+
+
+def test_hand_written_record_is_estimated(tmp_path, flat_truth):
+    path = tmp_path / "hand.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    out = tmp_path / "est.nc"
+    assert cli_main(["estimate", str(path), "--example", "4", "-o", str(out)]) == 0
+    est = read_flight_data(out, kind="estimate")
+    errors = table2(est, flat_truth, 4)
+    # air data from Euler angles + a 0.1 Hz radar + accelerations + 1 kt measured winds:
+    # over seeds 5-7 the deviations were tas 0.64-0.91 kt (the wind noise is the floor),
+    # alpha 0.06-0.08 deg, beta 0.08-0.12 deg; the bounds are about twice those
+    assert abs(errors["tas"][0]) < 0.8 and errors["tas"][1] < 1.5
+    assert errors["alpha"][1] < 0.2 and errors["beta"][1] < 0.25
+
+
+def test_hand_written_record_with_a_wrong_unit_is_refused(tmp_path, flat_truth, capsys):
+    path = tmp_path / "bad.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    with netCDF4.Dataset(path, "a") as nc:
+        nc["h"].units = "kt"  # a speed where a length belongs
+    assert cli_main(["estimate", str(path), "--example", "4", "-o", str(tmp_path / "e.nc")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.nc" in err and "h" in err
+    assert not (tmp_path / "e.nc").exists()
