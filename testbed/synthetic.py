@@ -402,6 +402,7 @@ def kinematic_truth(
                       "no aircraft model)",
             "history": "created by testbed.synthetic.kinematic_truth",
             "gravity": g,
+            "earth_model": "flat",  # the contract's relations hold exactly: no Earth terms
             "origin_lat": float(origin[0]),
             "origin_lon": float(origin[1]),
             "origin_alt": float(origin[2]),

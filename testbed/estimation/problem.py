@@ -43,13 +43,11 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     "auto" turns the round, rotating Earth on when the record says where its frame sits
     (``origin_lat`` in degrees, ``origin_alt`` in m, as truth and measurement files carry),
     unless the record declares its relations flat: a global attribute ``earth_model =
-    "flat"``, or a record of the analytic generator ``testbed.synthetic`` (flat by
-    construction; it states a site only for the radar).
+    "flat"`` (as the analytic generator ``testbed.synthetic`` writes: flat by construction,
+    it states a site only for the radar; the sensor models carry the attribute over).
     """
     lat = meas.attrs.get("origin_lat", meas.attrs.get("truth_origin_lat"))
     declared = str(meas.attrs.get("earth_model", "")).strip().lower()
-    if not declared and "testbed.synthetic" in str(meas.attrs.get("source", "")):
-        declared = "flat"
     if choice == "flat" or (choice == "auto" and (lat is None or declared == "flat")):
         return None
     if lat is None:

@@ -147,6 +147,6 @@ def nesc_truth(path, *, site_north: float = -20000.0, site_east: float = -15000.
         data["tas_recorded"] = var(c["trueAirspeed_nmi_h"] * KNOT, "m s-1", "true airspeed as recorded by NESC")
     attrs = {"kind": "truth", "title": f"Truth from NASA NESC check case {path.stem}",
              "source": f"NASA/TM-2015-218675 check case {path.name} (NESC 6-DOF simulation, not JSBSim)",
-             "gravity": gravity, "origin_lat": float(lat0 / DEG), "origin_lon": float(lon0 / DEG),
+             "gravity": gravity, "earth_model": "wgs84", "origin_lat": float(lat0 / DEG), "origin_lon": float(lon0 / DEG),
              "origin_alt": float(alt0), "radar_site": "origin", "history": ""}
     return xr.Dataset(data, coords={"time": ("time", t, {"units": "s"})}, attrs=attrs)

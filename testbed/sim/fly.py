@@ -253,6 +253,7 @@ def truth_dataset(m: Maneuver, raw: RawFlight) -> xr.Dataset:
         "output_rate_hz": m.output_rate,
         "pilot_rate_hz": m.pilot_rate,
         "gravity": gravity,
+        "earth_model": "wgs84",  # JSBSim's round, rotating Earth: the flat relations are approximate
         "origin_lat": lat0 / DEG,
         "origin_lon": lon0 / DEG,
         "origin_alt": alt0,
@@ -276,7 +277,9 @@ def fly(maneuver: Maneuver | str | Path | None = None, progress: bool = False) -
 
 # -- cache -------------------------------------------------------------------------------
 def cache_key(m: Maneuver) -> str:
-    """Content key: maneuver text, the pilot settings, JSBSim's and the testbed's versions."""
+    """Content key: maneuver text, the pilot settings, JSBSim's and the testbed's versions,
+    and the source of the truth generator itself (so a changed pilot or frame conversion
+    never serves a stale truth)."""
     h = hashlib.sha256()
     h.update(m.text.encode())
     gains = AIRCRAFT_DIR / f"{m.aircraft}.toml"
@@ -284,6 +287,8 @@ def cache_key(m: Maneuver) -> str:
         h.update(gains.read_bytes())
     h.update(jsb.JSBSIM_VERSION.encode())
     h.update(testbed.__version__.encode())
+    for src in sorted(Path(__file__).parent.glob("*.py")) + [Path(frames.__file__)]:
+        h.update(src.read_bytes())
     return h.hexdigest()
 
 
