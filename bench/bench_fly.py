@@ -23,12 +23,10 @@ import time
 
 def _bare_jsbsim(m, seconds: float) -> float:
     from testbed.sim import jsbsim_adapter as jsb
-    from testbed.frames import geodetic_from_ned
-    from testbed.sim.fly import _model_for
+    from testbed.sim.fly import _model_for, initial_position
 
     fm = _model_for(m)
-    lat, lon, alt = geodetic_from_ned(m.north, m.east, m.altitude - m.origin_alt, m.origin_lat, m.origin_lon,
-                                      m.origin_alt)
+    lat, lon, alt = initial_position(m)
     fm.initialise_trimmed(jsb.InitialCondition(lat=lat, lon=lon, alt=alt, tas=m.tas, heading=m.heading))
     n = round(seconds * m.integration_rate)
     run = fm.fdm.run

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from threadpoolctl import ThreadpoolController
 
 from testbed.config import ConfigError
 from testbed.errors import FlightDataError
@@ -37,6 +38,23 @@ __all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_sin
 #: 90 deg: psi_dot and phi_dot grow as 1/cos(theta)). 85 deg leaves a margin of ~11x in
 #: 1/cos; the quaternion attitude model has no such limit.
 EULER_PITCH_LIMIT = np.radians(85.0)
+
+_BLAS = None
+
+
+def _single_threaded_blas():
+    """Context manager limiting BLAS to one thread for the duration of an estimate.
+
+    The estimator's linear algebra is on 20-30 state matrices, where a threaded BLAS only
+    adds synchronization (on the loaded 2-core test machine a 6x6 ``expm`` took 12 ms with
+    OpenBLAS threads vs 0.02 ms single-threaded; a whole estimate 220 ms vs 60 ms). A sweep
+    parallelizes over records instead. The controller is built once (listing the loaded
+    libraries takes ~1 ms); limiting and restoring through it takes ~20 us.
+    """
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _smack_method(problem, x0, d, check=None):
@@ -245,7 +263,16 @@ def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitu
     Returns
     -------
     EstimateResult
+
+    Notes
+    -----
+    BLAS runs single-threaded inside (restored on return): see :func:`_single_threaded_blas`.
     """
+    with _single_threaded_blas():
+        return _estimate(meas, config, example, method, attitude, check_only, source)
+
+
+def _estimate(meas, config, example, method, attitude, check_only, source):
     cfg = resolve_config(config, example=example, attitude=attitude, method=method)
     source = source or str(meas.encoding.get("source", meas.attrs.get("title", "<dataset>")))
     if "run" in meas.dims:

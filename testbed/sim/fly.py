@@ -54,6 +54,17 @@ def _with_derived(s: dict) -> dict:
     return s
 
 
+def initial_position(m: Maneuver) -> tuple:
+    """Geodetic (lat, lon, alt) of the start: north/east in the site's tangent plane, the
+    altitude above the ellipsoid.  The point lies lower in the tangent plane than its
+    altitude by the curvature drop (about d^2 / 2R, 70 m at 30 km); solved by iteration."""
+    up = m.altitude - m.origin_alt
+    for _ in range(4):
+        lat, lon, alt = frames.geodetic_from_ned(m.north, m.east, up, m.origin_lat, m.origin_lon, m.origin_alt)
+        up -= alt - m.altitude
+    return lat, lon, m.altitude
+
+
 def _describe(s: dict) -> str:
     return (f"h={s['alt']:.0f} m, tas={s['tas']:.1f} m/s, alpha={s['alpha'] / DEG:.1f} deg, "
             f"beta={s['beta'] / DEG:.1f} deg, phi={s['phi'] / DEG:.1f} deg, theta={s['theta'] / DEG:.1f} deg, "
@@ -106,8 +117,7 @@ def fly_raw(m: Maneuver, progress: bool = False) -> RawFlight:
 
     gains = load_pilot_gains(m.aircraft)
     fm = _model_for(m)
-    lat, lon, alt = frames.geodetic_from_ned(m.north, m.east, m.altitude - m.origin_alt,
-                                      m.origin_lat, m.origin_lon, m.origin_alt)
+    lat, lon, alt = initial_position(m)
     w0 = wind_at(0.0, m.altitude, m.wind)
     ic = jsb.InitialCondition(lat=lat, lon=lon, alt=alt, tas=m.tas, heading=m.heading,
                               flight_path=m.flight_path, wind_ned=tuple(float(x) for x in w0))
