@@ -363,7 +363,10 @@ def test_delay_bias_and_scale_factor_are_recovered(truth):
     ds["alpha"] = ("time", delayed + np.radians(0.5), {"units": "rad", "sigma": 1e-3})
     ds["tas"] = ds["tas"] * 1.02
     ds["tas"].attrs.update(units="m s-1", sigma=0.05)
-    forcing = {**example_config(4).forcing, "phi": 1e-4, "theta": 1e-5, "psi": 1e-5}
+    # pinned weights (not DEFAULT_FORCING, which the Q rule re-tunes): the tolerances below
+    # were measured with these
+    forcing = {**example_config(4).forcing, "phi": 1e-4, "theta": 1e-5, "psi": 1e-5, "north": 3.3e-2,
+               "east": 3.3e-2, "h": 2.2e-2, "wind_n": 1.7e-2, "wind_e": 1.7e-2, "wind_d": 3.0e-5}
     cfg = EstimationConfig(fit=tuple(chans), bias=("alpha",), scale_factor=("tas",), delay=("alpha",),
                            forcing=forcing)
     res = estimate(ds, cfg)

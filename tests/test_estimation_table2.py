@@ -16,15 +16,13 @@ from testbed.estimation.table2_study import format_table2_study, table2_study
 #: on any other miss; an entry here that starts passing is reported by the failure message
 #: of ``test_known_gaps_are_still_gaps`` so the list is kept true.
 KNOWN_GAPS = {
-    # the ML Q from the tuning flight keeps wind_d stiff (3e-5): the scored flight's
-    # 1.5 m/s vertical 1-cos gust is not followed (dev 0.21 m/s vs CRB 0.046)
-    (1, "wind_up"): "dev/CRB and NEES",
-    # yaw of example 2 is seen only through the wind's variation: the cost is flat and
-    # non-quadratic in yaw, seed-to-seed spread ~15 deg, the Gauss-Newton covariance (3 deg)
-    # understates it (NEES 7.6); dev (time variation) is fine
+    # yaw of example 2 is seen only through the measured winds' variation (95 % of it the
+    # scored flight's 10-s, 3 m/s horizontal gust), and the measured winds carry 0.5 m/s of
+    # noise: the optimum is 16 deg off on average, seed-to-seed spread 14 deg, against a
+    # Gauss-Newton sigma of 3.1 deg (NEES 7.1). Not the Earth model: with the accelerometers
+    # replaced by example 2's own model of them the mean is still -16 deg (measured,
+    # docs/estimation.md "Table 2: measured result and floors"); dev (time variation) is fine
     (2, "psi"): "NEES",
-    # alpha of example 4 sits at the edge: dev/CRB 1.52, NEES 1.59
-    (4, "alpha"): "dev/CRB and NEES",
 }
 
 #: RMS normalized error bounds: 20 records of 181 strongly time-correlated samples are some

@@ -55,22 +55,26 @@ __all__ = ["EstimationConfigError", "EstimationConfig", "load_config", "config_f
 #: docs/estimation.md (maximum marginal likelihood, :func:`.tuning.tune_forcing`) on the
 #: unscored JSBSim tuning flight; provenance in :data:`DEFAULT_FORCING_PROVENANCE`.
 DEFAULT_FORCING = {
-    "phi": 3.3e-5, "theta": 2.1e-7, "psi": 2.9e-7,      # (rad s-3)^2 s
+    "phi": 3.1e-5, "theta": 1.4e-7, "psi": 2.7e-7,      # (rad s-3)^2 s
     "north": 3.3e-2, "east": 3.3e-2, "h": 2.2e-2,       # (m s-3)^2 s
-    "wind_n": 1.7e-2, "wind_e": 1.7e-2, "wind_d": 3.0e-5,  # (m s-2)^2 s
+    "wind_n": 2.4e-2, "wind_e": 2.4e-2, "wind_d": 3.6e-2,  # (m s-2)^2 s
 }
 #: Where :data:`DEFAULT_FORCING` came from (re-run the rule when the model changes).
 DEFAULT_FORCING_PROVENANCE = {
     "rule": "maximum marginal likelihood (Laplace) of the linearized smoother over log10 q, "
             "testbed.estimation.tuning.tune_forcing, groups ISOTROPIC_GROUPS (north=east, "
-            "wind_n=wind_e), Nelder-Mead to convergence, values rounded to 2 digits",
+            "wind_n=wind_e), Nelder-Mead to convergence (restarted once from its result), "
+            "values rounded to 2 digits",
     "date": "2026-12-14",
-    "maneuver": "maneuvers/tuning_turn.toml (737, rising 150-deg left turn, 25 deg bank, other "
-                "site/wind/gust than the scored rising_turn_180; never scored)",
+    "maneuver": "maneuvers/tuning_turn.toml (737, rising 150-deg left turn, 25 deg bank, two "
+                "1-cos gusts: 1.0 m/s down at 70 s over 12 s and 2.2 m/s up at 118 s over 14 s; "
+                "other site/wind/gusts than the scored rising_turn_180; never scored)",
     "sensors": "preset example1 (all chains observed: Euler angles, accelerations, radar, air data)",
     "seeds": (1000, 1001),
     "earth_model": "auto (round, rotating Earth)",
-    "nll": 4473.02,
+    "nll": 4493.24,  # at the rounded values (4493.21 at the optimum)
+    "previous": "tuning flight with the 70-s gust only: wind_d 3.0e-5, wind_n=wind_e 1.7e-2, "
+                "phi 3.3e-5, theta 2.1e-7, psi 2.9e-7 (nll 4473.02)",
 }
 KNOWN_INPUTS = frozenset(WIND_STATES)
 METHOD_NAMES = ("smack", "ekf-rts", "iekf-rts")

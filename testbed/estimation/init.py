@@ -158,17 +158,20 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
     fb = f_body[sel]
     g = np.array([0.0, 0.0, gravity])
     dts = np.diff(ts)
+    # L_k' f = L0' (C_k' f): rotate the body vectors back to the first body frame once, so a
+    # trial L0 costs one (B, Ns, 3) x (3, 3) product instead of an (B, Ns, 3, 3) attitude stack.
+    cfb = np.einsum("nji,nj->ni", C, fb)
+    cuvw = np.einsum("nji,nj->ni", C, uvw[sel]) if v_ned is None else None
 
     def resid(prm):
         """Residuals of a batch of trial parameters ``prm`` (B, 6): (B, 3 Ns)."""
         prm = np.atleast_2d(prm)
         L0 = frames.dcm_ned_to_body(prm[:, 0], prm[:, 1], prm[:, 2])          # (B, 3, 3)
-        L = np.einsum("nij,bjk->bnik", C, L0)                                 # (B, Ns, 3, 3)
-        a_ned = np.einsum("bnji,nj->bni", L, fb) + g
+        a_ned = cfb[None] @ L0 + g
         if v_ned is not None:
             v = np.broadcast_to(v_ned[sel], a_ned.shape)
         else:
-            v = np.einsum("bnji,nj->bni", L, uvw[sel]) + wind[sel]
+            v = cuvw[None] @ L0 + wind[sel]
         vint = np.zeros_like(a_ned)
         vint[:, 1:] = np.cumsum(0.5 * (a_ned[:, 1:] + a_ned[:, :-1]) * dts[None, :, None], axis=1)
         return (v - prm[:, None, 3:] - vint).reshape(len(prm), -1)

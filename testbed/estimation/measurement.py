@@ -30,6 +30,7 @@ then a modelling error (it is a rotation of the whole problem, which such data c
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -217,6 +218,8 @@ def _centripetal(omega: Quantity, r: np.ndarray) -> Quantity:
     w = omega.val
     wr = w @ r
     val = w * wr[:, None] - r[None, :] * np.einsum("ni,ni->n", w, w)[:, None]
+    if not omega.jac:
+        return Quantity(val, {})
     # d/dw = w r' + (w . r) I - 2 r w'
     J = (w[:, :, None] * r[None, None, :] + wr[:, None, None] * np.eye(3)[None]
          - 2.0 * r[None, :, None] * w[:, None, :])
@@ -234,13 +237,17 @@ class EulerKinematics:
         State names (layout of :func:`testbed.estimation.state_models.build_euler_model`).
     wind_input : ndarray, shape (N, 3), optional
         Known winds ``[wind_n, wind_e, wind_d]`` when they are not states. [m s-1]
+    partials : bool
+        False: values only, every ``Quantity.jac`` empty (the cost of a trial step needs no
+        Jacobian; the values are computed by the same expressions either way).
     """
 
-    def __init__(self, X, names, wind_input=None):
+    def __init__(self, X, names, wind_input=None, partials=True):
         self.X = np.asarray(X, float)
         self.N = self.X.shape[0]
         self.idx = {s: i for i, s in enumerate(names)}
         self.wind_input = wind_input
+        self.partials = partials
         self._memo = {}
 
     def has(self, name):
@@ -254,7 +261,7 @@ class EulerKinematics:
         val = np.stack([sg * self.s(nm) for nm, sg in zip(names, signs)], axis=1)
         jac = {}
         for i, (nm, sg) in enumerate(zip(names, signs)):
-            if nm is not None and self.has(nm):
+            if self.partials and nm is not None and self.has(nm):
                 d = np.zeros((self.N, 3))
                 d[:, i] = sg
                 jac[nm] = d
@@ -266,6 +273,9 @@ class EulerKinematics:
         if "dcm" not in self._memo:
             phi, theta, psi = self.s("phi"), self.s("theta"), self.s("psi")
             L = frames.dcm_ned_to_body(phi, theta, psi)
+            if not self.partials:
+                self._memo["dcm"] = (L, {})
+                return self._memo["dcm"]
             e1 = _skew(np.array([1.0, 0.0, 0.0]))
             e3 = _skew(np.array([0.0, 0.0, 1.0]))
             # L = R1(phi) R2(theta) R3(psi); dRi/da = -[ei x] Ri gives the partials below.
@@ -284,6 +294,9 @@ class EulerKinematics:
         phd, thd, psd = self.s("phi_dot"), self.s("theta_dot"), self.s("psi_dot")
         cf, sf, ct, st = np.cos(ph), np.sin(ph), np.cos(th), np.sin(th)
         p, q, r = frames.body_rates_from_euler_rates(ph, th, phd, thd, psd)
+        if not self.partials:
+            self._memo["omega"] = Quantity(np.stack([p, q, r], 1), {})
+            return self._memo["omega"]
         z = np.zeros(self.N)
         jac = {
             "phi": np.stack([z, -thd * sf + psd * cf * ct, -thd * cf - psd * sf * ct], 1),
@@ -307,6 +320,9 @@ class EulerKinematics:
         pd = A - C * st - c * b * ct
         qd = B * cf - b * a * sf + C * sf * ct + c * a * cf * ct - c * b * sf * st
         rd = -B * sf - b * a * cf + C * cf * ct - c * a * sf * ct - c * b * cf * st
+        if not self.partials:
+            self._memo["omega_dot"] = Quantity(np.stack([pd, qd, rd], 1), {})
+            return self._memo["omega_dot"]
         z = np.zeros(self.N)
         jac = {
             "phi": np.stack([z,
@@ -392,7 +408,7 @@ def _specific_force(k, geometry: Geometry) -> Quantity:
 
 def _one(k, name):
     z = np.zeros(k.N)
-    return Quantity(k.s(name), {name: z + 1.0} if k.has(name) else {})
+    return Quantity(k.s(name), {name: z + 1.0} if k.has(name) and getattr(k, "partials", True) else {})
 
 
 def channel_value(name: str, k, geometry: Geometry | None = None) -> Quantity:
@@ -476,9 +492,15 @@ def channel_states(name: str, names) -> set:
     Evaluates the channel at a generic state (all states 0.1 + index / 100, so no partial
     vanishes by accident) and returns the states with a non-zero partial.
     """
+    return set(_channel_states(name, tuple(names)))
+
+
+@functools.lru_cache(maxsize=512)
+def _channel_states(name: str, names: tuple) -> frozenset:
+    # memoized: the probe costs ~0.1 ms and an estimate asks it ~40 times with the same names
     names = list(names)
     X = (0.1 + np.arange(len(names)) / 100.0)[None, :].repeat(2, axis=0)
     k = EulerKinematics(X, names, wind_input=None if "wind_n" in names else np.full((2, 3), 0.3))
     g = Geometry(r_air=np.array([1.0, 0.2, 0.1]), r_acc=np.array([0.5, 0.1, 0.2]))
     q = channel_value(name, k, g)
-    return {s for s, d in q.jac.items() if np.any(d != 0)}
+    return frozenset(s for s, d in q.jac.items() if np.any(d != 0))

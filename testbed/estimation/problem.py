@@ -167,9 +167,9 @@ class Problem:
         return self.model.names
 
     # -- model ----------------------------------------------------------------------------
-    def kinematics(self, X, sl=slice(None)):
+    def kinematics(self, X, sl=slice(None), partials=True):
         wi = None if self.wind_input is None else self.wind_input[sl]
-        return EulerKinematics(X, self.names, wind_input=wi)
+        return EulerKinematics(X, self.names, wind_input=wi, partials=partials)
 
     def predict(self, X, sl=slice(None), jacobian=False):
         """Model of every fitted channel over the block ``sl`` of an (N, n) state history.
@@ -184,7 +184,7 @@ class Problem:
         Nb = Xs.shape[0]
         m = len(self.channels)
         if not jacobian and Nb > _BLOCK:
-            # the channel models build their partials anyway: bound their memory by blocks
+            # bound the memory of the intermediate arrays by blocks
             idx = np.arange(self.N)[sl]
             y = np.empty((Nb, m))
             for b0 in range(0, Nb, _BLOCK):
@@ -193,7 +193,7 @@ class Problem:
             return y, None
         y = np.empty((Nb, m))
         H = np.zeros((Nb, m, self.n)) if jacobian else None
-        base = self.kinematics(Xs, sl)
+        base = self.kinematics(Xs, sl, partials=jacobian)
         idx = {s: i for i, s in enumerate(self.names)}
         for j, c in enumerate(self.channels):
             ib, isc, idl = self._par[c]
@@ -201,7 +201,7 @@ class Problem:
                 tau = float(Xs[0, idl])
                 Pm = self.model.transition(-tau)
                 Xd = Xs @ Pm.T
-                k = self.kinematics(Xd, sl)
+                k = self.kinematics(Xd, sl, partials=jacobian)
             else:
                 k = base
             qv = channel_value(c, k, self.geometry)

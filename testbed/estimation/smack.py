@@ -117,33 +117,60 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
     ``K``/``kappa`` (shape (k1-k0, nd, n) / (k1-k0, nd)), when given, receive the gains of the
     intervals ``k0 ... k1-1`` (the last one, ``k1-1 -> k1``, only if ``k1 < N``).
     Returns ``(M, a, sum log det S)`` at sample ``k0``.
+
+    The pair ``(M, a)`` is carried as one bordered matrix ``[[M, a], [a', .]]`` (n+1, n+1):
+    one Cholesky solve then gives gain and offset together, one product ``M E S^-1 [E'M, E'a]``
+    updates both, and the forcing offset enters through the bordered transition
+    ``[[Phi, -E d_k], [0, 1]]`` (built for all steps at once), which gives
+    ``Phi' (a~ - M~ E d_k)``. The same algebra as the module docstring with about half the
+    (small-matrix, call-overhead bound) numpy operations per step.
     """
-    nd = problem.nd
+    n, nd = problem.n, problem.nd
     Y, yv = info if info is not None else _info_blocks(problem, X, k0, k1)
     lds = 0.0
-    for k in range(k1 - 1, k0 - 1, -1):
-        if M is None:
-            M, a = Y[k - k0].copy(), -yv[k - k0]
-            continue
-        Phi, _, Qd_inv, _ = disc[inv[k]]
+    k = k1 - 1
+    B = np.empty((n + 1, n + 1))
+    if M is None:
+        B[:n, :n], B[:n, n] = Y[k - k0], -yv[k - k0]
+        k -= 1
+    else:
+        B[:n, :n], B[:n, n] = M, a
+    B[n, :n] = B[:n, n]
+    B[n, n] = 0.0
+    if k < k0:
+        return B[:n, :n].copy(), B[:n, n].copy(), lds
+    # bordered information of the samples and bordered transitions of all steps at once
+    m = k - k0 + 1
+    Yb = np.zeros((m, n + 1, n + 1))
+    Yb[:, :n, :n] = Y[:m]
+    Yb[:, :n, n] = -yv[:m]
+    Yb[:, n, :n] = -yv[:m]
+    uniq = np.unique(inv[k0:k0 + m])
+    Phi_all = np.stack([disc[i][0] for i in uniq])
+    Pb = np.zeros((m, n + 1, n + 1))
+    Pb[:, :n, :n] = Phi_all[np.searchsorted(uniq, inv[k0:k0 + m])]
+    Pb[:, n, n] = 1.0
+    if forcing:
+        Pb[:, :nd, n] = -d[k0:k0 + m]      # x_{k+1} = Phi x_k - E d_k + E (d_k + dd_k)
+        Qd_invs = {i: disc[i][2] for i in uniq}
+        G_all = np.empty((m, nd, n + 1)) if K is not None else None
+    Pbt = np.ascontiguousarray(np.swapaxes(Pb, 1, 2))
+    spd = _spd_solve
+    for k in range(k, k0 - 1, -1):
+        j = k - k0
         if forcing:
-            S = Qd_inv + M[:nd, :nd]
-            # one factorization for the gain and the offset: S^-1 [E'M, E'a]
-            G = _spd_solve(S, np.concatenate([M[:nd, :], a[:nd, None]], axis=1))
-            Kk, kk = G[:, :-1], G[:, -1]
-            if K is not None:
-                K[k - k0], kappa[k - k0] = Kk, kk
-            ME = M[:, :nd]
-            Mt = M - ME @ Kk
-            at = a - ME @ kk - Mt[:, :nd] @ d[k]
+            S = Qd_invs[inv[k]] + B[:nd, :nd]
+            G = spd(S, B[:nd, :])                      # S^-1 [E'M, E'a]
+            if G_all is not None:
+                G_all[j] = G
+            B = B - B[:, :nd] @ G                      # [[M~, a~], [a~', .]] before d_k
             if logdet:
                 lds += np.linalg.slogdet(S)[1]
-        else:
-            Mt, at = M, a
-        M = Y[k - k0] + Phi.T @ Mt @ Phi
-        M = 0.5 * (M + M.T)
-        a = -yv[k - k0] + Phi.T @ at
-    return M, a, lds
+        B = Pbt[j] @ B @ Pb[j]
+        B = 0.5 * (B + B.T) + Yb[j]
+    if forcing and K is not None:
+        K[:m], kappa[:m] = G_all[:, :, :n], G_all[:, :, n]
+    return B[:n, :n].copy(), B[:n, n].copy(), lds
 
 
 def backward_pass(problem, X, d, *, forcing=True, logdet=False):
@@ -468,6 +495,8 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
     disc, inv = _intervals(problem)
     Ainv = {i: problem.model.transition(-float(np.round(u, 12))) for i, u in
             enumerate(np.unique(np.round(problem.dts, 12)))}
+    AinvT = {i: np.ascontiguousarray(A.T) for i, A in Ainv.items()}
+    PhiT = {i: np.ascontiguousarray(dc[0].T) for i, dc in enumerate(disc)}
     chunks = [(k0, min(N, k0 + CHUNK)) for k0 in range(0, N, CHUNK)]
     infos = {}
 
@@ -479,17 +508,17 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
     def forward(k0, k1, Lm, Lam=None, Yy=None):
         """Forward information filter (prior and samples before k) over [k0, k1)."""
         Y, _ = Yy if Yy is not None else info(k0, k1)
+        spd = _spd_solve
         for k in range(k0, k1):
             if Lam is not None:
                 Lam[k - k0] = Lm
             if k == N - 1:
                 break
-            Lp = Lm + Y[k - k0]
-            A = Ainv[inv[k]]
-            G = A.T @ Lp @ A
+            i = inv[k]
+            G = AinvT[i] @ (Lm + Y[k - k0]) @ Ainv[i]
             if forcing:
-                S = disc[inv[k]][2] + G[:nd, :nd]
-                G = G - G[:, :nd] @ _spd_solve(S, G[:nd, :])
+                S = disc[i][2] + G[:nd, :nd]
+                G = G - G[:, :nd] @ spd(S, G[:nd, :])
             Lm = 0.5 * (G + G.T)
         return Lm
 
@@ -516,19 +545,20 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True):
             Lam = np.empty((k1 - k0, n, n))
             forward(k0, k1, starts[k0], Lam, (Y, None))
         Atot = np.empty((k1 - k0, n, n))
+        spd = _spd_solve
         for k in range(k1 - 1, k0 - 1, -1):
             if M is None:
                 M = Y[k - k0].copy()
             else:
-                Phi, _, Qd_inv, _ = disc[inv[k]]
+                i = inv[k]
+                Phi, _, Qd_inv, _ = disc[i]
                 if forcing:
                     S = Qd_inv + M[:nd, :nd]
-                    Mt = M - M[:, :nd] @ _spd_solve(S, M[:nd, :])
-                else:
-                    Mt = M
-                M = Y[k - k0] + Phi.T @ Mt @ Phi
+                    M = M - M[:, :nd] @ spd(S, M[:nd, :])
+                M = Y[k - k0] + PhiT[i] @ M @ Phi
                 M = 0.5 * (M + M.T)
-            Atot[k - k0] = Lam[k - k0] + M
+            Atot[k - k0] = M
+        Atot += Lam
         P = _robust_inv_batch(Atot)
         if consumer is None:
             out[k0:k1] = P

@@ -218,19 +218,39 @@ class LinearStateModel:
             return X
         D = np.zeros((N - 1, self.n))
         D[:, self.dyn] = d
-        uniq, inv = np.unique(np.round(dts, 12), return_inverse=True)
-        Phis = np.stack([self.discretize(u)[0] for u in uniq])
         # Phi is unit upper triangular: integrate the states from the last to the first,
         # each one a cumulative sum of its increments (no per-step Python loop).
-        for i in range(self.n - 1, -1, -1):
-            cols = np.nonzero(np.any(Phis[:, i, i + 1:] != 0.0, axis=0))[0] + i + 1
+        for i, cols, rows in self._propagation_plan(dts):
             inc = D[:, i].copy()
-            if len(cols):
-                # row i of each interval's Phi, (N-1, len(cols)): never an (N-1, n, n) gather
-                rows = Phis[:, i, cols][inv] if len(uniq) > 1 else Phis[0, i, cols][None, :]
+            if cols is not None:
                 inc += np.sum(rows * X[:-1, cols], axis=1)
             X[1:, i] = x0[i] + np.cumsum(inc)
         return X
+
+    def _propagation_plan(self, dts):
+        """Per state (last first): the later states its row of Phi couples to and that row
+        per interval, (N-1, len(cols)) or (1, len(cols)) for one interval length; cached per
+        time grid (an iteration propagates the same grid many times)."""
+        key = ("plan", dts.shape, dts.tobytes())
+        plan = self._cache.get(key)
+        if plan is not None:
+            return plan
+        uniq, inv = np.unique(np.round(dts, 12), return_inverse=True)
+        Phis = np.stack([self.discretize(u)[0] for u in uniq])
+        plan = []
+        for i in range(self.n - 1, -1, -1):
+            cols = np.nonzero(np.any(Phis[:, i, i + 1:] != 0.0, axis=0))[0] + i + 1
+            if len(cols):
+                # row i of each interval's Phi: never an (N-1, n, n) gather
+                rows = Phis[:, i, cols][inv] if len(uniq) > 1 else Phis[0, i, cols][None, :]
+                plan.append((i, cols, rows))
+            else:
+                plan.append((i, None, None))
+        stale = [k for k in self._cache if isinstance(k, tuple) and k[0] == "plan"]
+        for k in stale[:-3]:  # bound the memory: a few time grids per model
+            del self._cache[k]
+        self._cache[key] = plan
+        return plan
 
 
 def build_euler_model(keep: set, params: list, q: dict) -> LinearStateModel:
