@@ -9,8 +9,10 @@
 
 BLAS threads: the estimator's linear algebra is on 20-30 state matrices, where a threaded
 BLAS only adds synchronization (on a loaded 2-core machine a 6x6 expm took 12 ms threaded
-vs 0.02 ms single-threaded). The script sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS to
---blas-threads (default 1) before numpy is imported.
+vs 0.02 ms single-threaded). ``estimate()`` itself limits BLAS to one thread (threadpoolctl)
+for its duration, so the result no longer depends on the environment; --blas-threads
+(default 1) still sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy is imported, for
+the code outside ``estimate()`` (run with --blas-threads 2 to see that the limit holds).
 
     python bench/bench_estimate.py [--repeats 7] [--sizes 180 1800 18000 180000] [--blas-threads 1]
 """
@@ -64,8 +66,11 @@ def main(argv=None) -> int:
     ap.add_argument("--blas-threads", default="1", help="BLAS threads (set before numpy is imported)")
     ap.add_argument("--examples", type=int, nargs="*", default=[1, 2, 3, 4, 5])
     args = ap.parse_args(argv)
-    print(f"BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}; "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    from threadpoolctl import threadpool_info
+    outside = sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+    print(f"BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')} (outside estimate: "
+          f"{outside}; inside estimate: 1, threadpoolctl); load average "
+          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     from testbed.sim.fly import fly_cached
     truth = fly_cached()
     print("example  iterations  median wall per estimate [ms]  (solve only)  median CPU [ms]   target < 50 ms")

@@ -84,3 +84,20 @@ def test_blas_limited_inside_estimate_and_restored(truth, monkeypatch):
     estimate(meas, example_config(3, forcing=FORCING))
     assert seen and all(n == 1 for n in seen)
     assert [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"] == before
+
+
+def test_blas_limit_is_shared_by_nested_estimates():
+    """Nested (or concurrent) estimates keep one thread until the outermost one leaves."""
+    from threadpoolctl import threadpool_info
+
+    from testbed.estimation.api import _single_threaded_blas
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    before = blas_threads()
+    with _single_threaded_blas():
+        with _single_threaded_blas():
+            assert all(n == 1 for n in blas_threads())
+        assert all(n == 1 for n in blas_threads())  # the inner exit must not restore yet
+    assert blas_threads() == before

@@ -11,7 +11,9 @@ solution has ``x0, d, X, cost_history, converged, message, iterations`` (and opt
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,22 +41,36 @@ __all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_sin
 #: 1/cos; the quaternion attitude model has no such limit.
 EULER_PITCH_LIMIT = np.radians(85.0)
 
-_BLAS = None
+_BLAS = {"controller": None, "limiter": None, "depth": 0}
+_BLAS_LOCK = threading.Lock()
 
 
+@contextlib.contextmanager
 def _single_threaded_blas():
     """Context manager limiting BLAS to one thread for the duration of an estimate.
 
     The estimator's linear algebra is on 20-30 state matrices, where a threaded BLAS only
     adds synchronization (on the loaded 2-core test machine a 6x6 ``expm`` took 12 ms with
     OpenBLAS threads vs 0.02 ms single-threaded; a whole estimate 220 ms vs 60 ms). A sweep
-    parallelizes over records instead. The controller is built once (listing the loaded
-    libraries takes ~1 ms); limiting and restoring through it takes ~20 us.
+    parallelizes over records instead. The BLAS thread count is process-wide, so concurrent
+    or nested estimates share one limit: the first to enter sets it, the last to leave
+    restores the original. The controller is built once (listing the loaded libraries takes
+    ~1 ms); limiting and restoring through it takes ~20 us.
     """
-    global _BLAS
-    if _BLAS is None:
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
+    with _BLAS_LOCK:
+        if _BLAS["depth"] == 0:
+            if _BLAS["controller"] is None:
+                _BLAS["controller"] = ThreadpoolController()
+            _BLAS["limiter"] = _BLAS["controller"].limit(limits=1, user_api="blas")
+        _BLAS["depth"] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS["depth"] -= 1
+            if _BLAS["depth"] == 0:
+                _BLAS["limiter"].restore_original_limits()
+                _BLAS["limiter"] = None
 
 
 def _smack_method(problem, x0, d, check=None):
