@@ -15,6 +15,7 @@ from testbed.io.flightdata import (
     validate_flight_data,
     variable_spec,
     write_flight_data,
+    write_netcdf_atomic,
 )
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "variable_spec",
     "read_flight_data",
     "write_flight_data",
+    "write_netcdf_atomic",
     "validate_flight_data",
     "convert_to_si",
 ]

@@ -38,6 +38,7 @@ __all__ = [
     "variable_spec",
     "read_flight_data",
     "write_flight_data",
+    "write_netcdf_atomic",
     "validate_flight_data",
     "convert_to_si",
 ]
@@ -332,11 +333,21 @@ def write_flight_data(ds: xr.Dataset, path) -> Path:
             if spec.standard_name is not None:
                 a.setdefault("standard_name", spec.standard_name)
         out[name].attrs = _netcdf_attrs(a, f"{name}.", source)
+    return write_netcdf_atomic(out, path)
+
+
+def write_netcdf_atomic(ds: xr.Dataset, path) -> Path:
+    """Write ``ds`` as NetCDF-4 to a temporary file beside ``path``, then rename it.
+
+    A reader never sees a half-written file, and an interrupted write leaves none behind.
+    No contract checks: :func:`write_flight_data` is the writer of flight-data files.
+    """
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         os.chmod(tmp, 0o644)  # mkstemp makes 0600; a data file should be readable by others
-        out.to_netcdf(tmp, format="NETCDF4")
+        ds.to_netcdf(tmp, format="NETCDF4", engine="netcdf4")
         os.replace(tmp, path)
     except BaseException:
         try:

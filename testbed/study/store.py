@@ -17,14 +17,14 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
 import re
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
+
+from testbed.io import write_netcdf_atomic
 
 __all__ = ["chunk_name", "parse_chunk_name", "write_chunk", "chunk_dataset", "scan_done",
            "combine", "write_result", "RESULT_NAME", "CHUNK_DIR", "STATUS_NOT_RUN"]
@@ -53,22 +53,6 @@ def parse_chunk_name(name: str):
     return m.group(1), m.group(2), range(int(m.group(3)), int(m.group(4)) + 1)
 
 
-def _atomic_netcdf(ds: xr.Dataset, path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        os.chmod(tmp, 0o644)
-        ds.to_netcdf(tmp, format="NETCDF4", engine="netcdf4")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
-
-
 def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Dataset:
     """The Dataset of one method's record from :func:`testbed.study.tasks.run_task`."""
     seeds = np.asarray(record["seed"], dtype=np.int64)
@@ -91,7 +75,7 @@ def write_chunk(out_dir: Path, ds: xr.Dataset) -> Path:
     d = Path(out_dir) / CHUNK_DIR
     d.mkdir(parents=True, exist_ok=True)
     name = chunk_name(ds.attrs["point_key"], ds.attrs["method"], ds["seed"].values.tolist())
-    return _atomic_netcdf(ds, d / name)
+    return write_netcdf_atomic(ds, d / name)
 
 
 def scan_done(out_dir: Path) -> dict:
@@ -224,4 +208,4 @@ def _long_name(name: str) -> str:
 
 def write_result(ds: xr.Dataset, out_dir: Path) -> Path:
     """Write the combined result atomically to ``out_dir/result.nc``."""
-    return _atomic_netcdf(ds, Path(out_dir) / RESULT_NAME)
+    return write_netcdf_atomic(ds, Path(out_dir) / RESULT_NAME)
