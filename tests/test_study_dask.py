@@ -130,15 +130,17 @@ def test_worker_killed_mid_study_gives_complete_results(tmp_path, cluster):
         os.kill(victim, signal.SIGKILL)  # the worker process dies mid-task
         killed["pid"], killed["at_chunk"] = victim, outcome.estimates_computed
 
-    study = _study(tmp_path)
+    # 24 one-estimate tasks (~50 ms each) for 2 workers: when the first chunk arrives the
+    # workers still hold queued or running tasks, so there is always a busy one to kill
+    study = _study(tmp_path, STUDY.replace("seeds = 3", "seeds = 12"))
     out = run_sweep(study, tmp_path / "sweep", scheduler=address, cache_dir=tmp_path / "cache",
                     progress=False, on_chunk=kill_a_busy_worker, timeout=150)
     assert killed, "no worker was busy after a chunk: the test did not kill anything"
     assert proc_of_pid[killed["pid"]].startswith("worker")
     assert procs[proc_of_pid[killed["pid"]]].wait(timeout=20) != 0
     assert killed["at_chunk"] < out.estimates_total  # killed before the end
-    assert out.complete and not out.failures
-    assert out.estimates_computed == out.estimates_total == 2 * 3
+    assert out.complete and not out.failures, (out.failures, out.estimates_computed)
+    assert out.estimates_computed == out.estimates_total == 2 * 12
     assert out.worker_pids <= set(pid_of.values())
     result = xr.open_dataset(out.result_path).load()
     assert result.attrs["complete"] == 1

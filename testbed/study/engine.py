@@ -145,6 +145,10 @@ def _auto_batch(study: Study, n_points: int, n_workers: int) -> int:
     return max(1, min(study.seeds, MAX_SEEDS_PER_TASK, per))
 
 
+#: How long closing the client and the local cluster may take. [s]
+CLOSE_TIMEOUT_S = 10
+
+
 def _open_client(scheduler, n_workers):
     from distributed import Client, LocalCluster
 
@@ -240,10 +244,14 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
         _finish(study, points, out_dir, outcome, missing_methods)
         raise
     finally:
-        if own_client is not None:
-            own_client.close()
-        if cluster is not None:
-            cluster.close()
+        # bounded: after a Ctrl-C the event loop may be half-way through a call, and an
+        # unbounded close can wait forever on workers that are being torn down
+        for closable in (own_client, cluster):
+            if closable is not None:
+                try:
+                    closable.close(timeout=CLOSE_TIMEOUT_S)
+                except Exception:  # closing is best effort: the chunks are already on disk
+                    pass
     _finish(study, points, out_dir, outcome, missing_methods)
     return outcome
 
@@ -282,12 +290,14 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
     try:
         for fut in as_completed(list(futures), timeout=timeout):
             spec = futures.pop(fut)
-            if fut.status != "finished":
-                exc = fut.exception()
+            try:
+                # a result held by a worker that died before it reached us is "lost": the
+                # scheduler recomputes it, and result() waits for that
+                res = fut.result(timeout=timeout)
+            except Exception as exc:
                 outcome.failures.append(f"point {spec.point_key} seeds {spec.seeds[0]}-{spec.seeds[-1]} "
                                         f"({', '.join(spec.methods)}): {type(exc).__name__}: {exc}")
                 continue
-            res = fut.result()
             point = by_key[spec.point_key]
             for method, rec in res["methods"].items():
                 rec = dict(rec, pid=res["pid"])
