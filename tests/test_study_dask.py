@@ -164,7 +164,7 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
             assert proc.poll() is None, (tmp_path / "sweep.log").read_text()
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)  # Ctrl-C
-        rc = proc.wait(timeout=120)  # a loaded machine takes a while to stop a local cluster
+        rc = proc.wait(timeout=300)  # stopping a local cluster after Ctrl-C took up to 130 s on a loaded machine
     finally:
         _kill(proc)
         log.close()
