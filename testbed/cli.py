@@ -66,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def verb_main(verb: str, argv=None) -> int:
+    """``python -m <module> ARGS`` of one verb: ``testbed VERB ARGS``, the same parsing and errors."""
+    return main([verb, *(sys.argv[1:] if argv is None else argv)])
+
+
 def main(argv=None) -> int:
     """Entry point of the ``testbed`` command; returns the exit code."""
     from testbed.sim.fly import FlightError

@@ -389,20 +389,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    """``python -m testbed.pipeline [MANEUVER] [-o RUN_DIR]``."""
-    from testbed.config import ConfigError
-    from testbed.errors import FlightDataError
-    from testbed.sim.fly import FlightError
+    """``python -m testbed.pipeline [MANEUVER] [-o RUN_DIR]``: ``testbed run``."""
+    from testbed.cli import verb_main
 
-    parser = argparse.ArgumentParser(prog="testbed-run")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    args = parser.parse_args(["run", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.run(args)
-    except (ConfigError, FlightDataError, FlightError) as exc:
-        print(f"testbed run: error: {exc}", file=sys.stderr)
-        return 2
+    return verb_main("run", argv)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -22,8 +21,6 @@ import numpy as np
 import xarray as xr
 from threadpoolctl import ThreadpoolController
 
-from testbed.config import ConfigError
-from testbed.errors import FlightDataError
 
 from .config import EstimationConfig, EstimationConfigError, load_config
 from .examples import example_config
@@ -362,16 +359,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    """``python -m testbed.estimation.api meas.nc --example 1 -o est.nc``."""
-    parser = argparse.ArgumentParser(prog="testbed-estimate")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    args = parser.parse_args(["estimate", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.run(args)
-    except (ConfigError, FlightDataError) as exc:
-        print(f"testbed estimate: error: {exc}", file=sys.stderr)
-        return 1
+    """``python -m testbed.estimation.api meas.nc --example 1 -o est.nc``: ``testbed estimate``."""
+    from testbed.cli import verb_main
+
+    return verb_main("estimate", argv)
 
 
 if __name__ == "__main__":

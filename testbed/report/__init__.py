@@ -10,7 +10,6 @@ Layout of a run directory and of the report: ``docs/report.md``.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from testbed.report.run_report import build_report, load_run, run_document
@@ -45,16 +44,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    """``python -m testbed.report RUN_DIR``."""
-    from testbed.config import ConfigError
-    from testbed.errors import FlightDataError
+    """``python -m testbed.report DIR``: ``testbed report``."""
+    from testbed.cli import verb_main
 
-    parser = argparse.ArgumentParser(prog="testbed-report")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    args = parser.parse_args(["report", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.run(args)
-    except (ConfigError, FlightDataError) as exc:
-        print(f"testbed report: error: {exc}", file=sys.stderr)
-        return 2
+    return verb_main("report", argv)

@@ -397,10 +397,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
-    """Entry point: ``python -m testbed.sensors.sense TRUTH --sensors S -o MEAS``."""
-    p = argparse.ArgumentParser(prog="testbed sense", description=_DESCRIPTION)
-    _add_arguments(p)
-    return run(p.parse_args(argv))
+    """Entry point: ``python -m testbed.sensors.sense TRUTH --sensors S -o MEAS`` (``testbed sense``)."""
+    from testbed.cli import verb_main
+
+    return verb_main("sense", argv)
 
 
 if __name__ == "__main__":

@@ -75,19 +75,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    """``python -m testbed.study.cli STUDY.toml -o sweeps/NAME``."""
-    from testbed.config import ConfigError
-    from testbed.errors import FlightDataError
+    """``python -m testbed.study.cli STUDY.toml -o sweeps/NAME``: ``testbed sweep``."""
+    from testbed.cli import verb_main
 
-    parser = argparse.ArgumentParser(prog="testbed-sweep")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.run(args)
-    except (ConfigError, FlightDataError) as exc:
-        print(f"testbed sweep: error: {exc}", file=sys.stderr)
-        return 2
+    return verb_main("sweep", argv)
 
 
 if __name__ == "__main__":
