@@ -80,7 +80,7 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
             P0["P"] = P[0]
 
     if covariance is None:
-        smoothed_covariance(problem, X, consumer=consume)
+        smoothed_covariance(problem, X, consumer=consume, valley=getattr(sol, "valley", None))
     else:
         for k0 in range(0, N, 4096):
             consume(k0, min(N, k0 + 4096), covariance[k0:k0 + 4096])
@@ -128,6 +128,10 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         "gravity": float(problem.geometry.gravity),
         "earth_model": "flat" if problem.geometry.earth is None else "round",
     }
+    valley = getattr(sol, "valley", None)
+    if valley is not None:
+        # the sigmas above include the widening along the heading valley (smack.ValleyCurvature)
+        attrs["heading_valley_gn_over_measured_curvature"] = float(valley.ratio)
     if extra_attrs:
         attrs.update(extra_attrs)
     return xr.Dataset(data, coords=coords, attrs=attrs)
