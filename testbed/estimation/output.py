@@ -80,7 +80,8 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
             P0["P"] = P[0]
 
     if covariance is None:
-        smoothed_covariance(problem, X, consumer=consume, valley=getattr(sol, "valley", None))
+        smoothed_covariance(problem, X, consumer=consume, valley=getattr(sol, "valley", None),
+                            backward=getattr(sol, "backward_info", None))
     else:
         for k0 in range(0, N, 4096):
             consume(k0, min(N, k0 + 4096), covariance[k0:k0 + 4096])

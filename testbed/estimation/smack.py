@@ -67,6 +67,10 @@ class SmackSolution:
     unresolved : list of str
         Named directions of the initial-state information that the data do not determine.
     wall_time_s : float
+    backward_info : tuple of ndarray or None
+        ``(Y, M)``, shapes (N, n, n): sample information and backward-filter information of
+        the last iteration's linearization (one-chunk records), for
+        :func:`smoothed_covariance`.
     valley : ValleyCurvature or None
         The measured curvature of J' along the heading valley at the solution (problems
         whose heading only the wind's variation determines); it widens the covariance.
@@ -82,6 +86,7 @@ class SmackSolution:
     unresolved: list = field(default_factory=list)
     wall_time_s: float = 0.0
     valley: "ValleyCurvature | None" = None
+    backward_info: tuple | None = None
 
 
 @dataclass
@@ -205,13 +210,14 @@ def _info_blocks(problem, X, k0, k1):
 
 
 def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None, kappa=None,
-                logdet=False, info=None):
+                logdet=False, info=None, record_M=None):
     """Backward information filter over samples ``k1-1 ... k0``.
 
     ``(M, a)`` is the information of the samples from ``k1`` on (None when ``k1 == N``).
     ``K``/``kappa`` (shape (k1-k0, nd, n) / (k1-k0, nd)), when given, receive the gains of the
     intervals ``k0 ... k1-1`` (the last one, ``k1-1 -> k1``, only if ``k1 < N``).
-    Returns ``(M, a, sum log det S)`` at sample ``k0``.
+    Returns ``(M, a, sum log det S)`` at sample ``k0``. ``record_M`` (k1-k0, n, n), when
+    given, receives ``M_k`` of every sample of the block (the smoothed covariance reuses it).
 
     The pair ``(M, a)`` is carried as one bordered matrix ``[[M, a], [a', .]]`` (n+1, n+1):
     one Cholesky solve then gives gain and offset together, one product ``M E S^-1 [E'M, E'a]``
@@ -227,6 +233,8 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
     B = np.empty((n + 1, n + 1))
     if M is None:
         B[:n, :n], B[:n, n] = Y[k - k0], -yv[k - k0]
+        if record_M is not None:
+            record_M[k - k0] = B[:n, :n]
         k -= 1
     else:
         B[:n, :n], B[:n, n] = M, a
@@ -262,7 +270,13 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
             if logdet:
                 lds += np.linalg.slogdet(S)[1]
         B = Pbt[j] @ B @ Pb[j]
-        B = 0.5 * (B + B.T) + Yb[j]
+        B += Yb[j]
+        if not j & 31:
+            # rounding makes B drift from symmetric by ~1e-16 per step; dposv reads one
+            # triangle, so re-symmetrizing every 32 steps is enough (and half the calls)
+            B = 0.5 * (B + B.T)
+        if record_M is not None:
+            record_M[j] = B[:n, :n]
     if forcing and K is not None:
         K[:m], kappa[:m] = G_all[:, :, :n], G_all[:, :, n]
     return B[:n, :n].copy(), B[:n, n].copy(), lds
@@ -295,7 +309,10 @@ def backward_pass(problem, X, d, *, forcing=True, logdet=False):
 
 def _backward_checkpoints(problem, X, d, disc, inv):
     """Backward filter storing only the information at chunk starts, and the gains of the
-    first chunk (the forward pass needs them first). Memory O(CHUNK n^2 + N/CHUNK n^2)."""
+    first chunk (the forward pass needs them first). Memory O(CHUNK n^2 + N/CHUNK n^2).
+
+    A record of one chunk also keeps its sample information ``Y_k`` and the filter's
+    ``M_k`` (``ck["info"] = (Y, M)``): the smoothed covariance needs both at the solution."""
     N = problem.N
     ck = {}
     M = a = None
@@ -305,8 +322,15 @@ def _backward_checkpoints(problem, X, d, disc, inv):
         if k0 == 0:
             K = np.zeros((k1, problem.nd, problem.n))
             kap = np.zeros((k1, problem.nd))
-            M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap)
+            rec = info = None
+            if k1 == N:
+                info = _info_blocks(problem, X, k0, k1)
+                rec = np.empty((N, problem.n, problem.n))
+            M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap, info=info,
+                                  record_M=rec)
             first = (k1, K, kap)
+            if rec is not None:
+                ck["info"] = (info[0], rec)
         else:
             M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a)
     return M, a, ck, first
@@ -441,7 +465,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
     converged, message, it = False, "", 0
     unresolved = []
     bend = forcing and getattr(problem, "has_heading_retraction", False)
-    prev_step = None
+    prev_step = backward_info = None
     steps = []
     if not np.isfinite(J):
         return SmackSolution(x0, d, X, hist, False, "initial cost is not finite (check the initial guess "
@@ -456,6 +480,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         if forcing:
             disc, inv = _intervals(problem)
             M0, a0, ck, first = _backward_checkpoints(problem, X, d, disc, inv)
+            backward_info = ck.get("info")
         else:
             M0, a0, K, kappa, _ = backward_pass(problem, X, d, forcing=False)
         A = problem.P0_inv + M0
@@ -535,7 +560,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         valley = vc or valley
     return SmackSolution(x0=x0, d=d, X=X, cost_history=hist, converged=converged, message=message,
                          iterations=it, unresolved=unresolved, wall_time_s=time.perf_counter() - t_start,
-                         valley=valley)
+                         valley=valley, backward_info=backward_info)
 
 
 def _robust_inv(A):
@@ -585,7 +610,15 @@ def _robust_inv_batch(A):
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None):
+def _widen(P, valley, k0, k1):
+    """``P + gain dX dX'`` over samples ``k0:k1`` (:class:`ValleyCurvature`), in place."""
+    if valley is not None and valley.covariance_gain > 0:
+        U = valley.dX[k0:k1]
+        P += valley.covariance_gain * (U[:, :, None] * U[:, None, :])
+    return P
+
+
+def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None, backward=None):
     """Covariance of the smoothed states, ``P_k = (Lambda_k + M_k)^-1``, at a solution ``X``.
 
     Memory is O(CHUNK n^2) whatever N when a ``consumer`` is given: the forward filter keeps
@@ -603,6 +636,10 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None)
     valley : ValleyCurvature, optional
         Widens the covariance along the heading valley by the measured curvature
         (``P_k + valley.covariance_gain dX_k dX_k'``).
+    backward : tuple (Y, M) of ndarray, shape (N, n, n), optional
+        The solver's last backward filter (``SmackSolution.backward_info``): only the
+        forward filter is then run. That linearization is the last nominal's, which
+        differs from ``X`` by the last accepted step (relative fall of J' below rel_tol).
 
     Returns
     -------
@@ -640,6 +677,15 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None)
             Lm = 0.5 * (G + G.T)
         return Lm
 
+    if backward is not None and forcing and len(chunks) == 1:
+        Y, Mk = backward
+        Lam = np.empty((N, n, n))
+        forward(0, N, problem.P0_inv.copy(), Lam, (Y, None))
+        P = _widen(_robust_inv_batch(Lam + Mk), valley, 0, N)
+        if consumer is None:
+            return P
+        consumer(0, N, P)
+        return None
     starts = {}
     Lm = problem.P0_inv.copy()
     last_Lam = None
@@ -677,10 +723,7 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None)
                 M = 0.5 * (M + M.T)
             Atot[k - k0] = M
         Atot += Lam
-        P = _robust_inv_batch(Atot)
-        if valley is not None and valley.covariance_gain > 0:
-            U = valley.dX[k0:k1]
-            P += valley.covariance_gain * (U[:, :, None] * U[:, None, :])
+        P = _widen(_robust_inv_batch(Atot), valley, k0, k1)
         if consumer is None:
             out[k0:k1] = P
         else:
