@@ -372,9 +372,11 @@ def test_delay_bias_and_scale_factor_are_recovered(truth):
     res = estimate(ds, cfg)
     assert res.success, res.message
     e = res.dataset
-    # exact data but an approximate kinematic model (ramps): 0.15 deg, 0.1 %; the delay is
-    # seen only where alpha changes (the two load-factor ramps), so it is the loosest: 0.15 s
-    # (measured 0.316 s for 0.2 s applied: an open issue, see docs/estimation.md)
+    # exact data but an approximate kinematic model (ramps): 0.15 deg, 0.1 %. The alpha delay
+    # is not pinned by these data: the winds are estimated and no wind channel is fitted, so
+    # alpha is the only channel that sees the vertical wind and the delay trades against it;
+    # the estimate is the forcing prior's choice (measured 0.349 s, 1-sigma 0.22 s; 0.144 s
+    # with no delay applied). Noiseless recovery with the winds pinned: tests/test_delay.py.
     assert abs(float(e.alpha_bias) - np.radians(0.5)) < np.radians(0.15)
     assert abs(float(e.tas_scale_factor) - 0.02) < 1e-3
     assert abs(float(e.alpha_delay) - 0.2) < 0.15

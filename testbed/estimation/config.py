@@ -97,7 +97,9 @@ class EstimationConfig:
     known_inputs : tuple of str
         Channels taken as known inputs (the winds); winds not known are estimated states.
     bias, scale_factor, delay : tuple of str
-        Channels whose constant bias / scale factor / time delay is estimated.
+        Channels whose constant bias / scale factor / time delay is estimated. A delayed
+        channel's sample at ``t_k`` is the true reading at ``t_k - tau``,
+        ``z(t_k) = y(t_k - tau)`` (``tau > 0``: a lag), the sensor models' convention.
     forcing : dict
         Spectral density of the forcing of each chain head (``phi`` ... ``wind_d``).
     attitude : {"euler", "quaternion"}

@@ -240,14 +240,20 @@ class EulerKinematics:
     partials : bool
         False: values only, every ``Quantity.jac`` empty (the cost of a trial step needs no
         Jacobian; the values are computed by the same expressions either way).
+    input_partials : bool
+        With ``wind_input``: also carry the partials with respect to the known winds, under
+        the names ``wind_n``, ``wind_e``, ``wind_d`` (which are then not states). A delayed
+        channel needs them: the wind it sees is the input at ``t - tau``, so its partial
+        on ``tau`` has a wind-rate term (:meth:`testbed.estimation.problem.Problem.predict`).
     """
 
-    def __init__(self, X, names, wind_input=None, partials=True):
+    def __init__(self, X, names, wind_input=None, partials=True, input_partials=False):
         self.X = np.asarray(X, float)
         self.N = self.X.shape[0]
         self.idx = {s: i for i, s in enumerate(names)}
         self.wind_input = wind_input
         self.partials = partials
+        self.input_partials = input_partials
         self._memo = {}
 
     def has(self, name):
@@ -354,7 +360,11 @@ class EulerKinematics:
 
     def wind(self) -> Quantity:
         if self.wind_input is not None:
-            return Quantity(np.asarray(self.wind_input, float), {})
+            jac = {}
+            if self.partials and self.input_partials:
+                eye = np.eye(3)
+                jac = {w: np.broadcast_to(eye[i], (self.N, 3)) for i, w in enumerate(("wind_n", "wind_e", "wind_d"))}
+            return Quantity(np.asarray(self.wind_input, float), jac)
         return self._linear_vec(("wind_n", "wind_e", "wind_d"), (1.0, 1.0, 1.0))
 
 

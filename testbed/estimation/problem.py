@@ -12,8 +12,19 @@ discretization of Eq. 9) and the sensor model of each fitted channel ``c``::
 
     y_c(x_k) = (1 + s_c) h_c(Phi(-tau_c) x_k) + b_c
 
-(bias ``b``, scale factor ``s``, delay ``tau`` when they are estimated, else 0). A delayed
-channel sees the state ``tau`` earlier along the state model; NaN samples carry no weight.
+(bias ``b``, scale factor ``s``, delay ``tau`` when they are estimated, else 0); NaN
+samples carry no weight.
+
+Delay. The sample of a delayed channel taken at ``t_k`` is the true reading ``tau``
+earlier, ``z_c(t_k) = y_c(t_k - tau_c)`` (the sensor models' ``measured(t) = true(t -
+delay)``; ``tau > 0`` is a lag, ``tau < 0`` a lead). The model evaluates it at the state
+``Phi(-tau) x_k``, the state model run backward from ``x_k`` with no forcing, and at the
+known winds (if they are inputs) at ``t_k - tau``, interpolated linearly between samples.
+Accuracy: the Euler chains end at the second derivative, so the backward extrapolation is
+exact to O(tau^3) for angles and positions, O(tau^2) for rates and velocities (error
+``tau^2/2`` times the jerk) and O(tau) for the second derivatives; estimated winds (random
+walks, no rate state) are seen at ``t_k``. ``tau`` should stay within a few sample steps:
+beyond them the term ``tau^2/2 a_ddot`` lets a delayed channel fit noise.
 """
 from __future__ import annotations
 
@@ -197,11 +208,17 @@ class Problem:
         idx = {s: i for i, s in enumerate(self.names)}
         for j, c in enumerate(self.channels):
             ib, isc, idl = self._par[c]
+            wdot = None
             if idl is not None:
                 tau = float(Xs[0, idl])
                 Pm = self.model.transition(-tau)
                 Xd = Xs @ Pm.T
-                k = self.kinematics(Xd, sl, partials=jacobian)
+                if self.wind_input is None:
+                    k = self.kinematics(Xd, sl, partials=jacobian)
+                else:
+                    # a known wind is a function of time: the delayed channel sees it at t - tau
+                    wi, wdot = self.wind_input_at(self.t[sl] - tau)
+                    k = EulerKinematics(Xd, self.names, wind_input=wi, partials=jacobian, input_partials=True)
             else:
                 k = base
             qv = channel_value(c, k, self.geometry)
@@ -211,9 +228,14 @@ class Problem:
             if jacobian:
                 row = np.zeros((Nb, self.n))
                 for st, d in qv.jac.items():
-                    row[:, idx[st]] = d
+                    if st in idx:
+                        row[:, idx[st]] = d
                 if idl is not None:
                     dtau = -np.einsum("ni,ni->n", row, Xd @ self.model.F.T)  # d/dtau of h(Phi(-tau) x)
+                    if wdot is not None:  # ... and of h(., w(t - tau)): the known wind's rate
+                        for i, w in enumerate(WIND_STATES):
+                            if w in qv.jac:
+                                dtau = dtau - qv.jac[w] * wdot[:, i]
                     row = row @ Pm
                     row[:, idl] = dtau
                 row *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]
@@ -223,6 +245,36 @@ class Problem:
                     row[:, ib] += 1.0
                 H[:, j, :] = row
         return y, H
+
+    def wind_input_at(self, tq):
+        """Known winds at arbitrary instants, and their rates there.
+
+        The known wind is defined on the record's samples (``wind_input``); between them it
+        is the straight line (as gaps of an exact input are filled, and as the random-walk
+        smoother of a noisy measured wind interpolates), before the first and after the last
+        sample it holds the end value.
+
+        Parameters
+        ----------
+        tq : ndarray, shape (Nb,)
+            Instants. [s]
+
+        Returns
+        -------
+        w : ndarray, shape (Nb, 3)
+            ``[wind_n, wind_e, wind_d]`` at ``tq``. [m s-1]
+        w_dot : ndarray, shape (Nb, 3)
+            Their time derivative (slope of the segment holding ``tq``; 0 outside the
+            record). [m s-2]
+        """
+        t, W = self.t, self.wind_input
+        tq = np.asarray(tq, float)
+        i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 2)
+        slope = (W[i + 1] - W[i]) / (t[i + 1] - t[i])[:, None]
+        inside = (tq >= t[0]) & (tq <= t[-1])
+        w = np.where(inside[:, None], W[i] + slope * (tq - t[i])[:, None],
+                     np.where((tq < t[0])[:, None], W[0], W[-1]))
+        return w, np.where(inside[:, None], slope, 0.0)
 
     def residuals(self, X, sl=slice(None)) -> np.ndarray:
         """Weighted residuals ``(z - y) / sigma`` (angles wrapped), 0 where no sample. (Nb, m)"""

@@ -153,6 +153,11 @@ def hold_indices(sample_idx, out_idx):
 def delay_signal(time, x, delay):
     """Pure time delay: ``y(t) = x(t - delay)``, linear interpolation on the grid.
 
+    A transport delay, not a lag (:func:`first_order_lag` is the lag): a channel sampled at
+    ``t_k`` reads ``x(t_k - delay)``, the convention the estimation's ``{channel}_delay``
+    recovers. Linear interpolation of a grid of step ``dt`` errs by at most
+    ``dt^2/8 |x''|`` (1e-6 rad on the 20 Hz truths' alpha).
+
     Parameters
     ----------
     time : array_like, shape (n,)

@@ -1,0 +1,149 @@
+"""Time delay of a channel, ``z(t_k) = y(t_k - tau)``: noiseless recovery, sign, and noise.
+
+A delay is identifiable only where the data, not the forcing prior, pin the delayed
+channel's model. Air data see the wind, so these records give the wind exactly (known
+inputs without a sigma): with estimated winds and no wind channel a delay on alpha trades
+against the vertical wind, which only alpha sees (docs/estimation.md, "Time delays").
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from testbed.estimation import EstimationConfig, build_problem, estimate, example_config
+from testbed.estimation.init import initial_guess
+from testbed.estimation.measurement import CHANNELS
+from testbed.sensors import models
+from testbed.synthetic import kinematic_truth
+
+WINDS = ("wind_n", "wind_e", "wind_d")
+CHANNELS_FIT = ("phi", "theta", "psi", "ax", "ay", "az", "range", "bearing", "h", "tas", "alpha", "beta")
+# pinned weights (the Q rule would re-tune DEFAULT_FORCING): the numbers below were measured with these
+FORCING = {**example_config(4).forcing, "phi": 1e-4, "theta": 1e-5, "psi": 1e-5, "north": 3.3e-2,
+           "east": 3.3e-2, "h": 2.2e-2, "wind_n": 1.7e-2, "wind_e": 1.7e-2, "wind_d": 3.0e-5}
+
+
+@pytest.fixture(scope="module")
+def turn():
+    # a 45-deg-bank turn: alpha moves by ~1.2 deg in each load-factor ramp, enough for the
+    # alpha delay to be determined to ~0.045 s at 5 Hz with 1e-3 rad weights
+    return kinematic_truth(bank_deg=45.0)
+
+
+@pytest.fixture(scope="module")
+def flight():
+    from testbed.sim.fly import fly_cached
+    return fly_cached()
+
+
+def _record(truth, channel, tau, step, noise_seed=None):
+    """Samples every ``step`` truth instants; ``channel`` delayed by ``tau`` (either sign)
+    by linear interpolation of the truth grid; winds exact known inputs (no sigma).
+
+    The interpolation error ``dt^2/8 |y''|`` of the 20 Hz truth is < 1e-6 rad (alpha), far
+    below everything tested here.
+    """
+    ds = truth[list(CHANNELS_FIT) + list(WINDS)].isel(time=slice(0, None, step))
+    t = truth.time.values
+    for c in CHANNELS_FIT:
+        ds[c].attrs["sigma"] = 1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05
+    for w in WINDS:
+        ds[w].attrs.pop("sigma", None)
+    if tau >= 0:  # the sensor model's own delay (linear interpolation on the truth grid)
+        z = models.delay_signal(t, truth[channel].values, tau)[::step]
+    else:  # a lead, which the sensor model refuses: the same interpolation
+        z = np.interp(ds.time.values - tau, t, truth[channel].values)
+    ds[channel] = ("time", z, dict(ds[channel].attrs))
+    if noise_seed is not None:
+        rng = np.random.default_rng(noise_seed)
+        for c in CHANNELS_FIT:
+            ds[c] = ds[c] + rng.normal(0.0, ds[c].attrs["sigma"], ds.sizes["time"])
+            ds[c].attrs.update(truth[c].attrs, sigma=1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05)
+    return ds
+
+
+def _config(channel):
+    return EstimationConfig(fit=CHANNELS_FIT, known_inputs=WINDS, delay=(channel,), forcing=FORCING)
+
+
+@pytest.mark.parametrize("tau", [0.2, -0.2, 0.0])
+def test_noiseless_alpha_delay_is_recovered_with_its_sign(turn, tau):
+    res = estimate(_record(turn, "alpha", tau, step=4), _config("alpha"))
+    assert res.success, res.message
+    est, sig = float(res.dataset.alpha_delay), float(res.dataset.alpha_delay_sigma)
+    # Discretization accuracy of the delayed model h(Phi(-tau) x_k): the Euler chains end at
+    # the second derivative, so the backward extrapolation is exact to O(tau^3) for angles
+    # and positions but only to O(tau^2) for the velocity (error tau^2/2 * jerk). At the
+    # truth's own states this leaves an alpha residual of 4.7e-5 rad whose projection on
+    # alpha_dot is +0.4 tau^2 s (+0.016 s at |tau| = 0.2 s, same sign for both signs of tau);
+    # the smoother's own fit adds <= 0.003 s (measured at tau = 0). Measured errors:
+    # +0.021 s (tau = 0.2), +0.015 s (-0.2), +0.001 s (0). 0.03 s holds them with margin and
+    # is 15 % of |tau|: the sign and the size are unambiguous.
+    assert abs(est - tau) < 0.03, (est, sig)
+    if tau:
+        assert np.sign(est) == np.sign(tau)
+    # the data, not the forcing prior, decide: a 1-sigma of ~0.045 s
+    assert sig < 0.1
+
+
+@pytest.mark.parametrize("tau", [0.2, -0.2])
+def test_noiseless_tas_delay_on_the_jsbsim_flight(flight, tau):
+    """The 737 rising turn: airspeed changes by ~10 m/s (climb, power), so a tas delay is
+    determined to ~0.025 s at 2 Hz (1-sigma). Noiseless errors measured: +0.003 s (0.2),
+    +0.005 s (-0.2); 0.015 s is under one sigma and well above them. (tas depends on the
+    velocity, so the O(tau^2) extrapolation error above applies; at 0.2 s it is < 0.005 s
+    here because the speed changes slowly.)"""
+    res = estimate(_record(flight, "tas", tau, step=10), _config("tas"))
+    assert res.success, res.message
+    est = float(res.dataset.tas_delay)
+    assert abs(est - tau) < 0.015, est
+    assert np.sign(est) == np.sign(tau)
+
+
+def test_tas_delay_with_noise_is_within_three_sigma(flight):
+    """White noise at the weights' sigmas (0.05 m/s on tas): the delay's normalized error
+    ``(est - tau) / sigma`` stays inside 3. Measured on seeds 1-8: -1.0, 1.7, -0.0, 2.1,
+    1.5, 1.5, 2.2, 0.8 (sigma 0.026 s)."""
+    tau = 0.2
+    z = []
+    for seed in (1, 2, 3, 4):
+        res = estimate(_record(flight, "tas", tau, step=10, noise_seed=seed), _config("tas").with_(max_iterations=200))
+        assert res.success, res.message
+        e = res.dataset
+        z.append((float(e.tas_delay) - tau) / float(e.tas_delay_sigma))
+    assert np.all(np.abs(z) < 3.0), z
+
+
+@pytest.mark.xfail(strict=True, reason="open: with noise the extrapolation h(Phi(-tau) x_k) over tau >> dt "
+                   "fits the noise through the free second derivatives (tau^2/2 a_ddot), so the iteration can "
+                   "run off to a spurious minimum (3 of 8 seeds: tau ~ 1.8 s); see docs/estimation.md")
+def test_alpha_delay_with_noise_does_not_run_off(turn):
+    res = estimate(_record(turn, "alpha", 0.2, step=10, noise_seed=2), _config("alpha").with_(max_iterations=200))
+    e = res.dataset
+    assert abs(float(e.alpha_delay) - 0.2) < 3 * float(e.alpha_delay_sigma), float(e.alpha_delay)
+
+
+def test_delayed_channel_sees_the_known_wind_at_t_minus_tau(turn):
+    """The known wind enters a delayed air-data channel at t - tau (not at t), and the
+    delay partial carries the wind-rate term: finite differences agree."""
+    ds = _record(turn, "alpha", 0.0, step=20)
+    pb = build_problem(ds, _config("alpha").with_(delay=("alpha", "tas", "beta")))
+    _, _, X = initial_guess(pb)
+    sl = slice(30, 40)
+    for nm, v in (("alpha_delay", 0.7), ("tas_delay", -0.4), ("beta_delay", 0.3)):
+        X[:, pb.names.index(nm)] = v
+    _, H = pb.predict(X, sl, jacobian=True)
+    for nm in ("alpha_delay", "tas_delay", "beta_delay"):
+        j = pb.names.index(nm)
+        h = 1e-6
+        Xp, Xm = X.copy(), X.copy()
+        Xp[:, j] += h
+        Xm[:, j] -= h
+        fd = (pb.predict(Xp, sl)[0] - pb.predict(Xm, sl)[0]) / (2 * h)
+        # central differences: h^2 truncation and 1e-16/h rounding, far below 1e-6 relative
+        np.testing.assert_allclose(H[:, :, j], fd, rtol=1e-6, atol=1e-6 * (1 + np.abs(fd).max()), err_msg=nm)
+    # the wind the delayed channel sees is the input at t - tau
+    tq = pb.t[sl] - 0.7
+    w, wdot = pb.wind_input_at(tq)
+    for i, c in enumerate(WINDS):
+        np.testing.assert_allclose(w[:, i], np.interp(tq, pb.t, pb.wind_input[:, i]), atol=1e-12)
