@@ -6,6 +6,7 @@ Layers (pure functions below, I/O only in ``api``):
 * :mod:`.measurement` -- h(x) of every contract channel with analytic partials.
 * :mod:`.problem` -- :class:`Problem`, the discretized cost ``cost(x0, d)`` every solver minimizes.
 * :mod:`.smack` -- backward information filter / forward pass iteration, smoothed covariance.
+* :mod:`.profile` -- the heading's profile likelihood where only the wind's variation fixes it.
 * :mod:`.observability` -- the ``--check`` report.
 * :mod:`.examples` -- Table 1 as configurations; :mod:`.config` -- estimation TOML files.
 * :mod:`.metrics` -- Table-2 error statistics, normalized errors.

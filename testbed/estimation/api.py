@@ -29,6 +29,7 @@ from .observability import check_observability
 from .output import estimate_dataset
 from .problem import build_problem
 from . import smack
+from .profile import heading_profile, needs_heading_profile
 
 __all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_singularity", "goodness_of_fit",
            "add_parser", "run", "main", "EULER_PITCH_LIMIT"]
@@ -235,6 +236,9 @@ def _estimate_one(meas, cfg, source, check_only=False):
         J = pb.cost(x0, d)
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
+    if cfg.method == "smack" and sol.converged and needs_heading_profile(pb):
+        # the heading's honest sigma where only the wind's variation determines it
+        sol.heading_profile = heading_profile(pb, sol)
     wall = time.perf_counter() - t0
     sol.wall_time_s = wall
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,

@@ -80,7 +80,8 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
             P0["P"] = P[0]
 
     if covariance is None:
-        smoothed_covariance(problem, X, consumer=consume, valley=getattr(sol, "valley", None),
+        prof = getattr(sol, "heading_profile", None)
+        smoothed_covariance(problem, X, consumer=consume, widen=prof.widen if prof is not None else None,
                             backward=getattr(sol, "backward_info", None))
     else:
         for k0 in range(0, N, 4096):
@@ -129,10 +130,12 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         "gravity": float(problem.geometry.gravity),
         "earth_model": "flat" if problem.geometry.earth is None else "round",
     }
-    valley = getattr(sol, "valley", None)
-    if valley is not None:
-        # the sigmas above include the widening along the heading valley (smack.ValleyCurvature)
-        attrs["heading_valley_gn_over_measured_curvature"] = float(valley.ratio)
+    prof = getattr(sol, "heading_profile", None)
+    if prof is not None:
+        # the sigmas above include the widening along the heading's profile (profile.py)
+        attrs["heading_profile_sigma_deg"] = float(np.degrees(prof.sigma))
+        attrs["heading_gauss_newton_sigma_deg"] = float(np.degrees(prof.sigma_gn))
+        attrs["heading_profile_rise"] = " ".join(f"{r:.4g}" for r in prof.rise)
     if extra_attrs:
         attrs.update(extra_attrs)
     return xr.Dataset(data, coords=coords, attrs=attrs)

@@ -38,11 +38,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import lapack
 
-__all__ = ["SmackSolution", "ValleyCurvature", "valley_curvature", "backward_pass", "forward_pass", "solve_initial_step", "solve",
+__all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
            "smoothed_covariance", "weak_directions", "CHUNK"]
-
-#: Accepted steps summed into the valley direction (the zig-zag of the fast modes cancels).
-VALLEY_STEPS = 4
 
 #: Samples linearized at a time (bounds the (chunk, m, n) Jacobian in memory).
 CHUNK = 4096
@@ -71,9 +68,10 @@ class SmackSolution:
         ``(Y, M)``, shapes (N, n, n): sample information and backward-filter information of
         the last iteration's linearization (one-chunk records), for
         :func:`smoothed_covariance`.
-    valley : ValleyCurvature or None
-        The measured curvature of J' along the heading valley at the solution (problems
-        whose heading only the wind's variation determines); it widens the covariance.
+    heading_profile : HeadingProfile or None
+        The profile likelihood of the heading (:mod:`.profile`), where only the wind's
+        variation determines it; set by :func:`testbed.estimation.estimate`. It widens the
+        covariance.
     """
 
     x0: np.ndarray
@@ -85,96 +83,8 @@ class SmackSolution:
     iterations: int
     unresolved: list = field(default_factory=list)
     wall_time_s: float = 0.0
-    valley: "ValleyCurvature | None" = None
     backward_info: tuple | None = None
-
-
-@dataclass
-class ValleyCurvature:
-    """Curvature of J' along the slow valley of the iteration: Gauss-Newton's and the cost's.
-
-    Where only the wind's variation determines the heading (no heading, position or radar
-    channel), the residuals are large and curved along the valley in which the heading and
-    the wind-relative velocity turn together: the Gauss-Newton curvature ``c_gn`` there
-    overstates the cost's own ``c_measured`` many times (15-25x at the optimum of the
-    default flight's example 2). Gauss-Newton then creeps along the valley (linear
-    convergence at rate ``1 - c_measured / c_gn``: 55-115 iterations) and its covariance
-    understates the uncertainty along it by ``sqrt(c_gn / c_measured)``.
-
-    The valley's direction ``p`` is the sum of the last ``VALLEY_STEPS`` accepted steps: a
-    slowly converging iteration's steps align with its slowest mode, and the sum cancels
-    what is left of the fast modes' zig-zag. A rank-one secant correction of the
-    Gauss-Newton Hessian, ``H = H_gn + gamma (H_gn p)(H_gn p)'`` with ``p' H p =
-    c_measured``, changes its inverse by (Sherman-Morrison) ``(1/c_measured - 1/c_gn) p p'``,
-    so the smoothed covariance becomes ``P_k + (1/c_measured - 1/c_gn) dX_k dX_k'``.
-    (Tried and dropped: the same correction inside the iteration, as a Newton step along the
-    valley. Far from the optimum the summed steps still carry fast modes, their measured
-    and Gauss-Newton curvatures agree to 10 %, and it saved no iterations.)
-
-    Attributes
-    ----------
-    c_gn : float
-        ``p' H_gn p``: Gauss-Newton curvature along the direction (per unit ``eps``).
-    c_measured : float
-        Second difference of J' along the bent (retracted) path at ``+-eps p``.
-    dx0 : ndarray, shape (n,)
-    dd : ndarray, shape (N-1, nd)
-        The direction ``p`` in ``(x0, d)``.
-    dX : ndarray, shape (N, n)
-        The states' change along ``p`` (the state model is linear: exact).
-    """
-
-    c_gn: float
-    c_measured: float
-    dx0: np.ndarray
-    dd: np.ndarray
-    dX: np.ndarray
-
-    @property
-    def ratio(self) -> float:
-        """``c_gn / c_measured``: how much Gauss-Newton overstates the curvature."""
-        return float(self.c_gn / self.c_measured) if self.c_measured > 0 else float("inf")
-
-    @property
-    def covariance_gain(self) -> float:
-        """``1/c_measured - 1/c_gn`` (>= 0): the variance added along ``dX``. A valley
-        whose measured curvature is not positive (flat, or the minimum is not isolated
-        along it) gets 100x the Gauss-Newton sigma, the convention for a direction the data
-        do not determine."""
-        return max(1.0 / max(self.c_measured, 1e-4 * self.c_gn) - 1.0 / self.c_gn, 0.0)
-
-
-def _bent_cost(problem, X, x0, d, dx0, dd, lam):
-    """J' at ``(x0, d) + lam (dx0, dd)`` with the step bent along the heading (``retract``)."""
-    Xr = problem.retract(X, problem.propagate(x0 + lam * dx0, d + lam * dd))
-    return problem.cost(Xr[0].copy(), problem.forcing_of(Xr))
-
-
-def valley_curvature(problem, X, x0, d, J, dx0, dd, *, psi_step=None):
-    """:class:`ValleyCurvature` of J' at ``(x0, d)`` (J' = ``J``) along ``(dx0, dd)``.
-
-    The direction is rescaled so that its initial heading change is ``psi_step`` (default:
-    its own, but at least 0.2 deg, above J's rounding), then ``c_gn`` is the squared norm of
-    the central difference of the whitened residuals (straight: the Gauss-Newton model) and
-    ``c_measured`` the second difference of J' on the bent path. Four cost
-    evaluations, no backward pass. Returns None if the direction has no heading change.
-    """
-    ip = problem.names.index("psi")
-    dpsi = abs(float(dx0[ip]))
-    if not dpsi > 0:
-        return None
-    h = max(float(psi_step) if psi_step else dpsi, np.radians(0.2))
-    sc = h / dpsi
-    p0, pd = dx0 * sc, dd * sc
-    rp = problem.weighted_residuals(x0 + p0, d + pd)
-    rm = problem.weighted_residuals(x0 - p0, d - pd)
-    c_gn = float(np.sum((0.5 * (rp - rm)) ** 2))
-    Jp = _bent_cost(problem, X, x0, d, p0, pd, 1.0)
-    Jm = _bent_cost(problem, X, x0, d, p0, pd, -1.0)
-    if not (np.isfinite(Jp) and np.isfinite(Jm) and c_gn > 0):
-        return None
-    dX = problem.propagate(p0, pd) - problem.propagate(np.zeros_like(p0), np.zeros_like(pd))
-    return ValleyCurvature(c_gn, float(Jp + Jm - 2.0 * J), p0, pd, dX)
+    heading_profile: object = None
 
 
 def _intervals(problem):
@@ -270,11 +180,9 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
             if logdet:
                 lds += np.linalg.slogdet(S)[1]
         B = Pbt[j] @ B @ Pb[j]
-        B += Yb[j]
-        if not j & 31:
-            # rounding makes B drift from symmetric by ~1e-16 per step; dposv reads one
-            # triangle, so re-symmetrizing every 32 steps is enough (and half the calls)
-            B = 0.5 * (B + B.T)
+        # symmetrize every step: re-symmetrizing only every 32 steps broke convergence of
+        # delay and noiseless records (the information spans ~1e12; asymmetry feeds back)
+        B = 0.5 * (B + B.T) + Yb[j]
         if record_M is not None:
             record_M[j] = B[:n, :n]
     if forcing and K is not None:
@@ -465,8 +373,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
     converged, message, it = False, "", 0
     unresolved = []
     bend = forcing and getattr(problem, "has_heading_retraction", False)
-    prev_step = backward_info = None
-    steps = []
+    backward_info = None
     if not np.isfinite(J):
         return SmackSolution(x0, d, X, hist, False, "initial cost is not finite (check the initial guess "
                              "and the measurements)", 0, [], time.perf_counter() - t_start)
@@ -527,10 +434,6 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             it -= 1
             break
         fall = J - Jn
-        steps.append((x0n - x0, dn - d))
-        del steps[:-VALLEY_STEPS]
-        if len(steps) == VALLEY_STEPS:
-            prev_step = (sum(s_[0] for s_ in steps), sum(s_[1] for s_ in steps))
         x0, d, J = x0n, dn, Jn
         X = problem.propagate(x0, d)
         hist.append(J)
@@ -545,22 +448,9 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         msg = check(X)
         if msg:
             converged, message = False, msg
-    valley = None
-    if converged and bend and prev_step is not None:
-        # The curvature along the valley at about +-1 sigma of the measured curvature itself
-        # (the valley is not quadratic: its curvature falls toward the minimum), two
-        # fixed-point steps from 3 deg (about the Gauss-Newton sigma on the default flight).
-        vc = valley_curvature(problem, X, x0, d, J, *prev_step, psi_step=np.radians(3.0))
-        for _ in range(2):
-            if vc is None:
-                break
-            valley = vc
-            h = abs(vc.dx0[problem.names.index("psi")]) / np.sqrt(max(vc.c_measured, vc.c_gn / 1e4))
-            vc = valley_curvature(problem, X, x0, d, J, vc.dx0, vc.dd, psi_step=min(h, np.pi / 4))
-        valley = vc or valley
     return SmackSolution(x0=x0, d=d, X=X, cost_history=hist, converged=converged, message=message,
                          iterations=it, unresolved=unresolved, wall_time_s=time.perf_counter() - t_start,
-                         valley=valley, backward_info=backward_info)
+                         backward_info=backward_info)
 
 
 def _robust_inv(A):
@@ -610,15 +500,15 @@ def _robust_inv_batch(A):
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-def _widen(P, valley, k0, k1):
-    """``P + gain dX dX'`` over samples ``k0:k1`` (:class:`ValleyCurvature`), in place."""
-    if valley is not None and valley.covariance_gain > 0:
-        U = valley.dX[k0:k1]
-        P += valley.covariance_gain * (U[:, :, None] * U[:, None, :])
+def _widen(P, widen, k0, k1):
+    """``P + gain U U'`` over samples ``k0:k1`` (``widen = (U, gain)``), in place."""
+    if widen is not None and widen[1] > 0:
+        U = widen[0][k0:k1]
+        P += widen[1] * (U[:, :, None] * U[:, None, :])
     return P
 
 
-def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None, backward=None):
+def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, backward=None):
     """Covariance of the smoothed states, ``P_k = (Lambda_k + M_k)^-1``, at a solution ``X``.
 
     Memory is O(CHUNK n^2) whatever N when a ``consumer`` is given: the forward filter keeps
@@ -633,9 +523,9 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None,
     consumer : callable(k0, k1, P), optional
         Called with each block of covariances ``P`` (k1-k0, n, n), last block first; when
         absent, all covariances are returned.
-    valley : ValleyCurvature, optional
-        Widens the covariance along the heading valley by the measured curvature
-        (``P_k + valley.covariance_gain dX_k dX_k'``).
+    widen : tuple (U, gain), optional
+        A rank-one widening ``P_k + gain U_k U_k'`` (U shape (N, n)): the heading profile's
+        (:class:`~.profile.HeadingProfile`).
     backward : tuple (Y, M) of ndarray, shape (N, n, n), optional
         The solver's last backward filter (``SmackSolution.backward_info``): only the
         forward filter is then run. That linearization is the last nominal's, which
@@ -681,7 +571,7 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None,
         Y, Mk = backward
         Lam = np.empty((N, n, n))
         forward(0, N, problem.P0_inv.copy(), Lam, (Y, None))
-        P = _widen(_robust_inv_batch(Lam + Mk), valley, 0, N)
+        P = _widen(_robust_inv_batch(Lam + Mk), widen, 0, N)
         if consumer is None:
             return P
         consumer(0, N, P)
@@ -723,7 +613,7 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, valley=None,
                 M = 0.5 * (M + M.T)
             Atot[k - k0] = M
         Atot += Lam
-        P = _widen(_robust_inv_batch(Atot), valley, k0, k1)
+        P = _widen(_robust_inv_batch(Atot), widen, k0, k1)
         if consumer is None:
             out[k0:k1] = P
         else:

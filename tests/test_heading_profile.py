@@ -1,0 +1,56 @@
+"""The heading's profile likelihood (example 2: only the wind's variation fixes the heading).
+
+Checked against the cost itself, not against the formula that made the sigma: the profile
+(every other state re-optimized with the heading pinned) must rise by about 1/2 at the
+reported 1-sigma, and the covariance must change only along the profile's direction.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from testbed.estimation import estimate, smack
+from testbed.estimation.profile import _pinned
+from testbed.sensors import load_suite, sense
+from testbed.synthetic import kinematic_truth
+
+
+@pytest.fixture(scope="module")
+def ex2():
+    res = estimate(sense(kinematic_truth(), load_suite("example2"), seed=3), example=2)
+    assert res.success, res.message
+    return res
+
+
+def test_profile_only_where_heading_is_weak(ex2):
+    assert ex2.solution.heading_profile is not None
+    # a heading (or position) channel determines the heading: no profile, no widening
+    res5 = estimate(sense(kinematic_truth(), load_suite("example5"), seed=3), example=5)
+    assert res5.solution.heading_profile is None
+
+
+def test_reported_sigma_is_where_the_profile_rises_by_one_half(ex2):
+    pb, sol = ex2.problem, ex2.solution
+    prof = sol.heading_profile
+    sigma = float(ex2.dataset["psi_sigma"].values[0])
+    # psi0's reported variance is the profile's (the widening is exactly rank one on it)
+    assert sigma == pytest.approx(prof.sigma, rel=1e-6)
+    J0 = sol.cost_history[-1]
+    rise = [_pinned(pb, sol, s * sigma, 1e-8, 40, prof.sigma_gn)[0] - J0 for s in (-1, 1)]
+    # a quadratic profile rises by 1/2 at +-1 sigma; the sigma came from +-3 Gauss-Newton
+    # sigmas, so this third point tests how quadratic the profile is: allow [0.35, 0.65]
+    assert 0.35 < np.mean(rise) < 0.65, rise
+    # and the Gauss-Newton sigma understates it: the profile rises far less than 1/2 there
+    gn = [_pinned(pb, sol, s * prof.sigma_gn, 1e-8, 40, prof.sigma_gn)[0] - J0 for s in (-1, 1)]
+    assert prof.sigma > 1.3 * prof.sigma_gn and np.mean(gn) < 0.35
+
+
+def test_widening_is_rank_one_along_the_profile(ex2):
+    pb, sol = ex2.problem, ex2.solution
+    prof = sol.heading_profile
+    P_gn = smack.smoothed_covariance(pb, sol.X)
+    P = smack.smoothed_covariance(pb, sol.X, widen=prof.widen)
+    U = prof.U
+    np.testing.assert_allclose(P - P_gn, prof.covariance_gain * U[:, :, None] * U[:, None, :],
+                               rtol=1e-9, atol=1e-12)
+    assert U[0, pb.names.index("psi")] == pytest.approx(1.0, abs=1e-6)
