@@ -16,14 +16,9 @@ from testbed.estimation.table2_study import format_table2_study, table2_study
 #: on any other miss; an entry here that starts passing is reported by the failure message
 #: of ``test_known_gaps_are_still_gaps`` so the list is kept true.
 KNOWN_GAPS = {
-    # yaw of example 2 is seen only through the measured winds' variation (95 % of it the
-    # scored flight's 10-s, 3 m/s horizontal gust), and the measured winds carry 0.5 m/s of
-    # noise: the optimum is 16 deg off on average, seed-to-seed spread 15 deg. The sigma,
-    # widened by the measured curvature of the heading valley, is 10.8 deg (NEES 2.00; the
-    # Gauss-Newton one was 3.1 deg, NEES 7.1); the rest is the optimum's bias. Not the Earth
-    # model: with the accelerometers replaced by example 2's own model of them the mean is
-    # still -16 deg (docs/estimation.md "Table 2: measured result and floors"); dev is fine
-    (2, "psi"): "NEES",
+    # (example, state) -> the bar it misses. Empty since the heading's profile likelihood
+    # (estimation/profile.py) made example 2's yaw sigma honest: NEES 7.06 -> 1.31 (its mean
+    # error of -16 deg, a bias of the joint optimum, is inside the 16-deg profile sigma).
 }
 
 #: RMS normalized error bounds: 20 records of 181 strongly time-correlated samples are some
