@@ -342,3 +342,22 @@ def test_rotation_error_state_names_are_in_the_model(small_problem):
     qp = small_problem[0]
     assert [qp.names[i] for i in qp.rot] == list(ROT)
     assert {"p", "q", "r", "p_dot", "q_dot", "r_dot"} <= set(qp.names)
+
+
+def test_check_works_for_the_quaternion_model_through_the_vertical():
+    """--check with the quaternion model on the loop through +-90 deg: a report (no
+    iteration), full rank with rates, accelerometers, air data and radar; without the radar
+    the position states are named as left out."""
+    fit = ("ax", "ay", "az", "p", "q", "r", "tas", "alpha", "beta", "range", "bearing", "h")
+    meas, _ = loop_measurements(fit, rate=5.0)
+    rep = estimate_quaternion(meas, config(fit), check_only=True)
+    assert rep.dataset is None and rep.iterations == 0
+    assert rep.success, rep.message                      # full rank
+    assert "rot_x" in rep.message and "rank" in rep.message
+    fit2 = fit[:9]
+    meas2, _ = loop_measurements(fit2, rate=5.0)
+    rep2 = estimate_quaternion(meas2, config(fit2), check_only=True)
+    assert "left out" in rep2.message and "north" in rep2.message
+    # the CLI path: estimate(..., check_only=True) dispatches on the attitude
+    rep3 = estimate(meas, config(fit).with_(attitude="quaternion"), check_only=True)
+    assert rep3.message == rep.message

@@ -214,14 +214,9 @@ def _call_method(method, problem, x0, d, check):
 def _estimate_one(meas, cfg, source, check_only=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
-        if check_only:
-            raise EstimationConfigError(cfg.source, "attitude", "--check is implemented for the Euler "
-                                        "attitude model only; run it with --attitude euler (the "
-                                        "observability of a measurement set does not depend on the "
-                                        "attitude parametrization away from the vertical)")
         from .quaternion import estimate_quaternion
 
-        return estimate_quaternion(meas, cfg, source)
+        return estimate_quaternion(meas, cfg, source, check_only=check_only)
     if cfg.method not in METHODS:
         raise EstimationConfigError(cfg.source, "method", f"unknown method {cfg.method!r}; available: "
                                     f"{sorted(METHODS)}")

@@ -16,7 +16,7 @@ import numpy as np
 
 from .smack import _scaled_eig, backward_pass
 
-__all__ = ["ObservabilityReport", "check_observability"]
+__all__ = ["ObservabilityReport", "check_observability", "observability_report"]
 
 
 @dataclass
@@ -94,9 +94,14 @@ def check_observability(problem, X, d, *, rel_tol=1e-12, n_weak=5) -> Observabil
         Number of weakest directions listed.
     """
     M0, _, _, _, _ = backward_pass(problem, X, d)
-    A = problem.P0_inv + M0
     Md, _, _, _, _ = backward_pass(problem, X, d, forcing=False)
-    Ad = problem.P0_inv + Md
+    return observability_report(problem, problem.P0_inv + M0, problem.P0_inv + Md, rel_tol=rel_tol,
+                                n_weak=n_weak)
+
+
+def observability_report(problem, A, Ad, *, rel_tol=1e-12, n_weak=5) -> ObservabilityReport:
+    """The report of the initial-state information with (``A``) and without (``Ad``) the
+    forcing functions, both (n, n) over ``problem.names`` (any attitude model)."""
     rank, cond, lam, V, D = _rank_cond(A, rel_tol)
     rank_d, cond_d, _, _, _ = _rank_cond(Ad, rel_tol)
     weak = []

@@ -677,8 +677,27 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
                              x0_prior=x0_prior, config=cfg, dropped=dropped, source=pb.source, raw=pb.raw)
 
 
+def check_quaternion_observability(problem: QuaternionProblem, q0, x0, d, **kw):
+    """The ``--check`` report of the quaternion model at the nominal ``(q0, x0, d)``.
+
+    The information with forcing is ``P0^-1 + M_0`` of :func:`backward_pass`; without it
+    (the deterministic trajectory) the same recursion with ``E_k = 0`` (``K_k = 0``:
+    ``M_k = Y_k + Phi_k' M_{k+1} Phi_k``). The rotation error ``rx, ry, rz`` (body axes)
+    stands for the attitude.
+    """
+    from .observability import observability_report
+
+    Q, X, rho = problem.propagate(q0, x0, d)
+    Y, yv = _info(problem, Q, X)
+    Phi, E = transitions(problem, rho)
+    M0 = backward_pass(problem, Y, yv, Phi, E, d)[0]
+    Md = backward_pass(problem, Y, yv, Phi, np.zeros_like(E), d)[0]
+    return observability_report(problem, problem.P0_inv + M0, problem.P0_inv + Md, **kw)
+
+
 # -- front door -----------------------------------------------------------------------------------
-def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | None = None):
+def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | None = None,
+                        check_only: bool = False):
     """Estimate one record with the quaternion attitude model (what ``--attitude quaternion`` runs).
 
     Parameters
@@ -688,6 +707,8 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     cfg : EstimationConfig
         Any ``attitude``; the method must be ``"smack"``.
     source : str, optional
+    check_only : bool
+        Only the observability report (``--check``) at the initial guess.
 
     Returns
     -------
@@ -707,6 +728,9 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     source = source or str(meas.attrs.get("title", "<dataset>"))
     qp = build_quaternion_problem(meas, cfg, source)
     q0, x0, d, _ = initial_guess(qp)
+    if check_only:
+        rep = check_quaternion_observability(qp, q0, x0, d)
+        return EstimateResult(None, rep.full_rank, str(rep), 0, [], cfg, qp, rep)
     sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
     sol.covariance = smoothed_covariance(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0
