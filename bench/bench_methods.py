@@ -25,8 +25,6 @@ import argparse
 import statistics
 import time
 
-import numpy as np
-
 from testbed.estimation import build_problem, ekf_rts, example_config, smack
 from testbed.estimation.init import initial_guess
 from testbed.estimation.reference import solve_reference

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from testbed.estimation import api, build_problem, ekf_rts, estimate, example_config, smack
+from testbed.estimation import build_problem, ekf_rts, estimate, example_config, smack
 from testbed.estimation.init import initial_guess
 from testbed.estimation.measurement import CHANNELS
 from testbed.sensors import load_suite, sense

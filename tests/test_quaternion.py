@@ -18,7 +18,7 @@ from testbed.estimation import estimate, example_config
 from testbed.estimation.config import EstimationConfigError
 from testbed.estimation.quaternion import (LOOP_FORCING, ROT, attitude_error, backward_pass,
                                            build_quaternion_problem, estimate_quaternion, euler_errors,
-                                           forward_pass, left_jacobian_inverse, right_jacobian, solve,
+                                           forward_pass, left_jacobian_inverse, right_jacobian,
                                            transitions, _info, _qexp, _qmul)
 from testbed.estimation.quaternion_init import initial_guess, wahba
 from testbed.estimation.smack import solve_initial_step

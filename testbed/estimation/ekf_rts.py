@@ -66,10 +66,12 @@ state the data do not determine keeps the large pseudo-prior variance instead of
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
+
+from .smack import SmackSolution, _intervals
 
 __all__ = ["EkfRtsSolution", "solve", "filter_smoother_pass", "diffuse_prior", "decision_variables",
            "PRIOR_SCALE"]
@@ -79,46 +81,24 @@ PRIOR_SCALE = 10.0
 
 
 @dataclass
-class EkfRtsSolution:
-    """Result of :func:`solve` (the fields of :class:`~.smack.SmackSolution` plus covariance).
+class EkfRtsSolution(SmackSolution):
+    """Result of :func:`solve`: the fields of :class:`~.smack.SmackSolution` (``x0``, ``d``,
+    ``X``, ``cost_history``, ``converged``, ``message``, ``iterations``, ``unresolved`` --
+    always empty here --, ``wall_time_s``) plus the smoothed covariance.
+
+    ``d`` is the smoothed process noise of each interval and ``X = problem.propagate(x0, d)``;
+    ``cost_history`` starts with ``problem.cost`` of the caller's ``(x0, d)``, then holds J'
+    after every accepted pass (the first pass is the EKF, which does not start from the
+    caller's forcing, so entry 1 may exceed entry 0; from entry 1 on it never rises);
+    ``iterations`` counts accepted filter-smoother passes.
 
     Attributes
     ----------
-    x0 : ndarray, shape (n,)
-    d : ndarray, shape (N-1, nd)
-        Discrete forcing of each interval (smoothed process noise).
-    X : ndarray, shape (N, n)
-        Smoothed state history, ``problem.propagate(x0, d)``.
-    cost_history : list of float
-        ``problem.cost`` of the caller's ``(x0, d)``, then after every accepted pass (the first
-        pass is the EKF, which does not start from the caller's forcing, so entry 1 may exceed
-        entry 0; from entry 1 on the history never rises).
-    converged : bool
-    message : str
-    iterations : int
-        Accepted filter-smoother passes.
     covariance : ndarray, shape (N, n, n)
         Smoothed covariance of every state.
-    unresolved : list of str
-        Always empty (kept for interface parity with SMACK).
-    wall_time_s : float
     """
 
-    x0: np.ndarray
-    d: np.ndarray
-    X: np.ndarray
-    cost_history: list
-    converged: bool
-    message: str
-    iterations: int
     covariance: np.ndarray | None = None
-    unresolved: list = field(default_factory=list)
-    wall_time_s: float = 0.0
-
-
-def _intervals(problem):
-    uniq, inv = np.unique(np.round(problem.dts, 12), return_inverse=True)
-    return [problem.model.discretize(u) for u in uniq], inv
 
 
 def _state_scales(problem, X):
@@ -309,7 +289,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_
     hist = [J]
     X = problem.propagate(x0, d)
     scales = _state_scales(problem, X)
-    converged, message, it, Ps = False, "", 0, None
+    it, Ps = 0, None
 
     def done(msg, conv):
         return EkfRtsSolution(x0=x0, d=d, X=X, cost_history=hist, converged=conv, message=msg,

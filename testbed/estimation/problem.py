@@ -35,12 +35,12 @@ import xarray as xr
 
 from testbed import frames
 from testbed.errors import FlightDataError
-from testbed.units import SI_UNITS, to_si
+from testbed.units import to_si
 
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import (ANGLE_CHANNELS, CHANNELS, EarthModel, EulerKinematics, Geometry, channel_states,
                           channel_value)
-from .state_models import POSITION_AXES, LinearStateModel, WIND_STATES, build_euler_model, euler_chains
+from .state_models import LinearStateModel, WIND_STATES, build_euler_model, euler_chains
 
 __all__ = ["Problem", "build_problem", "channel_si", "Linearization", "earth_model_of"]
 

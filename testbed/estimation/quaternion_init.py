@@ -23,7 +23,7 @@ import numpy as np
 from testbed import frames
 
 from .init import smooth_series
-from .quaternion import ROT, RATES, RATE_DOTS, QuaternionProblem, _qexp, _qmul
+from .quaternion import RATES, RATE_DOTS, QuaternionProblem, _qexp, _qmul
 
 __all__ = ["initial_guess", "wahba", "integrate_rates", "sign_continuous"]
 

@@ -270,7 +270,7 @@ def build_euler_model(keep: set, params: list, q: dict) -> LinearStateModel:
     -------
     LinearStateModel
     """
-    names, forcing, heads = [], [], []
+    names, forcing = [], []
     links = []
     include_winds = any(w in keep for w in WIND_STATES)
     for chain in euler_chains(include_winds):
