@@ -135,4 +135,5 @@ def _heading_notes(problem, sigma0):
             "accelerometers, and a heading error changes that only through the wind's VARIATION along "
             "the flight ((I - R(dpsi)) dw/dt) and the Coriolis term (2 Omega x v, ~0.03 m/s2). The cost is "
             "flat and curved in heading, so this Gauss-Newton sigma understates the real spread (example 2 "
-            "on the default flight with the preset noise: ~15 deg seed to seed)."]
+            "on the default flight with the preset noise: ~15 deg seed to seed); the estimate reports the "
+            "heading's profile-likelihood sigma instead (estimation/profile.py)."]
