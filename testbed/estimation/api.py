@@ -122,6 +122,10 @@ class EstimateResult:
         The discretized problem (single record), e.g. for a reference solver.
     solution : object or None
     wall_time_s : float
+    extra : dict
+        ``solve_time_s``: the method's own time (the iteration, without building the
+        problem, the initial guess and the output); ``results``: per run, for a
+        multi-run record.
     """
 
     dataset: xr.Dataset | None
@@ -210,7 +214,7 @@ def _call_method(method, problem, x0, d, check):
     return method(problem, x0, d, check=check) if takes else method(problem, x0, d)
 
 
-def _estimate_one(meas, cfg, source, check_only=False):
+def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
         if check_only:
@@ -234,11 +238,13 @@ def _estimate_one(meas, cfg, source, check_only=False):
     if msg:
         J = pb.cost(x0, d)
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
+    t_solve = time.perf_counter()
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
     wall = time.perf_counter() - t0
+    t_solve = wall - (t_solve - t0)
     sol.wall_time_s = wall
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,
-                          covariance=getattr(sol, "covariance", None))
+                          covariance=getattr(sol, "covariance", None), lean=lean)
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
     success, message = bool(sol.converged), sol.message
     chi2, misfit = goodness_of_fit(pb, float(sol.cost_history[-1]))
@@ -248,11 +254,11 @@ def _estimate_one(meas, cfg, source, check_only=False):
         ds.attrs["converged"] = 0
         ds.attrs["message"] = message
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
-                          cfg, pb, sol, time.perf_counter() - t0)
+                          cfg, pb, sol, time.perf_counter() - t0, {"solve_time_s": t_solve})
 
 
 def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitude=None,
-             check_only=False, source=None) -> EstimateResult:
+             check_only=False, source=None, lean=False) -> EstimateResult:
     """Estimate states, forcing functions and constant instrument errors from a record.
 
     Parameters
@@ -272,6 +278,10 @@ def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitu
         Only build the problem and report observability (``result.message``).
     source : str, optional
         Name of the record for messages.
+    lean : bool
+        Build only what a sweep scores: no per-instant ``_sigma`` and no residuals in
+        ``result.dataset`` (see :mod:`.output`); the numbers it holds are the same. The
+        quaternion attitude model always builds the full dataset.
 
     Returns
     -------
@@ -282,14 +292,14 @@ def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitu
     BLAS runs single-threaded inside (restored on return): see :func:`_single_threaded_blas`.
     """
     with _single_threaded_blas():
-        return _estimate(meas, config, example, method, attitude, check_only, source)
+        return _estimate(meas, config, example, method, attitude, check_only, source, lean)
 
 
-def _estimate(meas, config, example, method, attitude, check_only, source):
+def _estimate(meas, config, example, method, attitude, check_only, source, lean=False):
     cfg = resolve_config(config, example=example, attitude=attitude, method=method)
     source = source or str(meas.encoding.get("source", meas.attrs.get("title", "<dataset>")))
     if "run" in meas.dims:
-        results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {i}]", check_only)
+        results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {i}]", check_only, lean)
                    for i in range(meas.sizes["run"])]
         if check_only:
             return results[0]
@@ -310,7 +320,7 @@ def _estimate(meas, config, example, method, attitude, check_only, source):
         return EstimateResult(ds, ok, msg, [r.iterations for r in results],
                               [r.cost_history for r in results], cfg, None, None,
                               sum(r.wall_time_s for r in results), {"results": results})
-    return _estimate_one(meas, cfg, source, check_only)
+    return _estimate_one(meas, cfg, source, check_only, lean)
 
 
 # -- CLI ----------------------------------------------------------------------------------

@@ -5,6 +5,12 @@ Every state and derived quantity the model determines is written with ``X_sigma`
 ``P_k`` the smoothed covariance); estimated constants as scalars with ``_sigma``; residuals
 ``residual_{channel}`` (measured minus model, SI, NaN where no sample); ``cost`` on an
 ``iteration`` dimension. Known-input winds are copied with ``_sigma`` NaN (not estimated).
+
+``lean=True`` builds what a sweep scores and nothing else: the values, the constants with
+their 1-sigma, ``cost`` and the attributes -- no per-instant ``_sigma`` and no residuals.
+The constants' sigma then comes from ``P_0 = (P0^-1 + M_0)^-1`` of one backward information
+pass (the smoothed covariance at the first instant, the same numbers to ~1e-13) instead of
+the smoothed covariance of every instant, and from nothing when there are no constants.
 """
 from __future__ import annotations
 
@@ -15,7 +21,7 @@ from testbed import __version__, frames
 
 from .config import config_to_toml
 from .measurement import CHANNELS, channel_states, channel_value
-from .smack import smoothed_covariance
+from .smack import _robust_inv, backward_pass, smoothed_covariance
 
 __all__ = ["OUTPUT_QUANTITIES", "estimate_dataset"]
 
@@ -47,20 +53,42 @@ def _determined(problem, name):
     return channel_states(name, full) <= set(problem.names)
 
 
+def _first_covariance(problem, sol):
+    """Smoothed covariance of the first instant alone: ``(P0^-1 + M_0)^-1``.
+
+    At ``k = 0`` the forward information is the prior ``P0^-1`` and the backward one is
+    ``M_0`` of every sample, so one backward pass (half the work of
+    :func:`~.smack.smoothed_covariance`, no inversion per instant) gives it; the same
+    robust inversion keeps an undetermined direction at a huge variance, never 0.
+    """
+    if getattr(sol, "d", None) is None:  # a method without a forcing history: the general way
+        got = {}
+        smoothed_covariance(problem, sol.X, consumer=lambda k0, k1, P: got.setdefault("P", P[0]) if k0 == 0 else None)
+        return got["P"]
+    M0 = backward_pass(problem, sol.X, sol.d)[0]
+    return _robust_inv(problem.P0_inv + M0)
+
+
 def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covariance=None,
-                     extra_attrs=None) -> xr.Dataset:
+                     extra_attrs=None, lean=False) -> xr.Dataset:
     """Estimate dataset of a solution (see module docstring).
 
     Parameters
     ----------
     problem : Problem
     sol : object with ``X`` (N, n), ``cost_history``, ``converged``, ``message``, ``iterations``
+        (and ``d`` (N-1, nd), the discrete forcing, for ``lean``)
     covariance : ndarray (N, n, n), optional
         Smoothed covariances; computed by :func:`~.smack.smoothed_covariance` when absent.
+    lean : bool
+        Only what a sweep scores (module docstring): values, constants with their sigma,
+        cost, attributes.
     """
     N, n = problem.N, problem.n
     X = sol.X
     quantities = [q for q in OUTPUT_QUANTITIES if _determined(problem, q)]
+    if lean:
+        return _lean_dataset(problem, sol, quantities, covariance, method, attitude, extra_attrs)
     vals = {q: np.empty(N) for q in quantities}
     sig = {q: np.full(N, np.nan) for q in quantities}
     idx = {s: i for i, s in enumerate(problem.names)}
@@ -97,12 +125,7 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         data[q] = (("time",), v, attrs)
         data[f"{q}_sigma"] = (("time",), sig[q], {"units": unit, "long_name": f"1-sigma of {q}" + (
             " (known input, not estimated)" if known else " from the smoothed covariance")})
-    for i in problem.model.const:
-        nm = problem.names[i]
-        ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
-        unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
-        data[nm] = ((), float(X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
-        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P0["P"][i, i], 0.0))), {"units": unit})
+    data.update(_constants(problem, X, P0.get("P")))
     y, _ = problem.predict(X)
     for j, c in enumerate(problem.channels):
         e = problem.z[:, j] - y[:, j]
@@ -111,6 +134,50 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         data[f"residual_{c}"] = (("time",), np.where(problem.mask[:, j], e, np.nan),
                                  {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
                                   "sigma": float(problem.sigma[j])})
+    return _with_cost(data, coords, problem, sol, method, attitude, extra_attrs)
+
+
+def _values(problem, X, quantities):
+    """{quantity: values over time} (angles wrapped as in the full dataset), no sigmas."""
+    k = problem.kinematics(X, slice(0, problem.N))
+    out = {}
+    for q in quantities:
+        v = channel_value(q, k, problem.geometry).val
+        out[q] = frames.wrap_angle(v) if q in ("psi", "bearing", "wind_from", "phi") else np.asarray(v, float)
+    return out
+
+
+def _lean_dataset(problem, sol, quantities, covariance, method, attitude, extra_attrs):
+    """``estimate_dataset(..., lean=True)``: see the module docstring."""
+    coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
+                                           "standard_name": "time"})}
+    data = {}
+    for q, v in _values(problem, sol.X, quantities).items():
+        known = q.startswith("wind") and not problem.model.has("wind_n")
+        data[q] = (("time",), v, {"units": _SI[CHANNELS[q]],
+                                  "long_name": ("estimated " if not known else "known input: ") + _LONG[q]})
+    P0 = None
+    if len(problem.model.const):
+        P0 = covariance[0] if covariance is not None else _first_covariance(problem, sol)
+    data.update(_constants(problem, sol.X, P0))
+    return _with_cost(data, coords, problem, sol, method, attitude, dict(extra_attrs or {}, lean=1))
+
+
+def _constants(problem, X, P0):
+    """Data variables of the estimated constants and their 1-sigma (from ``P0``, the
+    smoothed covariance of the first instant)."""
+    data = {}
+    for i in problem.model.const:
+        nm = problem.names[i]
+        ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
+        unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
+        data[nm] = ((), float(X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
+        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P0[i, i], 0.0))), {"units": unit})
+    return data
+
+
+def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
+    """The Dataset of ``data`` with ``cost`` per iteration and the file's attributes."""
     hist = np.asarray(sol.cost_history, float)
     data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution, per iteration"})
     coords["iteration"] = ("iteration", np.arange(len(hist)))

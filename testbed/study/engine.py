@@ -16,13 +16,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from testbed.config import ConfigError
 
 from . import store
 from .spec import Study, expand, maneuver_label
 from .tasks import TaskSpec, resolve_truth, run_task, warm_up
 
-__all__ = ["SweepOutcome", "plan", "pending_tasks", "run_sweep", "available_methods", "MAX_SEEDS_PER_TASK"]
+__all__ = ["SweepOutcome", "plan", "pending_tasks", "run_sweep", "open_client", "available_methods",
+           "MAX_SEEDS_PER_TASK", "LOCAL_CLUSTER_CONFIG"]
 
 #: Upper bound of the automatic batch: a worker that dies loses at most this many seeds.
 MAX_SEEDS_PER_TASK = 10
@@ -53,6 +56,13 @@ class SweepOutcome:
         Methods of the study this testbed does not have (left as status -2).
     worker_pids : set of int
         Processes that computed this run's chunks.
+    busy_time_s, busy_cpu_s, estimator_time_s, smoother_time_s : float
+        Summed over this run's tasks: the workers' wall time inside tasks (sensing,
+        estimating, scoring) and the CPU time those tasks got (less than the wall time when
+        other processes take the cores), wall time inside
+        :func:`~testbed.estimation.api.estimate`, and inside the method's own iteration
+        (``solve``). With ``workers x wall_time_s`` they tell where the compute phase went
+        (``bench/bench_sweep.py``).
     """
 
     out_dir: Path
@@ -66,6 +76,10 @@ class SweepOutcome:
     workers: int = 0
     missing_methods: tuple = ()
     worker_pids: set = field(default_factory=set)
+    busy_time_s: float = 0.0
+    busy_cpu_s: float = 0.0
+    estimator_time_s: float = 0.0
+    smoother_time_s: float = 0.0
 
     @property
     def estimates_per_s(self) -> float:
@@ -131,6 +145,14 @@ def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_t
     return tasks
 
 
+def _probe(spec: TaskSpec) -> TaskSpec:
+    """The first seed of ``spec`` alone: the warm-up estimate (its result is thrown away;
+    the task computes that seed again)."""
+    from dataclasses import replace
+
+    return replace(spec, seeds=(spec.seeds[0],))
+
+
 def tasks_needed(study, points, truths, done, methods) -> bool:
     """True if some (point, method, seed) of the study has no chunk yet."""
     wanted = set(study.seed_values)
@@ -145,19 +167,35 @@ def _auto_batch(study: Study, n_points: int, n_workers: int) -> int:
     return max(1, min(study.seeds, MAX_SEEDS_PER_TASK, per))
 
 
+#: Dask settings of the embedded cluster. The worker's statistical profiler samples the
+#: running task's stack every 10 ms, under the GIL the task needs (measured: 28 -> 32
+#: estimates/s on 2 workers without it); the nanny's ``MALLOC_TRIM_THRESHOLD_`` slows every
+#: estimate by a third (:func:`~.tasks.tune_process`, which undoes it on any worker) and is
+#: also written into this process's environment, so it is not set at all here.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+}
+
 #: How long closing the client and the local cluster may take. [s]
 CLOSE_TIMEOUT_S = 10
 
 
-def _open_client(scheduler, n_workers):
+def open_client(scheduler=None, n_workers=None):
+    """(client, cluster or None): a client of the scheduler at ``scheduler``, else of a new
+    embedded local cluster of ``n_workers`` single-threaded worker processes (default: one
+    per core) with :data:`LOCAL_CLUSTER_CONFIG`. The caller closes both."""
     from distributed import Client, LocalCluster
 
     if scheduler:
         return Client(scheduler, timeout="30s"), None
+    import dask
+
     n = n_workers or max(1, min(os.cpu_count() or 1, 64))
     # One single-threaded process per core: the estimator is Python + small NumPy calls (GIL).
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR)
+    with dask.config.set(LOCAL_CLUSTER_CONFIG):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
@@ -230,15 +268,16 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     try:
         if client is None and methods:
             if tasks_needed(study, points, truths, done, methods):
-                own_client, cluster = _open_client(scheduler, n_workers)
+                own_client, cluster = open_client(scheduler, n_workers)
                 client = own_client
         if client is not None:
             outcome.workers = len(client.scheduler_info().get("workers", {}))
-            if tasks_needed(study, points, truths, done, methods):
-                # imports and truth reads on every worker at once, outside the compute phase
-                client.run(warm_up, list(truths.values()))
         batch = seeds_per_task or study.seeds_per_task or _auto_batch(study, len(points), max(1, outcome.workers))
         tasks = pending_tasks(study, points, truths, done, methods, batch) if methods else []
+        if client is not None and tasks:
+            # imports, truth reads and one throwaway estimate on every worker at once,
+            # outside the compute phase
+            client.run(warm_up, list(truths.values()), _probe(tasks[0]))
         _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk, log, timeout)
     except KeyboardInterrupt:
         _finish(study, points, out_dir, outcome, missing_methods)
@@ -303,9 +342,13 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
                 rec = dict(rec, pid=res["pid"])
                 store.write_chunk(out_dir, store.chunk_dataset(rec, point, method, study.name))
                 outcome.estimates_computed += len(rec["seed"])
+                outcome.estimator_time_s += float(np.nansum(rec["wall_time_s"]))
+                outcome.smoother_time_s += float(np.nansum(rec.get("solve_time_s", [])))
                 if bar is not None:
                     bar.update(len(rec["seed"]))
             outcome.worker_pids.add(res["pid"])
+            outcome.busy_time_s += res.get("busy_s", 0.0)
+            outcome.busy_cpu_s += res.get("cpu_s", 0.0)
             outcome.wall_time_s = time.perf_counter() - t0
             if on_chunk is not None:
                 on_chunk(outcome, client)

@@ -70,12 +70,26 @@ def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Datas
     return xr.Dataset(data, coords={"seed": seeds}, attrs=attrs)
 
 
+def _write(ds: xr.Dataset, path: Path) -> Path:
+    """``write_netcdf_atomic`` with process-local file locks.
+
+    While a dask.distributed client is current, xarray guards every variable it writes with
+    a *distributed* lock: a round trip to the scheduler per variable. Measured: 190 ms per
+    chunk instead of 8 ms, and the client's and scheduler's CPU taken from the workers on a
+    2-core machine. Only this process writes these files, so a local lock is enough.
+    """
+    import dask
+
+    with dask.config.set(scheduler="synchronous"):
+        return write_netcdf_atomic(ds, path)
+
+
 def write_chunk(out_dir: Path, ds: xr.Dataset) -> Path:
     """Write a chunk atomically into ``out_dir/chunks``; returns its path."""
     d = Path(out_dir) / CHUNK_DIR
     d.mkdir(parents=True, exist_ok=True)
     name = chunk_name(ds.attrs["point_key"], ds.attrs["method"], ds["seed"].values.tolist())
-    return write_netcdf_atomic(ds, d / name)
+    return _write(ds, d / name)
 
 
 def scan_done(out_dir: Path) -> dict:
@@ -208,4 +222,4 @@ def _long_name(name: str) -> str:
 
 def write_result(ds: xr.Dataset, out_dir: Path) -> Path:
     """Write the combined result atomically to ``out_dir/result.nc``."""
-    return write_netcdf_atomic(ds, Path(out_dir) / RESULT_NAME)
+    return _write(ds, Path(out_dir) / RESULT_NAME)

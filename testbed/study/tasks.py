@@ -20,7 +20,7 @@ import numpy as np
 from testbed.metrics import QUANTITIES, error_series
 
 __all__ = ["TruthRef", "TaskSpec", "resolve_truth", "load_truth", "run_task", "score_estimate",
-           "warm_up", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
+           "warm_up", "tune_process", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
 
 #: ``status`` of one estimate in the result.
 STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_ERROR = 1, 0, -1
@@ -139,16 +139,56 @@ def load_truth(ref: TruthRef):
     return ds
 
 
-def warm_up(refs) -> int:
-    """Import the estimator and read every truth of ``refs`` into this process (once per worker).
+#: glibc ``mallopt`` parameters and the values :func:`tune_process` gives them. [bytes]
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD = 32 << 20
+_TUNED = {"done": False}
 
-    Run on every worker before the first task (``Client.run``), so that the first tasks do
-    not pay the imports and truth reads one after the other; returns the process id.
+
+def tune_process() -> bool:
+    """Make this process's allocator keep the estimator's arrays (once; True if it did).
+
+    A dask nanny starts its worker with ``MALLOC_TRIM_THRESHOLD_=65536``, and a fixed trim
+    threshold also freezes glibc's mmap threshold at 128 kB: every covariance-sized array
+    (181 x 20 x 20 doubles = 580 kB) of every iteration is then a fresh ``mmap`` and its
+    page faults -- measured +35 % per estimate (40 -> 55 ms, example 1). Raising both
+    thresholds lets such arrays come from the heap, as in a plain process. Only the malloc
+    thresholds change; on a non-glibc system this does nothing.
     """
+    if _TUNED["done"]:
+        return False
+    _TUNED["done"] = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) and libc.mallopt(_M_TRIM_THRESHOLD, 2 * MMAP_THRESHOLD)
+        return bool(ok)
+    except (OSError, AttributeError):  # not glibc
+        return False
+
+
+def warm_up(refs, probe=None) -> int:
+    """Prepare a worker process: allocator, imports, truths, and one estimate (discarded).
+
+    Run on every worker before the first task (``Client.run``), so that the compute phase
+    does not pay the imports, truth reads and first-call costs (lazy imports, caches) one
+    worker after the other; returns the process id.
+
+    Parameters
+    ----------
+    refs : list of TruthRef
+    probe : TaskSpec, optional
+        A task run once and thrown away (one seed of the first point).
+    """
+    tune_process()
     import testbed.estimation.api  # noqa: F401  (heavy import, done once here)
+    import testbed.sensors  # noqa: F401
 
     for ref in refs:
         load_truth(ref)
+    if probe is not None:
+        run_task(probe)
     return os.getpid()
 
 
@@ -207,13 +247,19 @@ def _one_estimate(meas, truth, example, method, quantities):
 
     t0 = time.perf_counter()
     try:
-        res = estimate(meas, example=example, method=method)
+        # lean: the scorer reads values and the constants' sigmas only, so the per-instant
+        # sigmas (the smoothed covariance of every instant) and residuals are not built
+        res = estimate(meas, example=example, method=method, lean=True)
     except Exception as exc:  # a failed estimate is a result of the study, not a crash of it
-        return {}, {}, STATUS_ERROR, 0, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}"
+        return {}, {}, STATUS_ERROR, 0, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}", 0.0
     values, units = ({}, {}) if res.dataset is None else score_estimate(res.dataset, meas, truth, quantities)
     status = STATUS_CONVERGED if res.success else STATUS_NOT_CONVERGED
     iters = res.iterations if isinstance(res.iterations, int) else int(np.max(res.iterations))
-    return values, units, status, iters, float(res.wall_time_s or time.perf_counter() - t0), str(res.message)
+    solve = res.extra.get("solve_time_s")
+    if solve is None:  # a multi-run record: its runs' solves
+        solve = sum(r.extra.get("solve_time_s", 0.0) for r in res.extra.get("results", []))
+    return (values, units, status, iters, float(res.wall_time_s or time.perf_counter() - t0), str(res.message),
+            float(solve))
 
 
 def run_task(spec: TaskSpec) -> dict:
@@ -223,15 +269,19 @@ def run_task(spec: TaskSpec) -> dict:
     -------
     dict
         ``{"point_key", "pid", "methods": {method: {"seed": [...], "status": [...],
-        "iterations": [...], "wall_time_s": [...], "message": [...], "values": {name:
-        [...]}, "units": {name: unit}}}}``, lists over ``spec.seeds``; a value an estimate
-        did not produce is NaN.
+        "iterations": [...], "wall_time_s": [...], "message": [...], "solve_time_s": [...],
+        "values": {name: [...]}, "units": {name: unit}}}, "busy_s": task wall time, "cpu_s":
+        CPU time of the task's thread}``, lists
+        over ``spec.seeds``; a value an estimate did not produce is NaN. ``solve_time_s`` is
+        the method's own part of ``wall_time_s`` (for the throughput bench, not stored).
     """
     from testbed.sensors import sense
 
+    t0, c0 = time.perf_counter(), time.thread_time()
+    tune_process()
     truth = load_truth(spec.truth)
     out = {m: {"seed": [], "status": [], "iterations": [], "wall_time_s": [], "message": [],
-               "rows": [], "units": {}} for m in spec.methods}
+               "solve_time_s": [], "rows": [], "units": {}} for m in spec.methods}
     for seed in spec.seeds:
         try:
             meas = sense(truth, spec.suite, seed=int(seed), truth_source=spec.truth.label)
@@ -239,20 +289,22 @@ def run_task(spec: TaskSpec) -> dict:
             meas, failure = None, f"sensing failed: {type(exc).__name__}: {exc}"
         for m in spec.methods:
             if meas is None:
-                row = ({}, {}, STATUS_ERROR, 0, np.nan, failure)
+                row = ({}, {}, STATUS_ERROR, 0, np.nan, failure, 0.0)
             else:
                 row = _one_estimate(meas, truth, spec.example, m, spec.quantities)
             rec = out[m]
-            values, units, status, iters, wall, msg = row
+            values, units, status, iters, wall, msg, solve = row
             rec["seed"].append(int(seed))
             rec["status"].append(status)
             rec["iterations"].append(iters)
             rec["wall_time_s"].append(wall)
             rec["message"].append(msg)
+            rec["solve_time_s"].append(solve)
             rec["rows"].append(values)
             rec["units"].update(units)
     for rec in out.values():
         names = list(dict.fromkeys(k for row in rec["rows"] for k in row))
         rows = rec.pop("rows")
         rec["values"] = {k: [r.get(k, np.nan) for r in rows] for k in names}
-    return {"point_key": spec.point_key, "pid": os.getpid(), "methods": out}
+    return {"point_key": spec.point_key, "pid": os.getpid(), "methods": out, "busy_s": time.perf_counter() - t0,
+            "cpu_s": time.thread_time() - c0}
