@@ -27,8 +27,9 @@ from .tasks import TaskSpec, resolve_truth, run_task, warm_up
 __all__ = ["SweepOutcome", "plan", "pending_tasks", "run_sweep", "open_client", "available_methods",
            "MAX_SEEDS_PER_TASK", "LOCAL_CLUSTER_CONFIG"]
 
-#: Upper bound of the automatic batch: a worker that dies loses at most this many seeds.
-MAX_SEEDS_PER_TASK = 10
+#: Upper bound of the automatic batch: a worker that dies loses at most this many seeds
+#: (~0.7 s of work for the default record).
+MAX_SEEDS_PER_TASK = 20
 
 
 @dataclass
@@ -126,31 +127,40 @@ def _contiguous_batches(seeds, size):
     return runs
 
 
-def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_task: int):
+def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_task: int, *, taper: int = 0):
     """Tasks for every (point, method, seed) no chunk holds; methods of a point share a task
-    when they miss the same seeds (the measurements are then sensed once for both)."""
-    tasks = []
+    when they miss the same seeds (the measurements are then sensed once for both).
+
+    Each task holds consecutive seeds of one point, at most ``seeds_per_task`` of them. With
+    ``taper`` (the number of workers), the last tasks get smaller: no task is more than
+    ``1 / (2 taper)`` of the estimates not yet handed out, so that the workers run out of
+    work together instead of one finishing a full batch while the others idle (the tail of
+    a short sweep: ~5 % of it on 2 workers with 20 equal tasks).
+    """
     wanted = study.seed_values
+    groups = []
     for p in points:
         missing = {m: tuple(s for s in wanted if s not in done.get((p.key, m), ())) for m in methods}
-        groups: dict = {}
+        by_seeds: dict = {}
         for m, seeds in missing.items():
             if seeds:
-                groups.setdefault(seeds, []).append(m)
-        for seeds, ms in groups.items():
-            for batch in _contiguous_batches(seeds, seeds_per_task):
+                by_seeds.setdefault(seeds, []).append(m)
+        groups += [(p, tuple(ms), seeds) for seeds, ms in by_seeds.items()]
+    left = sum(len(seeds) * len(ms) for _, ms, seeds in groups)  # estimates not handed out yet
+    tasks = []
+    for p, ms, seeds in groups:
+        for run in _contiguous_batches(seeds, len(seeds)):  # runs of consecutive seeds
+            i = 0
+            while i < len(run):
+                size = seeds_per_task
+                if taper:
+                    size = max(1, min(size, math.ceil(left / (2 * taper * len(ms)))))
+                batch = tuple(run[i:i + size])
                 tasks.append(TaskSpec(point_key=p.key, truth=truths[p.maneuver], suite=p.suite,
-                                      example=p.example, methods=tuple(ms), seeds=tuple(batch),
-                                      quantities=study.quantities))
+                                      example=p.example, methods=ms, seeds=batch, quantities=study.quantities))
+                left -= len(batch) * len(ms)
+                i += len(batch)
     return tasks
-
-
-def _probe(spec: TaskSpec) -> TaskSpec:
-    """The first seed of ``spec`` alone: the warm-up estimate (its result is thrown away;
-    the task computes that seed again)."""
-    from dataclasses import replace
-
-    return replace(spec, seeds=(spec.seeds[0],))
 
 
 def tasks_needed(study, points, truths, done, methods) -> bool:
@@ -161,20 +171,42 @@ def tasks_needed(study, points, truths, done, methods) -> bool:
 
 def _auto_batch(study: Study, n_points: int, n_workers: int) -> int:
     # Enough tasks for ~8 per worker (load balance, little lost on a worker's death), each
-    # as large as that allows: per-task overhead (~ms of scheduling, one truth lookup, one
-    # pickled suite) is then negligible against ~0.1-1 s per estimate.
+    # as large as that allows: per-task overhead (a scheduler round trip, one chunk written
+    # by the client: ~10-25 ms of the client's CPU, which on a small machine is the
+    # workers' CPU) is then small against ~35 ms per estimate; the tail is tapered
+    # (pending_tasks).
     per = math.ceil(n_points * study.seeds / max(1, 8 * n_workers))
     return max(1, min(study.seeds, MAX_SEEDS_PER_TASK, per))
 
 
-#: Dask settings of the embedded cluster. The worker's statistical profiler samples the
-#: running task's stack every 10 ms, under the GIL the task needs (measured: 28 -> 32
-#: estimates/s on 2 workers without it); the nanny's ``MALLOC_TRIM_THRESHOLD_`` slows every
-#: estimate by a third (:func:`~.tasks.tune_process`, which undoes it on any worker) and is
-#: also written into this process's environment, so it is not set at all here.
+def _probe(spec: TaskSpec) -> TaskSpec:
+    """The first seed of ``spec`` alone: the warm-up estimate (its result is thrown away;
+    the task computes that seed again)."""
+    from dataclasses import replace
+
+    return replace(spec, seeds=(spec.seeds[0],))
+
+
+#: Dask settings of the embedded cluster, each measured on the 2-core machine.
+#:
+#: * The worker's statistical profiler samples the running task's stack every 10 ms, under
+#:   the GIL the task needs (28 -> 32 estimates/s on 2 workers without it).
+#: * The nanny's ``MALLOC_TRIM_THRESHOLD_`` slows every estimate by a third
+#:   (:func:`~.tasks.tune_process`, which undoes it on any worker) and is also written into
+#:   this process's environment, so it is not set at all here.
+#: * Periodic housekeeping nobody reads here -- the event-loop latency probe (every 20 ms),
+#:   the system monitor, the workers' memory monitor (every 100 ms), the cluster repr, the
+#:   active memory manager -- cost an idle cluster of 2 workers 65-80 ms of CPU per second
+#:   (3-4 % of the machine, taken from the workers); 13 ms/s with these intervals.
+#:   Work stealing stays on: it rebalances when there are fewer tasks than would be queued.
 LOCAL_CLUSTER_CONFIG = {
     "distributed.worker.profile.enabled": False,
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.deploy.cluster-repr-interval": "10s",
+    "distributed.scheduler.active-memory-manager.start": False,
 }
 
 #: How long closing the client and the local cluster may take. [s]
@@ -272,8 +304,10 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
                 client = own_client
         if client is not None:
             outcome.workers = len(client.scheduler_info().get("workers", {}))
-        batch = seeds_per_task or study.seeds_per_task or _auto_batch(study, len(points), max(1, outcome.workers))
-        tasks = pending_tasks(study, points, truths, done, methods, batch) if methods else []
+        fixed = seeds_per_task or study.seeds_per_task  # a size asked for is kept for every task
+        batch = fixed or _auto_batch(study, len(points), max(1, outcome.workers))
+        tasks = (pending_tasks(study, points, truths, done, methods, batch,
+                               taper=0 if fixed else max(1, outcome.workers)) if methods else [])
         if client is not None and tasks:
             # imports, truth reads and one throwaway estimate on every worker at once,
             # outside the compute phase
