@@ -14,10 +14,10 @@ import xarray as xr
 from testbed.config import ConfigError
 from testbed.sensors import load_suite
 from testbed.study import store
-from testbed.study.engine import _contiguous_batches, pending_tasks
+from testbed.study.engine import _auto_batch, _contiguous_batches, pending_tasks
 from testbed.study.report import is_sweep, sensitivity_rows, sensitivity_table
 from testbed.study.spec import apply_settings, expand, load_study, parse_study
-from testbed.study.tasks import TruthRef, score_estimate
+from testbed.study.tasks import TruthRef, score_estimate, tune_process
 from testbed.synthetic import kinematic_truth
 from testbed.units import KNOT
 
@@ -157,6 +157,55 @@ def test_contiguous_batches_and_pending():
     assert not any(t.point_key == pts[0].key for t in tasks)
     assert [t.seeds for t in tasks if t.point_key == pts[1].key] == [(0,), (2,)]
     assert sum(len(t.seeds) for t in tasks) == 3 * len(pts) - 3 - 1
+
+
+def test_tapered_batches_cover_every_seed_once():
+    s = study(STUDY.replace("seeds = 3", "seeds = 40"))
+    pts = points(s)[:2]
+    truths = {"rising_turn_180": TruthRef("rising_turn_180", "file", "truthkey", "/nonexistent")}
+    done = {(pts[1].key, "smack"): {5}}
+    size = _auto_batch(s, len(pts), 2)
+    tasks = pending_tasks(s, pts, truths, done, ["smack"], size, taper=2)
+    for p in pts:
+        got = sorted(x for t in tasks if t.point_key == p.key for x in t.seeds)
+        assert got == sorted(set(range(40)) - done.get((p.key, "smack"), set()))
+    for t in tasks:  # consecutive seeds, never more than asked
+        assert list(t.seeds) == list(range(t.seeds[0], t.seeds[0] + len(t.seeds))) and len(t.seeds) <= size
+    sizes = [len(t.seeds) for t in tasks]
+    assert sizes[0] == size and sizes[-1] == 1  # full batches first, the tail shrinks
+    untapered = pending_tasks(s, pts, truths, done, ["smack"], size)
+    assert max(len(t.seeds) for t in untapered) == size and len(untapered) < len(tasks)
+
+
+def test_tune_process_runs_once():
+    tune_process()
+    assert tune_process() is False  # already done: never touched twice
+
+
+@pytest.mark.parametrize("example", [1, 2])
+def test_lean_estimate_scores_like_the_full_one(example):
+    """The sweep's lean output (no per-instant sigmas, the constants' sigma from one
+    backward pass) scores exactly like the full estimate file."""
+    from testbed.estimation.api import estimate
+    from testbed.metrics import TABLE2_ROWS
+    from testbed.sensors import sense
+
+    truth = kinematic_truth(duration=180.0, rate=10.0)
+    meas = sense(truth, load_suite(f"example{example}"), seed=3)
+    full = estimate(meas, example=example)
+    lean = estimate(meas, example=example, lean=True)
+    assert lean.success == full.success and lean.message == full.message
+    assert set(lean.dataset.data_vars) < set(full.dataset.data_vars)
+    assert not any(str(v).startswith("residual_") or (str(v).endswith("_sigma") and lean.dataset[v].ndim)
+                   for v in lean.dataset.data_vars)
+    a, ua = score_estimate(full.dataset, meas, truth, TABLE2_ROWS[example])
+    b, ub = score_estimate(lean.dataset, meas, truth, TABLE2_ROWS[example])
+    assert a.keys() == b.keys() and ua == ub
+    if example == 2:  # estimated constants: their sigmas come the other way, same numbers
+        assert {"alpha_bias_sigma", "beta_bias_sigma", "tas_scale_factor_sigma"} <= a.keys()
+    for k in a:
+        assert b[k] == pytest.approx(a[k], rel=1e-10, abs=1e-300), k
+    assert 0 < lean.extra["solve_time_s"] <= lean.wall_time_s
 
 
 def test_chunk_names_round_trip():

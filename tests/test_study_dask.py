@@ -154,8 +154,9 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
     cache = tmp_path / "cache"
     first_key = _first_key(study, cache)  # flies the truth here, so the subprocess only reads it
     log = open(tmp_path / "sweep.log", "w")
-    proc = subprocess.Popen([PY, "-m", "testbed.study.cli", str(tmp_path / "small.toml"), "-o", str(sweep),
-                             "--workers", "1", "--cache-dir", str(cache), "--no-progress"],
+    # -X faulthandler: should it hang, SIGABRT makes it print every thread's stack to the log
+    proc = subprocess.Popen([PY, "-X", "faulthandler", "-m", "testbed.study.cli", str(tmp_path / "small.toml"),
+                             "-o", str(sweep), "--workers", "1", "--cache-dir", str(cache), "--no-progress"],
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
@@ -164,7 +165,12 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
             assert proc.poll() is None, (tmp_path / "sweep.log").read_text()
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)  # Ctrl-C
-        rc = proc.wait(timeout=300)  # stopping a local cluster after Ctrl-C took up to 130 s on a loaded machine
+        try:
+            rc = proc.wait(timeout=300)  # stopping a local cluster after Ctrl-C took up to 130 s on a loaded machine
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            time.sleep(5)
+            pytest.fail("no exit 300 s after Ctrl-C; its threads:\n" + (tmp_path / "sweep.log").read_text()[-20000:])
     finally:
         _kill(proc)
         log.close()

@@ -387,8 +387,8 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
             if on_chunk is not None:
                 on_chunk(outcome, client)
     except BaseException:
-        for fut in futures:
-            fut.cancel()
+        if futures:  # one request for all (a closed client's tasks would be released anyway)
+            client.cancel(list(futures))
         raise
     finally:
         outcome.wall_time_s = time.perf_counter() - t0
