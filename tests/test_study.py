@@ -177,6 +177,26 @@ def test_tapered_batches_cover_every_seed_once():
     assert max(len(t.seeds) for t in untapered) == size and len(untapered) < len(tasks)
 
 
+def test_ctrl_c_during_a_chunk_write_arrives_after_it(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    s = study()
+    p = points(s)[0]
+    ds = store.chunk_dataset(_fake_record([0, 1], 1.0), p, "smack", "t")
+    real = store.write_netcdf_atomic
+
+    def interrupted_write(ds, path):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C in the middle of the write
+        return real(ds, path)
+
+    monkeypatch.setattr(store, "write_netcdf_atomic", interrupted_write)
+    with pytest.raises(KeyboardInterrupt):
+        store.write_chunk(tmp_path, ds)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert store.scan_done(tmp_path)[(p.key, "smack")] == {0, 1}  # the chunk was finished first
+
+
 def test_tune_process_runs_once():
     tune_process()
     assert tune_process() is False  # already done: never touched twice

@@ -134,8 +134,8 @@ def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_t
     Each task holds consecutive seeds of one point, at most ``seeds_per_task`` of them. With
     ``taper`` (the number of workers), the last tasks get smaller: no task is more than
     ``1 / (2 taper)`` of the estimates not yet handed out, so that the workers run out of
-    work together instead of one finishing a full batch while the others idle (the tail of
-    a short sweep: ~5 % of it on 2 workers with 20 equal tasks).
+    work together instead of one finishing a full batch while the others idle (up to one
+    task's time at the end, which in a short sweep is several per cent of it).
     """
     wanted = study.seed_values
     groups = []

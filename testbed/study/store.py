@@ -15,9 +15,13 @@ that still apply and ignores the others.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
+import os
 import re
+import signal
+import threading
 from collections import defaultdict
 from pathlib import Path
 
@@ -70,8 +74,34 @@ def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Datas
     return xr.Dataset(data, coords={"seed": seeds}, attrs=attrs)
 
 
+@contextlib.contextmanager
+def _ctrl_c_held():
+    """Hold a Ctrl-C (SIGINT) that arrives in the block until the block is done.
+
+    A KeyboardInterrupt raised inside xarray's NetCDF writer can leave one of its file locks
+    taken, and the writer's own clean-up then waits for that lock forever (seen: a sweep
+    interrupted mid-chunk hung after Ctrl-C). Deferred to the end of the write, the
+    interrupt arrives between chunks, where the engine handles it. Main thread only (the
+    only one Python delivers signals to); elsewhere the block just runs.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if got:  # deliver it now, the way the handler in place would have
+            if callable(old):
+                old(signal.SIGINT, None)
+            elif old == signal.SIG_DFL:
+                os.kill(os.getpid(), signal.SIGINT)
+
+
 def _write(ds: xr.Dataset, path: Path) -> Path:
-    """``write_netcdf_atomic`` with process-local file locks.
+    """``write_netcdf_atomic`` with process-local file locks, not interrupted by Ctrl-C.
 
     While a dask.distributed client is current, xarray guards every variable it writes with
     a *distributed* lock: a round trip to the scheduler per variable. Measured: 190 ms per
@@ -80,7 +110,7 @@ def _write(ds: xr.Dataset, path: Path) -> Path:
     """
     import dask
 
-    with dask.config.set(scheduler="synchronous"):
+    with _ctrl_c_held(), dask.config.set(scheduler="synchronous"):
         return write_netcdf_atomic(ds, path)
 
 
