@@ -190,14 +190,14 @@ def _probe(spec: TaskSpec) -> TaskSpec:
 #: Dask settings of the embedded cluster, each measured on the 2-core machine.
 #:
 #: * The worker's statistical profiler samples the running task's stack every 10 ms, under
-#:   the GIL the task needs (28 -> 32 estimates/s on 2 workers without it).
+#:   the GIL the task needs (one run each: 28 -> 32 estimates/s on 2 workers without it).
 #: * The nanny's ``MALLOC_TRIM_THRESHOLD_`` slows every estimate by a third
 #:   (:func:`~.tasks.tune_process`, which undoes it on any worker) and is also written into
 #:   this process's environment, so it is not set at all here.
 #: * Periodic housekeeping nobody reads here -- the event-loop latency probe (every 20 ms),
 #:   the system monitor, the workers' memory monitor (every 100 ms), the cluster repr, the
 #:   active memory manager -- cost an idle cluster of 2 workers 65-80 ms of CPU per second
-#:   (3-4 % of the machine, taken from the workers); 13 ms/s with these intervals.
+#:   (3-4 % of the machine, taken from the workers); ~15 ms/s with these intervals.
 #:   Work stealing stays on: it rebalances when there are fewer tasks than would be queued.
 LOCAL_CLUSTER_CONFIG = {
     "distributed.worker.profile.enabled": False,

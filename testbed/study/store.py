@@ -104,9 +104,10 @@ def _write(ds: xr.Dataset, path: Path) -> Path:
     """``write_netcdf_atomic`` with process-local file locks, not interrupted by Ctrl-C.
 
     While a dask.distributed client is current, xarray guards every variable it writes with
-    a *distributed* lock: a round trip to the scheduler per variable. Measured: 190 ms per
-    chunk instead of 8 ms, and the client's and scheduler's CPU taken from the workers on a
-    2-core machine. Only this process writes these files, so a local lock is enough.
+    a *distributed* lock: a round trip to the scheduler per variable. Measured in a profiled
+    sweep: 190 ms per chunk instead of 45 ms, and 10-14 instead of 4-5 ms of the client's
+    CPU per estimate, taken from the workers on a 2-core machine. Only this process writes
+    these files, so a local lock is enough.
     """
     import dask
 
