@@ -16,16 +16,20 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from testbed.config import ConfigError
 
 from . import store
 from .spec import Study, expand, maneuver_label
 from .tasks import TaskSpec, resolve_truth, run_task, warm_up
 
-__all__ = ["SweepOutcome", "plan", "pending_tasks", "run_sweep", "available_methods", "MAX_SEEDS_PER_TASK"]
+__all__ = ["SweepOutcome", "plan", "pending_tasks", "run_sweep", "open_client", "available_methods",
+           "MAX_SEEDS_PER_TASK", "LOCAL_CLUSTER_CONFIG"]
 
-#: Upper bound of the automatic batch: a worker that dies loses at most this many seeds.
-MAX_SEEDS_PER_TASK = 10
+#: Upper bound of the automatic batch: a worker that dies loses at most this many seeds
+#: (~0.7 s of work for the default record).
+MAX_SEEDS_PER_TASK = 20
 
 
 @dataclass
@@ -53,6 +57,13 @@ class SweepOutcome:
         Methods of the study this testbed does not have (left as status -2).
     worker_pids : set of int
         Processes that computed this run's chunks.
+    busy_time_s, busy_cpu_s, estimator_time_s, smoother_time_s : float
+        Summed over this run's tasks: the workers' wall time inside tasks (sensing,
+        estimating, scoring) and the CPU time those tasks got (less than the wall time when
+        other processes take the cores), wall time inside
+        :func:`~testbed.estimation.api.estimate`, and inside the method's own iteration
+        (``solve``). With ``workers x wall_time_s`` they tell where the compute phase went
+        (``bench/bench_sweep.py``).
     """
 
     out_dir: Path
@@ -66,6 +77,10 @@ class SweepOutcome:
     workers: int = 0
     missing_methods: tuple = ()
     worker_pids: set = field(default_factory=set)
+    busy_time_s: float = 0.0
+    busy_cpu_s: float = 0.0
+    estimator_time_s: float = 0.0
+    smoother_time_s: float = 0.0
 
     @property
     def estimates_per_s(self) -> float:
@@ -112,22 +127,39 @@ def _contiguous_batches(seeds, size):
     return runs
 
 
-def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_task: int):
+def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_task: int, *, taper: int = 0):
     """Tasks for every (point, method, seed) no chunk holds; methods of a point share a task
-    when they miss the same seeds (the measurements are then sensed once for both)."""
-    tasks = []
+    when they miss the same seeds (the measurements are then sensed once for both).
+
+    Each task holds consecutive seeds of one point, at most ``seeds_per_task`` of them. With
+    ``taper`` (the number of workers), the last tasks get smaller: no task is more than
+    ``1 / (2 taper)`` of the estimates not yet handed out, so that the workers run out of
+    work together instead of one finishing a full batch while the others idle (up to one
+    task's time at the end, which in a short sweep is several per cent of it).
+    """
     wanted = study.seed_values
+    groups = []
     for p in points:
         missing = {m: tuple(s for s in wanted if s not in done.get((p.key, m), ())) for m in methods}
-        groups: dict = {}
+        by_seeds: dict = {}
         for m, seeds in missing.items():
             if seeds:
-                groups.setdefault(seeds, []).append(m)
-        for seeds, ms in groups.items():
-            for batch in _contiguous_batches(seeds, seeds_per_task):
+                by_seeds.setdefault(seeds, []).append(m)
+        groups += [(p, tuple(ms), seeds) for seeds, ms in by_seeds.items()]
+    left = sum(len(seeds) * len(ms) for _, ms, seeds in groups)  # estimates not handed out yet
+    tasks = []
+    for p, ms, seeds in groups:
+        for run in _contiguous_batches(seeds, len(seeds)):  # runs of consecutive seeds
+            i = 0
+            while i < len(run):
+                size = seeds_per_task
+                if taper:
+                    size = max(1, min(size, math.ceil(left / (2 * taper * len(ms)))))
+                batch = tuple(run[i:i + size])
                 tasks.append(TaskSpec(point_key=p.key, truth=truths[p.maneuver], suite=p.suite,
-                                      example=p.example, methods=tuple(ms), seeds=tuple(batch),
-                                      quantities=study.quantities))
+                                      example=p.example, methods=ms, seeds=batch, quantities=study.quantities))
+                left -= len(batch) * len(ms)
+                i += len(batch)
     return tasks
 
 
@@ -139,25 +171,63 @@ def tasks_needed(study, points, truths, done, methods) -> bool:
 
 def _auto_batch(study: Study, n_points: int, n_workers: int) -> int:
     # Enough tasks for ~8 per worker (load balance, little lost on a worker's death), each
-    # as large as that allows: per-task overhead (~ms of scheduling, one truth lookup, one
-    # pickled suite) is then negligible against ~0.1-1 s per estimate.
+    # as large as that allows: per-task overhead (a scheduler round trip, one chunk written
+    # by the client: ~10-25 ms of the client's CPU, which on a small machine is the
+    # workers' CPU) is then small against ~35 ms per estimate; the tail is tapered
+    # (pending_tasks).
     per = math.ceil(n_points * study.seeds / max(1, 8 * n_workers))
     return max(1, min(study.seeds, MAX_SEEDS_PER_TASK, per))
 
+
+def _probe(spec: TaskSpec) -> TaskSpec:
+    """The first seed of ``spec`` alone: the warm-up estimate (its result is thrown away;
+    the task computes that seed again)."""
+    from dataclasses import replace
+
+    return replace(spec, seeds=(spec.seeds[0],))
+
+
+#: Dask settings of the embedded cluster, each measured on the 2-core machine.
+#:
+#: * The worker's statistical profiler samples the running task's stack every 10 ms, under
+#:   the GIL the task needs (one run each: 28 -> 32 estimates/s on 2 workers without it).
+#: * The nanny's ``MALLOC_TRIM_THRESHOLD_`` slows every estimate by a third
+#:   (:func:`~.tasks.tune_process`, which undoes it on any worker) and is also written into
+#:   this process's environment, so it is not set at all here.
+#: * Periodic housekeeping nobody reads here -- the event-loop latency probe (every 20 ms),
+#:   the system monitor, the workers' memory monitor (every 100 ms), the cluster repr, the
+#:   active memory manager -- cost an idle cluster of 2 workers 65-80 ms of CPU per second
+#:   (3-4 % of the machine, taken from the workers); ~15 ms/s with these intervals.
+#:   Work stealing stays on: it rebalances when there are fewer tasks than would be queued.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.deploy.cluster-repr-interval": "10s",
+    "distributed.scheduler.active-memory-manager.start": False,
+}
 
 #: How long closing the client and the local cluster may take. [s]
 CLOSE_TIMEOUT_S = 10
 
 
-def _open_client(scheduler, n_workers):
+def open_client(scheduler=None, n_workers=None):
+    """(client, cluster or None): a client of the scheduler at ``scheduler``, else of a new
+    embedded local cluster of ``n_workers`` single-threaded worker processes (default: one
+    per core) with :data:`LOCAL_CLUSTER_CONFIG`. The caller closes both."""
     from distributed import Client, LocalCluster
 
     if scheduler:
         return Client(scheduler, timeout="30s"), None
+    import dask
+
     n = n_workers or max(1, min(os.cpu_count() or 1, 64))
     # One single-threaded process per core: the estimator is Python + small NumPy calls (GIL).
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR)
+    with dask.config.set(LOCAL_CLUSTER_CONFIG):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
@@ -230,15 +300,18 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     try:
         if client is None and methods:
             if tasks_needed(study, points, truths, done, methods):
-                own_client, cluster = _open_client(scheduler, n_workers)
+                own_client, cluster = open_client(scheduler, n_workers)
                 client = own_client
         if client is not None:
             outcome.workers = len(client.scheduler_info().get("workers", {}))
-            if tasks_needed(study, points, truths, done, methods):
-                # imports and truth reads on every worker at once, outside the compute phase
-                client.run(warm_up, list(truths.values()))
-        batch = seeds_per_task or study.seeds_per_task or _auto_batch(study, len(points), max(1, outcome.workers))
-        tasks = pending_tasks(study, points, truths, done, methods, batch) if methods else []
+        fixed = seeds_per_task or study.seeds_per_task  # a size asked for is kept for every task
+        batch = fixed or _auto_batch(study, len(points), max(1, outcome.workers))
+        tasks = (pending_tasks(study, points, truths, done, methods, batch,
+                               taper=0 if fixed else max(1, outcome.workers)) if methods else [])
+        if client is not None and tasks:
+            # imports, truth reads and one throwaway estimate on every worker at once,
+            # outside the compute phase
+            client.run(warm_up, list(truths.values()), _probe(tasks[0]))
         _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk, log, timeout)
     except KeyboardInterrupt:
         _finish(study, points, out_dir, outcome, missing_methods)
@@ -303,15 +376,19 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
                 rec = dict(rec, pid=res["pid"])
                 store.write_chunk(out_dir, store.chunk_dataset(rec, point, method, study.name))
                 outcome.estimates_computed += len(rec["seed"])
+                outcome.estimator_time_s += float(np.nansum(rec["wall_time_s"]))
+                outcome.smoother_time_s += float(np.nansum(rec.get("solve_time_s", [])))
                 if bar is not None:
                     bar.update(len(rec["seed"]))
             outcome.worker_pids.add(res["pid"])
+            outcome.busy_time_s += res.get("busy_s", 0.0)
+            outcome.busy_cpu_s += res.get("cpu_s", 0.0)
             outcome.wall_time_s = time.perf_counter() - t0
             if on_chunk is not None:
                 on_chunk(outcome, client)
     except BaseException:
-        for fut in futures:
-            fut.cancel()
+        if futures:  # one request for all (a closed client's tasks would be released anyway)
+            client.cancel(list(futures))
         raise
     finally:
         outcome.wall_time_s = time.perf_counter() - t0

@@ -15,9 +15,13 @@ that still apply and ignores the others.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
+import os
 import re
+import signal
+import threading
 from collections import defaultdict
 from pathlib import Path
 
@@ -70,12 +74,53 @@ def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Datas
     return xr.Dataset(data, coords={"seed": seeds}, attrs=attrs)
 
 
+@contextlib.contextmanager
+def _ctrl_c_held():
+    """Hold a Ctrl-C (SIGINT) that arrives in the block until the block is done.
+
+    A KeyboardInterrupt raised inside xarray's NetCDF writer can leave one of its file locks
+    taken, and the writer's own clean-up then waits for that lock forever (seen: a sweep
+    interrupted mid-chunk hung after Ctrl-C). Deferred to the end of the write, the
+    interrupt arrives between chunks, where the engine handles it. Main thread only (the
+    only one Python delivers signals to); elsewhere the block just runs.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if got:  # deliver it now, the way the handler in place would have
+            if callable(old):
+                old(signal.SIGINT, None)
+            elif old == signal.SIG_DFL:
+                os.kill(os.getpid(), signal.SIGINT)
+
+
+def _write(ds: xr.Dataset, path: Path) -> Path:
+    """``write_netcdf_atomic`` with process-local file locks, not interrupted by Ctrl-C.
+
+    While a dask.distributed client is current, xarray guards every variable it writes with
+    a *distributed* lock: a round trip to the scheduler per variable. Measured in a profiled
+    sweep: 190 ms per chunk instead of 45 ms, and 10-14 instead of 4-5 ms of the client's
+    CPU per estimate, taken from the workers on a 2-core machine. Only this process writes
+    these files, so a local lock is enough.
+    """
+    import dask
+
+    with _ctrl_c_held(), dask.config.set(scheduler="synchronous"):
+        return write_netcdf_atomic(ds, path)
+
+
 def write_chunk(out_dir: Path, ds: xr.Dataset) -> Path:
     """Write a chunk atomically into ``out_dir/chunks``; returns its path."""
     d = Path(out_dir) / CHUNK_DIR
     d.mkdir(parents=True, exist_ok=True)
     name = chunk_name(ds.attrs["point_key"], ds.attrs["method"], ds["seed"].values.tolist())
-    return write_netcdf_atomic(ds, d / name)
+    return _write(ds, d / name)
 
 
 def scan_done(out_dir: Path) -> dict:
@@ -208,4 +253,4 @@ def _long_name(name: str) -> str:
 
 def write_result(ds: xr.Dataset, out_dir: Path) -> Path:
     """Write the combined result atomically to ``out_dir/result.nc``."""
-    return write_netcdf_atomic(ds, Path(out_dir) / RESULT_NAME)
+    return _write(ds, Path(out_dir) / RESULT_NAME)
