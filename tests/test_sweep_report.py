@@ -76,7 +76,7 @@ def engine_sweep(tmp_path_factory):
     text = STUDY.format(truth=root / "truth.nc")
     study = parse_study(tomllib.loads(text), text=text, source=str(root / "tiny.toml"))
     with pytest.MonkeyPatch.context() as mp, open(root / "sweep.log", "w") as log, \
-            Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+            Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address="127.0.0.1:0") as client:
         mp.delitem(api.METHODS, "ekf-rts", raising=False)  # not available, whether or not it is registered
         out = run_sweep(study, root / "tiny", client=client, progress=False, log=log, timeout=120)
     assert out.estimates_done == TOTAL - NOT_RUN and out.missing_methods == ("ekf-rts",)

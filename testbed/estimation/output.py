@@ -61,12 +61,20 @@ def _first_covariance(problem, sol):
     :func:`~.smack.smoothed_covariance`, no inversion per instant) gives it; the same
     robust inversion keeps an undetermined direction at a huge variance, never 0.
     """
+    prof = getattr(sol, "heading_profile", None)
+    widen = prof.widen if prof is not None else None
     if getattr(sol, "d", None) is None:  # a method without a forcing history: the general way
         got = {}
-        smoothed_covariance(problem, sol.X, consumer=lambda k0, k1, P: got.setdefault("P", P[0]) if k0 == 0 else None)
+        smoothed_covariance(problem, sol.X, widen=widen,
+                            consumer=lambda k0, k1, P: got.setdefault("P", P[0]) if k0 == 0 else None)
         return got["P"]
-    M0 = backward_pass(problem, sol.X, sol.d)[0]
-    return _robust_inv(problem.P0_inv + M0)
+    back = getattr(sol, "backward_info", None)
+    # the solver's last backward filter when it kept one (one-chunk records), else a new pass
+    M0 = back[1][0] if back is not None else backward_pass(problem, sol.X, sol.d)[0]
+    P = _robust_inv(problem.P0_inv + M0)
+    if widen is not None and widen[1] > 0:
+        P = P + widen[1] * np.outer(widen[0][0], widen[0][0])   # the heading profile (profile.py)
+    return P
 
 
 def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covariance=None,

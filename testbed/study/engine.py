@@ -226,8 +226,10 @@ def open_client(scheduler=None, n_workers=None):
     n = n_workers or max(1, min(os.cpu_count() or 1, 64))
     # One single-threaded process per core: the estimator is Python + small NumPy calls (GIL).
     with dask.config.set(LOCAL_CLUSTER_CONFIG):
+        # dashboard on a free port: None means dask's default 8787, and a second cluster on the
+        # machine (another sweep, a notebook) then draws a "port in use" warning
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
