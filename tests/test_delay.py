@@ -114,13 +114,36 @@ def test_tas_delay_with_noise_is_within_three_sigma(flight):
     assert np.all(np.abs(z) < 3.0), z
 
 
-@pytest.mark.xfail(strict=True, reason="open: with noise the extrapolation h(Phi(-tau) x_k) over tau >> dt "
-                   "fits the noise through the free second derivatives (tau^2/2 a_ddot), so the iteration can "
-                   "run off to a spurious minimum (3 of 8 seeds: tau ~ 1.8 s); see docs/estimation.md")
 def test_alpha_delay_with_noise_does_not_run_off(turn):
-    res = estimate(_record(turn, "alpha", 0.2, step=10, noise_seed=2), _config("alpha").with_(max_iterations=200))
+    """With noise, the delayed channel re-indexed by whole samples (Problem.update_delay_shifts)
+    cannot fit the noise through the second derivatives: before, seeds 2, 4 and 8 of 8 ran
+    off to ~1.8 s (J' lower by ~190); now all 8 are within 1.3 sigma of 0.2 s (measured:
+    z = +0.06, +0.89, -0.36, +1.15, -0.39, +0.93, -1.26, +0.92)."""
+    for seed in (2, 4, 8):
+        res = estimate(_record(turn, "alpha", 0.2, step=10, noise_seed=seed), _config("alpha").with_(max_iterations=200))
+        assert res.success, res.message
+        e = res.dataset
+        assert abs(float(e.alpha_delay) - 0.2) < 3 * float(e.alpha_delay_sigma), (seed, float(e.alpha_delay))
+
+
+@pytest.mark.parametrize("tau", [1.5, -1.5, 3.2])
+def test_delay_of_several_samples_is_recovered(turn, tau):
+    """Noiseless delays of 3 to 6 sample intervals (0.5 s): the channel is re-indexed by
+    round(tau / dt) samples and the rest is a sub-step extrapolation, so the estimate is as
+    good as for a short delay (measured: 1.503, -1.497, 3.222 s; 1-sigma 0.07-0.09 s). The
+    tolerance is the short-delay one (0.03 s, the discretization's +0.4 tau_sub^2 bias and
+    the truth's sampling). The residuals stay on the sample times: the |m| samples whose
+    delayed instant lies outside the record carry none."""
+    res = estimate(_record(turn, "alpha", tau, step=10), _config("alpha").with_(max_iterations=200))
+    assert res.success, res.message
     e = res.dataset
-    assert abs(float(e.alpha_delay) - 0.2) < 3 * float(e.alpha_delay_sigma), float(e.alpha_delay)
+    assert float(e.alpha_delay) == pytest.approx(tau, abs=0.03)
+    m = res.problem.delay_shift("alpha")
+    assert m == round(tau / 0.5)
+    r = e["residual_alpha"].values
+    missing = np.flatnonzero(np.isnan(r))
+    expect = np.arange(m) if m > 0 else np.arange(len(r) + m, len(r))
+    np.testing.assert_array_equal(missing, expect)
 
 
 def test_delayed_channel_sees_the_known_wind_at_t_minus_tau(turn):

@@ -141,7 +141,10 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         e = problem.z[:, j] - y[:, j]
         if CHANNELS[c] == "angle":
             e = frames.wrap_angle(e)
-        data[f"residual_{c}"] = (("time",), np.where(problem.mask[:, j], e, np.nan),
+        e = np.where(problem.mask[:, j], e, np.nan)
+        if hasattr(problem, "on_sample_times"):
+            e = problem.on_sample_times(j, e)       # a re-indexed delayed channel: back on its times
+        data[f"residual_{c}"] = (("time",), e,
                                  {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
                                   "sigma": float(problem.sigma[j])})
     return _with_cost(data, coords, problem, sol, method, attitude, extra_attrs)

@@ -159,6 +159,13 @@ class Problem:
             self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
                                  for kind in ("bias", "scale_factor", "delay"))
         self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        # Delayed channels are re-indexed by whole samples (update_delay_shifts): z's column
+        # of such a channel holds at row i the sample taken at t_{i+m}. Uniform sampling only.
+        self._z_raw = self.z.copy()
+        self._shift = {c: 0 for c in self.channels}
+        dts = self.dts
+        self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
+                            else None)
 
     # -- sizes ----------------------------------------------------------------------------
     @property
@@ -181,6 +188,66 @@ class Problem:
     def kinematics(self, X, sl=slice(None), partials=True):
         wi = None if self.wind_input is None else self.wind_input[sl]
         return EulerKinematics(X, self.names, wind_input=wi, partials=partials)
+
+    def update_delay_shifts(self, X, hysteresis=0.1) -> bool:
+        """Re-index each delayed channel by whole samples at the delays ``X[0, delay]``.
+
+        A delayed sample ``z(t_k) = y(t_k - tau)`` is modelled from the state of the sample
+        nearest ``t_k - tau``, ``t_j = t_k - m dt`` with ``m = round(tau / dt)``:
+        ``h(Phi(m dt - tau) x_j)``, an extrapolation of at most about half a step, instead
+        of ``h(Phi(-tau) x_k)``, which for ``tau`` of several steps weights the second
+        derivatives by ``tau^2 / 2`` and lets the channel fit noise through them. The
+        channel's column of ``z`` then holds at row ``j`` the sample of ``t_{j+m}`` (NaN
+        where none); ``m`` changes only once ``|tau / dt - m| > 1/2 + hysteresis`` (no
+        flip-flop at a half step). Uniform sampling only (else ``m = 0``).
+
+        Returns
+        -------
+        bool
+            Whether a shift changed (``cost`` then differs at the same ``(x0, d)``).
+        """
+        if self._dt_uniform is None:
+            return False
+        changed = False
+        N = self.N
+        for j, c in enumerate(self.channels):
+            idl = self._par[c][2]
+            if idl is None:
+                continue
+            r = float(X[0, idl]) / self._dt_uniform
+            m = self._shift[c]
+            if abs(r - m) <= 0.5 + hysteresis:
+                continue
+            m = int(np.clip(np.round(r), -(N - 2), N - 2))
+            col = np.full(N, np.nan)
+            src = self._z_raw[:, j]
+            if m >= 0:
+                col[:N - m] = src[m:]
+            else:
+                col[-m:] = src[:N + m]
+            self.z[:, j] = col
+            self._shift[c] = m
+            changed = True
+        if changed:
+            self.mask = np.isfinite(self.z)
+        return changed
+
+    def delay_shift(self, channel) -> int:
+        """Samples by which a delayed channel is re-indexed (:meth:`update_delay_shifts`)."""
+        return self._shift[channel]
+
+    def on_sample_times(self, j, col):
+        """A per-row series of channel ``j`` (e.g. its residual) back on the times of its
+        samples (undoes the channel's re-indexing; NaN where no row maps)."""
+        m = self._shift[self.channels[j]]
+        if m == 0:
+            return col
+        out = np.full(self.N, np.nan)
+        if m > 0:
+            out[m:] = col[:self.N - m]
+        else:
+            out[:self.N + m] = col[-m:]
+        return out
 
     def predict(self, X, sl=slice(None), jacobian=False):
         """Model of every fitted channel over the block ``sl`` of an (N, n) state history.
@@ -210,14 +277,16 @@ class Problem:
             ib, isc, idl = self._par[c]
             wdot = None
             if idl is not None:
+                # row i holds the sample of t_{i+m} = t_i + m dt: the model is h(Phi(m dt - tau) x_i)
                 tau = float(Xs[0, idl])
-                Pm = self.model.transition(-tau)
+                offset = (self._shift[c] * self._dt_uniform if self._shift[c] else 0.0) - tau
+                Pm = self.model.transition(offset)
                 Xd = Xs @ Pm.T
                 if self.wind_input is None:
                     k = self.kinematics(Xd, sl, partials=jacobian)
                 else:
                     # a known wind is a function of time: the delayed channel sees it at t - tau
-                    wi, wdot = self.wind_input_at(self.t[sl] - tau)
+                    wi, wdot = self.wind_input_at(self.t[sl] + offset)
                     k = EulerKinematics(Xd, self.names, wind_input=wi, partials=jacobian, input_partials=True)
             else:
                 k = base
@@ -231,7 +300,7 @@ class Problem:
                     if st in idx:
                         row[:, idx[st]] = d
                 if idl is not None:
-                    dtau = -np.einsum("ni,ni->n", row, Xd @ self.model.F.T)  # d/dtau of h(Phi(-tau) x)
+                    dtau = -np.einsum("ni,ni->n", row, Xd @ self.model.F.T)  # d/dtau of h(Phi(m dt - tau) x)
                     if wdot is not None:  # ... and of h(., w(t - tau)): the known wind's rate
                         for i, w in enumerate(WIND_STATES):
                             if w in qv.jac:

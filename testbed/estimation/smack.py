@@ -384,6 +384,10 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
                 message = msg
                 it -= 1
                 break
+        if getattr(problem, "update_delay_shifts", None) is not None and problem.update_delay_shifts(X):
+            # a delayed channel was re-indexed by whole samples (Problem.update_delay_shifts):
+            # the same (x0, d) has a slightly different J'; the iteration goes on from it
+            J = problem.cost(x0, d)
         if forcing:
             disc, inv = _intervals(problem)
             M0, a0, ck, first = _backward_checkpoints(problem, X, d, disc, inv)
@@ -438,6 +442,9 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         X = problem.propagate(x0, d)
         hist.append(J)
         if fall <= rel_tol * max(J, 1e-300):
+            if getattr(problem, "update_delay_shifts", None) is not None and problem.update_delay_shifts(X):
+                J = problem.cost(x0, d)      # converged under the old indexing: go on under the new
+                continue
             converged = True
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
             break
