@@ -464,6 +464,10 @@ class Problem:
         v = self.weighted_residuals(x0, d)
         return 0.5 * float(v @ v)
 
+    def cost_at(self, X, x0, d) -> float:
+        """J' of ``(x0, d)`` whose state history ``X = propagate(x0, d)`` is already known."""
+        return float(sum(self.cost_terms(X, x0, d).values()))
+
     def cost_terms(self, X, x0, d) -> dict:
         """The three terms of J' at a state history (already propagated)."""
         r = self.residuals(X)

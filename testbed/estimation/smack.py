@@ -408,11 +408,13 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         while lam >= 2.0 ** -20:
             x0n = x0 + lam * dx0
             dn = d + lam * dd
+            Xn = problem.propagate(x0n, dn)
             if bend:
-                # curvilinear line search along the heading valley (Problem.retract)
-                Xr = problem.retract(X, problem.propagate(x0n, dn))
-                x0n, dn = Xr[0].copy(), problem.forcing_of(Xr)
-            Jn = problem.cost(x0n, dn)
+                # curvilinear line search along the heading valley (Problem.retract); the bent
+                # history is the propagation of its own (x0, d) (to rounding): J' on it directly
+                Xn = problem.retract(X, Xn)
+                x0n, dn = Xn[0].copy(), problem.forcing_of(Xn)
+            Jn = problem.cost_at(Xn, x0n, dn)
             if np.isfinite(Jn) and Jn <= J:
                 accepted = True
                 break
@@ -424,10 +426,10 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
                 x0t, dt_ = x0 + 2.0 * lam * dx0, d + 2.0 * lam * dd
                 Xr = problem.retract(X, problem.propagate(x0t, dt_))
                 x0t, dt_ = Xr[0].copy(), problem.forcing_of(Xr)
-                Jt = problem.cost(x0t, dt_)
+                Jt = problem.cost_at(Xr, x0t, dt_)
                 if not (np.isfinite(Jt) and Jt < Jn):
                     break
-                lam, x0n, dn, Jn = 2.0 * lam, x0t, dt_, Jt
+                lam, x0n, dn, Jn, Xn = 2.0 * lam, x0t, dt_, Jt, Xr
         if not accepted:
             # At the minimum rounding can make every step look uphill.
             if abs(Jn - J) <= 10 * rel_tol * max(J, 1e-300) or lam < 2.0 ** -20:
@@ -438,8 +440,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             it -= 1
             break
         fall = J - Jn
-        x0, d, J = x0n, dn, Jn
-        X = problem.propagate(x0, d)
+        x0, d, J, X = x0n, dn, Jn, Xn
         hist.append(J)
         if fall <= rel_tol * max(J, 1e-300):
             if getattr(problem, "update_delay_shifts", None) is not None and problem.update_delay_shifts(X):
