@@ -335,7 +335,7 @@ def test_unsupported_configurations_are_refused():
     with pytest.raises(EstimationConfigError, match="Euler-angle"):
         build_quaternion_problem(meas, config(EX4).with_(bias=("phi",)))
     with pytest.raises(EstimationConfigError, match="smack"):
-        estimate_quaternion(meas, config(EX4).with_(method="ekf-rts"))
+        estimate_quaternion(meas, config(EX4).with_(method="iekf-rts"))
 
 
 def test_rotation_error_state_names_are_in_the_model(small_problem):
@@ -361,3 +361,22 @@ def test_check_works_for_the_quaternion_model_through_the_vertical():
     # the CLI path: estimate(..., check_only=True) dispatches on the attitude
     rep3 = estimate(meas, config(fit).with_(attitude="quaternion"), check_only=True)
     assert rep3.message == rep.message
+
+
+def test_ekf_rts_on_the_quaternion_model_through_the_vertical():
+    """--method ekf-rts with the quaternion model (quaternion_ekf.py): on the noiseless loop
+    through +-90 deg one EKF pass and its RTS smoother come within 2e-6 of SMACK's minimum
+    (measured 121.46363 against 121.46350: the EKF linearizes about its own predictions, so
+    it cannot be below SMACK's optimum of the same cost) and keep the attitude within 0.05 deg;
+    the file says which method made it."""
+    fit = ("ax", "ay", "az", "p", "q", "r", "tas", "alpha", "beta", "range", "bearing", "h")
+    meas, q_true = loop_measurements(fit, rate=5.0)
+    sm = estimate_quaternion(meas, config(fit))
+    ek = estimate_quaternion(meas, config(fit).with_(method="ekf-rts"))
+    assert sm.success and ek.success, ek.message
+    J_s, J_e = sm.cost_history[-1], ek.cost_history[-1]
+    assert J_s <= J_e * (1 + 1e-9) and (J_e - J_s) / J_s < 2e-6, (J_s, J_e)
+    assert np.degrees(np.abs(attitude_error(ek.solution.Q, q_true))).max() < 0.05
+    assert ek.dataset.attrs["method"] == "ekf-rts" and ek.solution.covariance.shape[0] == len(ek.dataset.time)
+    with pytest.raises(EstimationConfigError, match="ekf-rts"):
+        estimate_quaternion(meas, config(fit).with_(method="iekf-rts"))

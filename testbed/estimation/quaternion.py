@@ -264,6 +264,8 @@ class QuaternionProblem:
         self._block = np.zeros(self.N, bool)
         if self._eul is not None:
             self._block = np.all(self.mask[:, self._eul], axis=1)
+            # row of each sample in the attitude-measurement arrays (valid where _block)
+            self._block_row = np.cumsum(self._block) - 1
             zm = self.z[self._block][:, self._eul]
             self._q_meas = frames.quat_from_euler(zm[:, 0], zm[:, 1], zm[:, 2])
             sig = self.sigma[self._eul]
@@ -316,10 +318,13 @@ class QuaternionProblem:
         return QuaternionKinematics(Q[sl], X[sl], self.names, wind_input=wi)
 
     # -- measurements --------------------------------------------------------------------------
-    def predict(self, Q, X, jacobian=False):
-        """Model of every fitted channel (N, m) and, optionally, ``dy/d(error state)`` (N, m, n)."""
-        N, m = self.N, len(self.channels)
-        k = self.kinematics(Q, X)
+    def predict(self, Q, X, jacobian=False, sl=slice(None)):
+        """Model of every fitted channel (Nb, m) and, optionally, ``dy/d(error state)`` (Nb, m, n),
+        over the samples ``sl`` of the histories ``Q`` (N, 4), ``X`` (N, n)."""
+        Q, X = Q[sl], X[sl]
+        N, m = len(X), len(self.channels)
+        wi = None if self.wind_input is None else self.wind_input[sl]
+        k = QuaternionKinematics(Q, X, self.names, wind_input=wi)
         idx = {s: i for i, s in enumerate(self.names)}
         y = np.empty((N, m))
         H = np.zeros((N, m, self.n)) if jacobian else None
@@ -339,27 +344,32 @@ class QuaternionProblem:
                     H[:, j, ib] += 1.0
         return y, H
 
-    def linearize(self, Q, X, jacobian=True):
-        """Whitened residuals ``r`` (N, m) and Jacobian ``H`` (N, m, n): data cost ``1/2 |r - H dx|^2``.
+    def linearize(self, Q, X, jacobian=True, sl=slice(None)):
+        """Whitened residuals ``r`` (Nb, m) and Jacobian ``H`` (Nb, m, n): data cost
+        ``1/2 |r - H dx|^2``, over the samples ``sl``.
 
         Rows of fully sampled Euler-angle triples hold the whitened rotation residual
         (module docstring); other rows are ``(z - y) / sigma`` (angles wrapped).
         """
-        y, H = self.predict(Q, X, jacobian=jacobian)
-        e = self.z - y
+        y, H = self.predict(Q, X, jacobian=jacobian, sl=sl)
+        mask = self.mask[sl]
+        e = self.z[sl] - y
         e[:, self._angle] = frames.wrap_angle(e[:, self._angle])
-        e = np.where(self.mask, e, 0.0)
+        e = np.where(mask, e, 0.0)
         r = e / self.sigma
         if jacobian:
-            H = H * (self.mask / self.sigma)[:, :, None]
-        if self._eul is not None and self._block.any():
-            b = self._block
-            rv = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q[b]), self._q_meas))
-            r[np.ix_(b, self._eul)] = np.einsum("nij,nj->ni", self._W, rv)
+            H = H * (mask / self.sigma)[:, :, None]
+        block = self._block[sl]
+        if self._eul is not None and block.any():
+            b = block
+            rows = self._block_row[sl][b]
+            Wb = self._W[rows]
+            rv = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q[sl][b]), self._q_meas[rows]))
+            r[np.ix_(b, self._eul)] = np.einsum("nij,nj->ni", Wb, rv)
             if jacobian:
                 Hb = np.zeros((int(b.sum()), 3, self.n))
                 # q_meas = q (x) exp(r): a model error dtheta changes r by -J_l^-1(r) dtheta
-                Hb[:, :, self.rot] = np.einsum("nij,njk->nik", self._W, left_jacobian_inverse(rv))
+                Hb[:, :, self.rot] = np.einsum("nij,njk->nik", Wb, left_jacobian_inverse(rv))
                 Hsel = H[b]
                 Hsel[:, self._eul, :] = Hb
                 H[b] = Hsel
@@ -722,17 +732,22 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     from .quaternion_output import estimate_dataset
 
     t0 = time.perf_counter()
-    if cfg.method != "smack":
+    if cfg.method not in ("smack", "ekf-rts"):
         raise EstimationConfigError(cfg.source, "method", f"the quaternion attitude model is solved by "
-                                    f"'smack' only, got {cfg.method!r}")
+                                    f"'smack' or 'ekf-rts' (one pass), got {cfg.method!r}")
     source = source or str(meas.attrs.get("title", "<dataset>"))
     qp = build_quaternion_problem(meas, cfg, source)
     q0, x0, d, _ = initial_guess(qp)
     if check_only:
         rep = check_quaternion_observability(qp, q0, x0, d)
         return EstimateResult(None, rep.full_rank, str(rep), 0, [], cfg, qp, rep)
-    sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
-    sol.covariance = smoothed_covariance(qp, sol)
+    if cfg.method == "ekf-rts":
+        from .quaternion_ekf import solve_single_pass
+
+        sol = solve_single_pass(qp, q0, x0, d)       # carries its RTS covariance
+    else:
+        sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
+        sol.covariance = smoothed_covariance(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)
     ds.attrs["wall_time_s"] = time.perf_counter() - t0

@@ -109,10 +109,10 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     cfg = problem.config
     attrs = {
         "Conventions": "CF-1.8", "featureType": "trajectory",
-        "title": f"estimate (smack, quaternion) of: {problem.source}",
-        "history": "testbed.estimation smack (quaternion attitude model)",
+        "title": f"estimate ({cfg.method}, quaternion) of: {problem.source}",
+        "history": f"testbed.estimation {cfg.method} (quaternion attitude model)",
         "source": f"testbed {__version__} testbed.estimation.quaternion",
-        "kind": "estimate", "method": "smack", "attitude": "quaternion", "example": int(cfg.example),
+        "kind": "estimate", "method": cfg.method, "attitude": "quaternion", "example": int(cfg.example),
         "converged": int(bool(sol.converged)), "iterations": int(sol.iterations), "message": str(sol.message),
         "config": config_to_toml(cfg.with_(attitude="quaternion")), "fitted_channels": " ".join(problem.channels),
         "unobserved_states": " ".join(problem.dropped),
