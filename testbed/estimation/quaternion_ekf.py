@@ -32,7 +32,7 @@ import numpy as np
 from testbed import frames
 
 from .ekf_rts import PRIOR_SCALE, _spd_solve, _state_scales, diffuse_prior
-from .quaternion import QuaternionSolution, _qexp, _qmul, right_jacobian
+from .quaternion import QuaternionSolution, _qexp, _qmul, _skew, right_jacobian
 
 __all__ = ["solve_single_pass"]
 
@@ -124,6 +124,10 @@ def solve_single_pass(problem, q0, x0, d, *, prior_scale=PRIOR_SCALE):
             q = frames.quat_normalize(_qmul(q[None, :], _qexp(delta[rot][None, :]))[0])
             x = x + delta
             x[rot] = 0.0
+            # error-state reset: the error is now about the corrected attitude
+            G = eye.copy()
+            G[np.ix_(rot, rot)] = np.eye(3) - 0.5 * _skew(delta[rot])
+            P = G @ P @ G.T
         Qf[k], Xf[k], Pf[k] = q, x, P
     # RTS smoother
     Qs, Xs, Ps = Qf.copy(), Xf.copy(), Pf.copy()
