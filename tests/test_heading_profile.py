@@ -54,3 +54,15 @@ def test_widening_is_rank_one_along_the_profile(ex2):
     np.testing.assert_allclose(P - P_gn, prof.covariance_gain * U[:, :, None] * U[:, None, :],
                                rtol=1e-9, atol=1e-12)
     assert U[0, pb.names.index("psi")] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_failed_profile_is_said_in_the_file(monkeypatch):
+    """If the profile cannot be computed the estimate file says its heading sigma is the
+    optimistic Gauss-Newton one (never silently)."""
+    from testbed.estimation import api
+
+    monkeypatch.setattr(api, "heading_profile", lambda pb, sol: None)
+    res = estimate(sense(kinematic_truth(), load_suite("example2"), seed=3), example=2)
+    assert res.success
+    assert "Gauss-Newton" in res.dataset.attrs["heading_sigma_note"]
+    assert "heading_profile_sigma_deg" not in res.dataset.attrs

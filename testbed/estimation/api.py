@@ -245,6 +245,12 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,
                           covariance=getattr(sol, "covariance", None), lean=lean)
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
+    if (cfg.method == "smack" and sol.converged and needs_heading_profile(pb)
+            and getattr(sol, "heading_profile", None) is None):
+        # never a silent optimistic sigma: say that the profile could not be had
+        ds.attrs["heading_sigma_note"] = ("the heading's profile likelihood could not be computed (a pinned "
+                                          "solve did not converge): psi_sigma is the Gauss-Newton one, which "
+                                          "understates the heading's uncertainty here (docs/estimation.md)")
     success, message = bool(sol.converged), sol.message
     chi2, misfit = goodness_of_fit(pb, float(sol.cost_history[-1]))
     ds.attrs["reduced_chi2"] = chi2
