@@ -28,11 +28,9 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
-import os
 import platform
 import shlex
 import sys
-import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -41,6 +39,7 @@ import numpy as np
 import xarray as xr
 
 import testbed
+from testbed.io.atomic import atomic_path
 
 __all__ = ["EXAMPLES", "DEFAULT_METHODS", "MANIFEST", "run_pipeline", "default_out_dir", "software_versions",
            "read_manifest", "write_json_atomic", "measurement_path", "estimate_path", "add_parser", "run",
@@ -87,19 +86,9 @@ def software_versions() -> dict:
 def write_json_atomic(obj, path: Path) -> Path:
     """Write ``obj`` as JSON to ``path`` via a temporary file in the same directory."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; a manifest is an ordinary file
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=False, default=_json_default)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(obj, fh, indent=2, sort_keys=False, default=_json_default)
+        fh.write("\n")
     return path
 
 

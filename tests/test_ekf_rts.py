@@ -12,19 +12,13 @@ from testbed.estimation import build_problem, ekf_rts, estimate, example_config,
 from testbed.estimation.init import initial_guess
 from testbed.estimation.measurement import CHANNELS
 from testbed.sensors import load_suite, sense
-from testbed.synthetic import kinematic_truth
 
 WINDOW = slice(40, 70)  # 30 s at 1 Hz, inside the 180-deg turn (roll-in near 12-24 s)
 
 
 @pytest.fixture(scope="module")
-def truth():
-    tr = kinematic_truth()
-    # The analytic truth is flat-Earth by construction: without the site latitude the
-    # estimator's earth_model "auto" is the paper's flat model too (no modelling error).
-    for a in ("origin_lat", "origin_lon", "origin_alt"):
-        tr.attrs.pop(a, None)
-    return tr
+def truth(flat_truth):
+    return flat_truth
 
 
 def _record(truth, example, seed=1, window=WINDOW):

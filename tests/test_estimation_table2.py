@@ -14,7 +14,7 @@ from testbed.estimation.table2_study import format_table2_study, table2_study
 
 #: Entries that miss the bar today, and why (docs/estimation.md, "Table 2"). The test fails
 #: on any other miss; an entry here that starts passing is reported by the failure message
-#: of ``test_known_gaps_are_still_gaps`` so the list is kept true.
+#: of the Table-2 test so the list is kept true.
 KNOWN_GAPS = {
     # (example, state) -> the bar it misses. Empty since the heading's profile likelihood
     # (estimation/profile.py) made example 2's yaw sigma honest: NEES 7.06 -> 1.31 (its mean
@@ -58,6 +58,9 @@ def test_table2_over_seeds_meets_the_bar(study):
     misses = _misses(study)
     unexpected = {k: v for k, v in misses.items() if k not in KNOWN_GAPS}
     assert not unexpected, f"Table-2 entries missing the bar: {unexpected}\n{format_table2_study(study)}"
+    # the list is kept true: an entry that starts passing must leave it
+    fixed = [k for k in KNOWN_GAPS if k not in misses]
+    assert not fixed, f"entries now meet the bar; remove them from KNOWN_GAPS: {fixed}"
     # example 2: alpha/beta bias and tas scale factor within 3 sigma of the applied values
     for p in m["parameter"].values:
         x = m.sel(parameter=p)
@@ -65,10 +68,3 @@ def test_table2_over_seeds_meets_the_bar(study):
         assert np.mean(np.abs(z) < 3.0) >= 0.95, (p, z)
         # and not a constant: the applied values are the preset's (0.5 deg, -0.5 deg, 2 %)
         assert np.all(x.param_applied.values != 0.0)
-
-
-@pytest.mark.slow
-def test_known_gaps_are_still_gaps(study):
-    misses = _misses(study)
-    fixed = [k for k in KNOWN_GAPS if k not in misses]
-    assert not fixed, f"entries now meet the bar; remove them from KNOWN_GAPS: {fixed}"

@@ -13,16 +13,11 @@ from testbed.estimation import build_problem, estimate, example_config, smack
 from testbed.estimation.init import initial_guess
 from testbed.estimation.reference import ReferenceSystem, solve_reference
 from testbed.sensors import load_suite, sense
-from testbed.synthetic import kinematic_truth
 
 
 @pytest.fixture(scope="module")
-def truth():
-    tr = kinematic_truth()
-    # flat-Earth analytic truth: drop the site latitude so earth_model "auto" is flat too
-    for a in ("origin_lat", "origin_lon", "origin_alt"):
-        tr.attrs.pop(a, None)
-    return tr
+def truth(flat_truth):
+    return flat_truth
 
 
 def _record(truth, example, seed=1, window=slice(30, 60)):

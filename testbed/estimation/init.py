@@ -117,6 +117,25 @@ def _series(problem, name):
     return z if np.isfinite(z).sum() >= 2 else None
 
 
+def measured_position(problem):
+    """Raw position series the channels give: ``{"north", "east", "h"}`` (any of them),
+    north/east from north/east channels or else from radar range and bearing with the
+    altitude (interpolated over its gaps; 0 without one). NaN where no sample. [m]"""
+    t = problem.t
+    pos = {}
+    h = _series(problem, "h")
+    if _series(problem, "north") is not None and _series(problem, "east") is not None:
+        pos["north"], pos["east"] = _series(problem, "north"), _series(problem, "east")
+    elif _series(problem, "range") is not None and _series(problem, "bearing") is not None:
+        R, B = _series(problem, "range"), _series(problem, "bearing")
+        hh = np.interp(t, t[np.isfinite(h)], h[np.isfinite(h)]) if h is not None else np.zeros(len(t))
+        rh = np.sqrt(np.maximum(R ** 2 - hh ** 2, 0.0))
+        pos["north"], pos["east"] = rh * np.cos(B), rh * np.sin(B)
+    if h is not None:
+        pos["h"] = h
+    return pos
+
+
 def _relative_attitude(t, rates):
     """Body attitude relative to the first sample, ``C_k`` with ``L_k = C_k L_0``, from body rates.
 
@@ -218,17 +237,7 @@ def initial_guess(problem):
         val[name] = series
 
     # --- position ---------------------------------------------------------------------
-    pos = {}
-    h = _series(problem, "h")
-    if _series(problem, "north") is not None and _series(problem, "east") is not None:
-        pos["north"], pos["east"] = _series(problem, "north"), _series(problem, "east")
-    elif _series(problem, "range") is not None and _series(problem, "bearing") is not None:
-        R, B = _series(problem, "range"), _series(problem, "bearing")
-        hh = np.interp(t, t[np.isfinite(h)], h[np.isfinite(h)]) if h is not None else np.zeros(N)
-        rh = np.sqrt(np.maximum(R ** 2 - hh ** 2, 0.0))
-        pos["north"], pos["east"] = rh * np.cos(B), rh * np.sin(B)
-    if h is not None:
-        pos["h"] = h
+    pos = measured_position(problem)
     vel = {}
     acc = {}
     for ax_name, sign in (("north", 1.0), ("east", 1.0), ("h", 1.0)):

@@ -28,6 +28,7 @@ beyond them the term ``tau^2/2 a_ddot`` lets a delayed channel fit noise.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,7 +43,7 @@ from .measurement import (ANGLE_CHANNELS, CHANNELS, EarthModel, EulerKinematics,
                           channel_value)
 from .state_models import LinearStateModel, WIND_STATES, build_euler_model, euler_chains
 
-__all__ = ["Problem", "build_problem", "channel_si", "Linearization", "earth_model_of"]
+__all__ = ["Problem", "RecordProblem", "build_problem", "channel_si", "Linearization", "earth_model_of"]
 
 #: Samples per block when a whole history is evaluated (memory of the partials).
 _BLOCK = 4096
@@ -111,8 +112,9 @@ class Linearization:
 
 
 @dataclass
-class Problem:
-    """One discretized estimation problem; see the module docstring for the cost.
+class RecordProblem:
+    """The data and sizes every attitude model's problem shares (the Euler :class:`Problem`,
+    :class:`~.quaternion.QuaternionProblem`).
 
     Attributes
     ----------
@@ -151,23 +153,6 @@ class Problem:
     source: str = "<dataset>"
     raw: dict = field(default_factory=dict)
 
-    def __post_init__(self):
-        self.dts = np.diff(self.t)
-        self.mask = np.isfinite(self.z)
-        self._par = {}
-        for c in self.channels:
-            self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
-                                 for kind in ("bias", "scale_factor", "delay"))
-        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
-        # Delayed channels are re-indexed by whole samples (update_delay_shifts): z's column
-        # of such a channel holds at row i the sample taken at t_{i+m}. Uniform sampling only.
-        self._z_raw = self.z.copy()
-        self._shift = {c: 0 for c in self.channels}
-        dts = self.dts
-        self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
-                            else None)
-
-    # -- sizes ----------------------------------------------------------------------------
     @property
     def N(self) -> int:
         return len(self.t)
@@ -184,10 +169,44 @@ class Problem:
     def names(self) -> list:
         return self.model.names
 
+    def prior_whitened(self, x0) -> np.ndarray:
+        """``P0^-1/2 (x0 - xbar0)`` over the states with a-priori information."""
+        sel = np.diag(self.P0_inv) > 0
+        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
+
+
+@dataclass
+class Problem(RecordProblem):
+    """One discretized estimation problem with the Euler attitude model; see the module
+    docstring for the cost, :class:`RecordProblem` for the data."""
+
+    def __post_init__(self):
+        self.dts = np.diff(self.t)
+        self.mask = np.isfinite(self.z)
+        self._par = {}
+        for c in self.channels:
+            self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
+                                 for kind in ("bias", "scale_factor", "delay"))
+        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        # Delayed channels are re-indexed by whole samples (update_delay_shifts): z's column
+        # of such a channel holds at row i the sample taken at t_{i+m}. Uniform sampling only.
+        self._z_raw = self.z.copy()
+        self._shift = {c: 0 for c in self.channels}
+        dts = self.dts
+        self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
+                            else None)
+
     # -- model ----------------------------------------------------------------------------
     def kinematics(self, X, sl=slice(None), partials=True):
         wi = None if self.wind_input is None else self.wind_input[sl]
         return EulerKinematics(X, self.names, wind_input=wi, partials=partials)
+
+    def with_prior(self, P0_inv, x0_prior) -> "Problem":
+        """The same problem with other a-priori information (e.g. a pinned state), keeping
+        the delayed channels' current re-indexing."""
+        out = dataclasses.replace(self, P0_inv=P0_inv, x0_prior=x0_prior, z=self._z_raw.copy())
+        out.z, out.mask, out._shift = self.z.copy(), self.mask.copy(), dict(self._shift)
+        return out
 
     def update_delay_shifts(self, X, hysteresis=0.1) -> bool:
         """Re-index each delayed channel by whole samples at the delays ``X[0, delay]``.
@@ -435,11 +454,6 @@ class Problem:
             sel = inv == u_i
             out[sel] = d[sel] @ Ci.T
         return out
-
-    def prior_whitened(self, x0) -> np.ndarray:
-        """``P0^-1/2 (x0 - xbar0)`` over the states with a-priori information."""
-        sel = np.diag(self.P0_inv) > 0
-        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
 
     def weighted_residuals(self, x0, d) -> np.ndarray:
         """The whitened residual vector whose half squared norm is ``cost(x0, d)``.

@@ -28,7 +28,6 @@ Gauss-Newton sigmas).
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,7 +107,7 @@ def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
     P0[ip, ip] += _PIN / sigma_gn ** 2
     prior = problem.x0_prior.copy()
     prior[ip] = sol.x0[ip] + delta
-    pinned = dataclasses.replace(problem, P0_inv=P0, x0_prior=prior)
+    pinned = problem.with_prior(P0, prior)
     res = solve(pinned, Xr[0].copy(), problem.forcing_of(Xr), max_iterations=max_iterations, rel_tol=rel_tol)
     # the profile value is the original J' (no pin term) at the pinned optimum
     return problem.cost(res.x0, res.d), res

@@ -55,7 +55,7 @@ use scalar Euler-angle residuals (ill-conditioned near the vertical, as they mus
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import xarray as xr
@@ -63,9 +63,9 @@ import xarray as xr
 from testbed import frames
 
 from .config import EstimationConfig, EstimationConfigError
-from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, channel_value
-from .problem import build_problem
-from .smack import solve_initial_step, weak_directions
+from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, _skew, channel_value
+from .problem import RecordProblem, build_problem
+from .smack import NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, solve_initial_step, weak_directions
 from .state_models import LinearStateModel, build_euler_model, euler_chains
 
 __all__ = [
@@ -94,15 +94,7 @@ LOOP_FORCING = {"phi": 1e-3, "theta": 1e-3, "psi": 1e-3, "north": 3.0, "east": 3
 EULER_FLOOR = 0.1
 
 
-# -- SO(3) helpers -------------------------------------------------------------------------
-def _skew(v):
-    v = np.asarray(v, float)
-    S = np.zeros(v.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
+# -- SO(3) helpers (the cross-product matrix is measurement._skew) ---------------------------
 
 def right_jacobian(rv):
     """Right Jacobian of SO(3): ``Exp(rv + d) ~ Exp(rv) Exp(J_r(rv) d)``.
@@ -229,28 +221,13 @@ def _quantity_states(name, names, geometry=None):
 
 # -- the problem ---------------------------------------------------------------------------
 @dataclass
-class QuaternionProblem:
+class QuaternionProblem(RecordProblem):
     """The discretized estimation problem with the quaternion attitude model.
 
-    Same data as :class:`~testbed.estimation.problem.Problem` (``t, channels, z, sigma,
-    wind_input, geometry, config, source``); ``model`` is the linear part (Euler layout with
-    the attitude chains renamed, see :data:`EULER_TO_BODY`), ``rot`` the indices of the
-    rotation error in the error state.
+    The data of :class:`~testbed.estimation.problem.RecordProblem`; ``model`` is the linear
+    part (Euler layout with the attitude chains renamed, see :data:`EULER_TO_BODY`), ``rot``
+    the indices of the rotation error in the error state.
     """
-
-    t: np.ndarray
-    model: LinearStateModel
-    channels: list
-    z: np.ndarray
-    sigma: np.ndarray
-    wind_input: np.ndarray | None
-    geometry: Geometry
-    P0_inv: np.ndarray
-    x0_prior: np.ndarray
-    config: EstimationConfig
-    dropped: list = field(default_factory=list)
-    source: str = "<dataset>"
-    raw: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.dts = np.diff(self.t)
@@ -275,22 +252,6 @@ class QuaternionProblem:
             self._W = np.linalg.inv(np.linalg.cholesky(C))
         uniq, self._inv = np.unique(np.round(self.dts, 12), return_inverse=True)
         self._disc = [self.model.discretize(u) for u in uniq]
-
-    @property
-    def N(self) -> int:
-        return len(self.t)
-
-    @property
-    def n(self) -> int:
-        return self.model.n
-
-    @property
-    def nd(self) -> int:
-        return self.model.nd
-
-    @property
-    def names(self) -> list:
-        return self.model.names
 
     # -- dynamics ----------------------------------------------------------------------------
     def propagate(self, q0, x0, d):
@@ -384,10 +345,6 @@ class QuaternionProblem:
             out[sel] = d[sel] @ disc[3].T
         return out
 
-    def prior_whitened(self, x0):
-        sel = np.diag(self.P0_inv) > 0
-        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
-
     def cost(self, q0, x0, d) -> float:
         """J' of ``(q0, x0, d)``: a-priori + fitted samples + forcing (as Eq. 9, discretized)."""
         Q, X, _ = self.propagate(q0, x0, d)
@@ -476,20 +433,22 @@ def forward_pass(problem, dx0, d, K, kappa, Phi, E):
 
 
 @dataclass
-class QuaternionSolution:
-    """Result of :func:`solve` (the fields :func:`.output.estimate_dataset` readers expect, plus Q)."""
+class QuaternionSolution(SmackSolution):
+    """Result of :func:`solve`: the fields of :class:`~.smack.SmackSolution` (``x0`` with the
+    rotation entries 0, ``d``, ``X``, ``cost_history``, ...) plus the attitude.
 
-    q0: np.ndarray
-    x0: np.ndarray
-    d: np.ndarray
-    Q: np.ndarray
-    X: np.ndarray
-    cost_history: list
-    converged: bool
-    message: str
-    iterations: int
-    unresolved: list = field(default_factory=list)
-    wall_time_s: float = 0.0
+    Attributes
+    ----------
+    q0 : ndarray, shape (4,)
+        Initial attitude quaternion.
+    Q : ndarray, shape (N, 4)
+        Attitude history.
+    covariance : ndarray, shape (N, n, n) or None
+        Smoothed error-state covariances.
+    """
+
+    q0: np.ndarray | None = None
+    Q: np.ndarray | None = None
     covariance: np.ndarray | None = None
 
 
@@ -530,8 +489,10 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
     hist = [J]
     converged, message, it, unresolved = False, "", 0, []
     if not np.isfinite(J):
-        return QuaternionSolution(q0, x0, d, Q, X, hist, False, "initial cost is not finite (check the "
-                                  "initial guess and the measurements)", 0, [], time.perf_counter() - t_start)
+        return QuaternionSolution(x0=x0, d=d, X=X, cost_history=hist, converged=False,
+                                  message="initial cost is not finite (check the initial guess and the "
+                                  "measurements)", iterations=0, wall_time_s=time.perf_counter() - t_start,
+                                  q0=q0, Q=Q)
     for it in range(1, max_iterations + 1):
         Phi, E = transitions(problem, rho)
         Y, yv = _info(problem, Q, X)
@@ -555,9 +516,7 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
         if not accepted:
             q1, x1 = _retract(problem, q0, x0, dx0, 1.0)
             converged = abs(problem.cost(q1, x1, d + dd) - J) <= 1e3 * rel_tol * max(J, 1e-300)
-            message = ("converged: no step lowers J' further" if converged else
-                       "not converged: no step along the Gauss-Newton direction lowers J' "
-                       "(the linearization does not describe the cost here; check the initial guess)")
+            message = NO_STEP_CONVERGED if converged else NO_STEP_NOT_CONVERGED
             it -= 1
             break
         fall = J - Jn

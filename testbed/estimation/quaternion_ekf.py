@@ -32,7 +32,8 @@ import numpy as np
 from testbed import frames
 
 from .ekf_rts import PRIOR_SCALE, _spd_solve, _state_scales, diffuse_prior
-from .quaternion import QuaternionSolution, _qexp, _qmul, _skew, right_jacobian
+from .measurement import _skew
+from .quaternion import QuaternionSolution, _qexp, _qmul, right_jacobian
 
 __all__ = ["solve_single_pass"]
 

@@ -22,23 +22,10 @@ import numpy as np
 
 from testbed import frames
 
-from .init import smooth_series
+from .init import _cumtrapz, _series, measured_position, smooth_series
 from .quaternion import RATES, RATE_DOTS, QuaternionProblem, _qexp, _qmul
 
 __all__ = ["initial_guess", "wahba", "integrate_rates", "sign_continuous"]
-
-
-def _series(problem, name):
-    if name not in problem.channels:
-        return None
-    z = problem.z[:, problem.channels.index(name)]
-    return z if np.isfinite(z).sum() >= 2 else None
-
-
-def _cumtrapz(t, y):
-    out = np.zeros_like(y)
-    out[1:] = np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t)[:, None], axis=0)
-    return out
 
 
 def sign_continuous(Q):
@@ -121,17 +108,7 @@ def initial_guess(problem: QuaternionProblem):
         val[name] = series
 
     # --- position -------------------------------------------------------------------------
-    pos = {}
-    h = _series(problem, "h")
-    if _series(problem, "north") is not None and _series(problem, "east") is not None:
-        pos["north"], pos["east"] = _series(problem, "north"), _series(problem, "east")
-    elif _series(problem, "range") is not None and _series(problem, "bearing") is not None:
-        R, B = _series(problem, "range"), _series(problem, "bearing")
-        hh = np.interp(t, t[np.isfinite(h)], h[np.isfinite(h)]) if h is not None else np.zeros(N)
-        rh = np.sqrt(np.maximum(R ** 2 - hh ** 2, 0.0))
-        pos["north"], pos["east"] = rh * np.cos(B), rh * np.sin(B)
-    if h is not None:
-        pos["h"] = h
+    pos = measured_position(problem)
     vel, acc = {}, {}
     for ax in ("north", "east", "h"):
         if ax in pos:

@@ -41,6 +41,11 @@ from scipy.linalg import lapack
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
            "smoothed_covariance", "weak_directions", "CHUNK"]
 
+#: Messages of an iteration that no step along its direction improves.
+NO_STEP_CONVERGED = "converged: no step lowers J' further"
+NO_STEP_NOT_CONVERGED = ("not converged: no step along the Gauss-Newton direction lowers J' (the "
+                         "linearization does not describe the cost here; check the initial guess)")
+
 #: Samples linearized at a time (bounds the (chunk, m, n) Jacobian in memory).
 CHUNK = 4096
 
@@ -434,9 +439,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             # At the minimum rounding can make every step look uphill.
             if abs(Jn - J) <= 10 * rel_tol * max(J, 1e-300) or lam < 2.0 ** -20:
                 converged = abs(problem.cost(x0 + dx0, d + dd) - J) <= 1e3 * rel_tol * max(J, 1e-300)
-            message = ("converged: no step lowers J' further" if converged else
-                       "not converged: no step along the Gauss-Newton direction lowers J' "
-                       "(the linearization does not describe the cost here; check the initial guess)")
+            message = NO_STEP_CONVERGED if converged else NO_STEP_NOT_CONVERGED
             it -= 1
             break
         fall = J - Jn

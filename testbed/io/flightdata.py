@@ -18,8 +18,6 @@ and converted with the dimension of their base variable ``X``: ``X_sigma``,
 from __future__ import annotations
 
 import datetime as _dt
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -27,6 +25,7 @@ import numpy as np
 import xarray as xr
 
 from testbed.errors import FlightDataError
+from testbed.io.atomic import atomic_path
 from testbed.units import SI_UNITS, to_si
 
 __all__ = [
@@ -343,16 +342,6 @@ def write_netcdf_atomic(ds: xr.Dataset, path) -> Path:
     No contract checks: :func:`write_flight_data` is the writer of flight-data files.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a data file should be readable by others
+    with atomic_path(path) as tmp:
         ds.to_netcdf(tmp, format="NETCDF4", engine="netcdf4")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
     return path

@@ -210,15 +210,6 @@ def render_html(doc: Document) -> str:
     return "\n".join(parts)
 
 
-def public_mode() -> int:
-    """File mode of an ordinary new file under the current umask (mkstemp makes 0600)."""
-    import os
-
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 # -- PDF ----------------------------------------------------------------------------------
 _PT = 1 / 72  # inch
 
@@ -336,34 +327,25 @@ def _pdf_table(pg: _Pager, t: Table):
 
 def render_pdf(doc: Document, path: Path) -> Path:
     """Write the document as an A4 PDF to ``path`` (via a temporary file, then renamed)."""
-    import os
-    import tempfile
+    from testbed.io.atomic import atomic_path
 
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, public_mode())
-    try:
-        with PdfPages(tmp, metadata={"Title": doc.title, "Creator": "testbed report"}) as pdf:
-            pg = _Pager(pdf)
-            pg.new_page()
-            pg.text(doc.title, size=16, weight="bold", gap=0.08)
-            if doc.subtitle:
-                pg.text(textwrap.fill(doc.subtitle, 95), size=9.5, color="#444", gap=0.15)
-            for k, sec in enumerate(doc.sections):
-                if k > 0:
-                    pg.new_page()
-                pg.text(sec.title, size=13, weight="bold", gap=0.12)
-                for i, b in enumerate(sec.blocks):
-                    if isinstance(b, Heading) and i + 1 < len(sec.blocks):
-                        pg.need(0.45 + _min_height(sec.blocks[i + 1]))  # keep a heading with what follows
-                    _pdf_block(pg, b)
-            pg.flush()
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, PdfPages(tmp, metadata={"Title": doc.title,
+                                                           "Creator": "testbed report"}) as pdf:
+        pg = _Pager(pdf)
+        pg.new_page()
+        pg.text(doc.title, size=16, weight="bold", gap=0.08)
+        if doc.subtitle:
+            pg.text(textwrap.fill(doc.subtitle, 95), size=9.5, color="#444", gap=0.15)
+        for k, sec in enumerate(doc.sections):
+            if k > 0:
+                pg.new_page()
+            pg.text(sec.title, size=13, weight="bold", gap=0.12)
+            for i, b in enumerate(sec.blocks):
+                if isinstance(b, Heading) and i + 1 < len(sec.blocks):
+                    pg.need(0.45 + _min_height(sec.blocks[i + 1]))  # keep a heading with what follows
+                _pdf_block(pg, b)
+        pg.flush()
     return path
 
 

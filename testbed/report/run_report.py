@@ -7,9 +7,7 @@ convergence flags the estimate files carry). Never flies, senses or estimates.
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,11 +17,12 @@ import xarray as xr
 
 from testbed.errors import FlightDataError
 from testbed.io import read_flight_data
+from testbed.io.atomic import atomic_path
 from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, table2
 
 from . import figures as F
 from .document import (Banner, Document, FigureBlock, Heading, Paragraph, Preformatted, Section, Table,
-                       public_mode, render_html, render_pdf)
+                       render_html, render_pdf)
 
 __all__ = ["EstimateEntry", "RunFiles", "load_run", "run_document", "build_report", "differs",
            "FAILED_STATUSES"]
@@ -524,16 +523,8 @@ def run_document(rf: RunFiles) -> Document:
 
 
 def _write_text_atomic(text: str, path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, public_mode())
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(text, encoding="utf-8")
     return path
 
 
