@@ -4,8 +4,13 @@
    record at 1 Hz, sensors of the example presets, seed 1), over --repeats runs after one
    warm-up (the discretization is cached per model and dt); target < 50 ms. Also the
    solve-only time and the iterations.
-2. Time and peak traced memory per sample for example-1 channels at 180, 1800, 18000,
-   180000 samples (the analytic 180 s turn sampled at 1, 10, 100, 1000 Hz): linear scaling.
+2. Time and peak memory per sample for example-1 channels at 180, 1800, 18000, 180000
+   samples (the analytic 180 s turn sampled at 1, 10, 100, 1000 Hz): linear scaling (time
+   per sample within 1.5x across sizes), under 2 GB. Each size runs in a child process of
+   its own: the time is the CPU time of one ``estimate()`` without any tracing (tracemalloc
+   slows the many small allocations of the per-sample steps 2-5x, unevenly across sizes,
+   which once made the scaling look non-linear), and the memory is the child's peak
+   resident set during it (VmHWM, reset before the call) less its resident set before it.
 
 BLAS threads: the estimator's linear algebra is on 20-30 state matrices, where a threaded
 BLAS only adds synchronization (on a loaded 2-core machine a 6x6 expm took 12 ms threaded
@@ -33,8 +38,9 @@ def _blas_threads(argv):
 _blas_threads(sys.argv[1:])
 
 import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
 import time  # noqa: E402
-import tracemalloc  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -59,13 +65,47 @@ def _record(n_samples: int, seed: int = 0):
     return ds
 
 
+def _status_bytes(field: str) -> int:
+    """A ``/proc/self/status`` memory field (VmRSS, VmHWM) in bytes."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
+def _reset_peak_rss() -> None:
+    """Reset the kernel's peak-RSS mark (VmHWM) to the current RSS (Linux >= 4.0)."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
+def _child(n_samples: int) -> int:
+    """One scaling point in this (fresh) process: prints a JSON line."""
+    estimate(_record(180), example_config(1))            # imports, discretization cache
+    meas = _record(n_samples)
+    cfg = example_config(1)
+    _reset_peak_rss()          # so building the record does not count as the estimate's peak
+    before = _status_bytes("VmRSS")
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = estimate(meas, cfg)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    peak = _status_bytes("VmHWM")
+    print(json.dumps(dict(N=meas.sizes["time"], iterations=int(res.iterations), wall=wall, cpu=cpu,
+                          peak_added=max(peak - before, 0), success=bool(res.success), message=res.message)))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--sizes", type=int, nargs="*", default=[180, 1800, 18000, 180000])
     ap.add_argument("--blas-threads", default="1", help="BLAS threads (set before numpy is imported)")
     ap.add_argument("--examples", type=int, nargs="*", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--child-size", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child_size is not None:
+        return _child(args.child_size)
     from threadpoolctl import threadpool_info
     outside = sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
     print(f"BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')} (outside estimate: "
@@ -87,19 +127,23 @@ def main(argv=None) -> int:
         print(f"{ex:7d}  {res.iterations:10d}  {1e3 * np.median(walls):10.1f}  ({1e3 * np.median(solves):.1f})"
               f"  {1e3 * np.median(cpus):10.1f}"
               f"{'' if res.success else '  NOT CONVERGED: ' + res.message}")
-    print("\nsamples  iterations  wall [s]  CPU [s]  us/sample (CPU)  peak traced memory [MB]  bytes/sample")
+    print("\nsamples  iterations  wall [s]  CPU [s]  us/sample (CPU)  peak RSS added [MB]  bytes/sample  "
+          "(each size in a child process; no tracing)")
+    per_sample = []
     for n in args.sizes:
-        meas = _record(n)
-        cfg = example_config(1)
-        tracemalloc.start()
-        t0, c0 = time.perf_counter(), time.process_time()
-        res = estimate(meas, cfg)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        peak = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
-        N = meas.sizes["time"]
-        print(f"{N:7d}  {res.iterations:10d}  {wall:8.2f}  {cpu:7.2f}  {1e6 * cpu / N:15.1f}  {peak / 2**20:16.1f}  "
-              f"{peak / N:12.0f}{'' if res.success else '  NOT CONVERGED: ' + res.message}", flush=True)
+        out = subprocess.run([sys.executable, __file__, "--child-size", str(n), "--blas-threads", args.blas_threads],
+                             capture_output=True, text=True, check=False)
+        if out.returncode != 0:
+            print(f"{n:7d}  child failed: {out.stderr.strip().splitlines()[-1:] or out.returncode}")
+            continue
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        per_sample.append(r["cpu"] / r["N"])
+        print(f"{r['N']:7d}  {r['iterations']:10d}  {r['wall']:8.2f}  {r['cpu']:7.2f}  {1e6 * r['cpu'] / r['N']:15.1f}"
+              f"  {r['peak_added'] / 2**20:19.1f}  {r['peak_added'] / r['N']:12.0f}"
+              f"{'' if r['success'] else '  NOT CONVERGED: ' + r['message']}", flush=True)
+    if len(per_sample) > 1:
+        print(f"time per sample, largest / smallest across sizes: {max(per_sample) / min(per_sample):.2f}  "
+              "(target <= 1.5)")
     return 0
 
 

@@ -19,9 +19,12 @@ through the guess exactly.
 """
 from __future__ import annotations
 
-import numpy as np
+import math
 from functools import lru_cache
+
+import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import oaconvolve
 
 from testbed import frames
 
@@ -30,32 +33,42 @@ __all__ = ["initial_guess", "smooth_series"]
 
 
 @lru_cache(maxsize=64)
-def _cubic_window_maps(win: int, h: float, max_deriv: int):
-    """``E[d]`` (win, win): data of a window -> derivative ``d`` of its least-squares cubic
-    at each point of the window (Savitzky-Golay with the edge fits of scipy's mode="interp")."""
+def _cubic_window(win: int, h: float):
+    """``(x, P)``: the window's abscissae (win,) and the map (4, win) from its data to the
+    coefficients of its least-squares cubic ``c0 + c1 x + c2 x^2 + c3 x^3``. O(win) memory,
+    so a window of thousands of samples (a 6 s window at 1 kHz) costs nothing to keep."""
     x = (np.arange(win) - win // 2) * h
-    V = np.vander(x, 4, increasing=True)                      # 1, x, x^2, x^3
-    P = np.linalg.pinv(V)                                     # (4, win) coefficients
-    maps = []
-    for d in range(max_deriv + 1):
-        D = np.zeros((win, 4))
-        for j in range(d, 4):
-            D[:, j] = np.prod(np.arange(j - d + 1, j + 1)) * x ** (j - d)
-        maps.append(D @ P)
-    return maps
+    return x, np.linalg.pinv(np.vander(x, 4, increasing=True))
+
+
+def _cubic_derivative(c, x, d):
+    """Derivative ``d`` of the cubics with coefficients ``c`` (4,) at ``x``."""
+    return sum(np.prod(np.arange(j - d + 1, j + 1)) * c[j] * x ** (j - d) for j in range(d, 4))
+
+
+#: Above this window the interior is an FFT (overlap-add) convolution, O(N log win) instead
+#: of O(N win): a 6 s window at 1 kHz is 6001 samples.
+_FFT_WINDOW = 64
 
 
 def _savgol(yg, win, h, max_deriv):
-    """Values and derivatives of local cubic fits over ``win`` samples of a uniform series."""
-    E = _cubic_window_maps(win, float(h), max_deriv)
+    """Values and derivatives of local cubic fits over ``win`` samples of a uniform series
+    (Savitzky-Golay, with the edge fits of scipy's mode="interp": the first and last
+    ``win // 2`` points take the derivatives of the first and last window's cubic)."""
+    x, P = _cubic_window(win, float(h))
     half = win // 2
-    windows = np.lib.stride_tricks.sliding_window_view(yg, win)
+    c_first, c_last = P @ yg[:win], P @ yg[-win:]
+    windows = np.lib.stride_tricks.sliding_window_view(yg, win) if win <= _FFT_WINDOW else None
     out = []
-    for Ed in E:
+    for d in range(max_deriv + 1):
+        center = math.factorial(d) * P[d]          # the window's cubic's derivative d at its centre
         v = np.empty_like(yg)
-        v[half:len(yg) - half] = windows @ Ed[half]
-        v[:half] = Ed[:half] @ yg[:win]
-        v[len(yg) - half:] = Ed[half + 1:] @ yg[-win:]
+        if windows is not None:
+            v[half:len(yg) - half] = windows @ center
+        else:
+            v[half:len(yg) - half] = oaconvolve(yg, center[::-1], mode="valid")
+        v[:half] = _cubic_derivative(c_first, x[:half], d)
+        v[len(yg) - half:] = _cubic_derivative(c_last, x[half + 1:], d)
         out.append(v)
     return out
 
