@@ -422,3 +422,36 @@ def test_default_forcing_has_its_provenance():
     # isotropic ties of the rule hold in the stored values
     assert DEFAULT_FORCING["north"] == DEFAULT_FORCING["east"]
     assert DEFAULT_FORCING["wind_n"] == DEFAULT_FORCING["wind_e"]
+
+
+@pytest.mark.parametrize("rate, window_s", [(1.0, 6.0), (100.0, 6.0), (1000.0, 6.0)])
+def test_smoothing_reproduces_a_cubic_and_its_derivatives(rate, window_s):
+    """Local cubic fits are exact on a cubic, edges included, on both code paths (sliding
+    product for windows up to 64 samples, FFT convolution above: 7, 601 and 6001 samples).
+    Tolerance: the FFT's rounding, ~1e-15 of the largest value, divided by h^d for
+    derivative d, on values of ~1e3."""
+    from testbed.estimation.init import smooth_series
+
+    t = np.arange(0.0, 30.0, 1.0 / rate)
+    c = (2.0, -0.5, 0.03, -0.002)                       # y = 2 - 0.5 t + 0.03 t^2 - 0.002 t^3
+    y = c[0] + c[1] * t + c[2] * t ** 2 + c[3] * t ** 3
+    dy = c[1] + 2 * c[2] * t + 3 * c[3] * t ** 2
+    ddy = 2 * c[2] + 6 * c[3] * t
+    v, d1, d2 = smooth_series(t, y, derivatives=2, window_s=window_s)
+    np.testing.assert_allclose(v, y, atol=1e-9)
+    np.testing.assert_allclose(d1, dy, atol=1e-8)
+    np.testing.assert_allclose(d2, ddy, atol=1e-7)
+
+
+def test_smoothing_matches_scipy_savgol():
+    """The same filter as scipy's savgol_filter(polyorder=3, mode='interp') on noise (a
+    201-sample window, the FFT path): to rounding."""
+    from scipy.signal import savgol_filter
+
+    from testbed.estimation.init import smooth_series
+
+    t = np.arange(0.0, 60.0, 0.05)
+    y = np.random.default_rng(3).normal(size=t.size).cumsum()
+    v, d1 = smooth_series(t, y, derivatives=1, window_s=10.0)
+    np.testing.assert_allclose(v, savgol_filter(y, 201, 3, mode="interp"), atol=1e-10)
+    np.testing.assert_allclose(d1, savgol_filter(y, 201, 3, deriv=1, delta=0.05, mode="interp"), atol=1e-9)
