@@ -220,6 +220,10 @@ def test_lean_estimate_scores_like_the_full_one(example):
                    for v in lean.dataset.data_vars)
     a, ua = score_estimate(full.dataset, meas, truth, TABLE2_ROWS[example])
     b, ub = score_estimate(lean.dataset, meas, truth, TABLE2_ROWS[example])
+    nees = {k for k in a if k.endswith("_nees")}     # the full file's sigmas are scored as well
+    assert nees == {f"{q}_nees" for q in TABLE2_ROWS[example]} and all(0 < a[k] < 10 for k in nees)
+    a = {k: v for k, v in a.items() if k not in nees}
+    ua = {k: v for k, v in ua.items() if k not in nees}
     assert a.keys() == b.keys() and ua == ub
     if example == 2:  # estimated constants: their sigmas come the other way, same numbers
         assert {"alpha_bias_sigma", "beta_bias_sigma", "tas_scale_factor_sigma"} <= a.keys()
@@ -253,6 +257,38 @@ def test_score_estimate_hand_values():
     assert values["alpha_bias_error"] == pytest.approx(0.002 * 180.0 / math.pi, rel=1e-9)
     assert values["alpha_bias_true"] == pytest.approx(0.008 * 180.0 / math.pi, rel=1e-12)
     assert values["alpha_bias_sigma"] == pytest.approx(0.001 * 180.0 / math.pi, rel=1e-12)
+
+
+def test_score_estimate_normalized_errors_by_hand():
+    """``q_nees`` = mean over the record of (error / sigma)^2, from the estimate's own sigma;
+    instants without a finite positive sigma are left out; a lean estimate (no sigma) has none."""
+    truth = kinematic_truth(duration=180.0, rate=0.1)
+    est = truth.copy(deep=True)
+    n = truth.sizes["time"]
+    est["tas"] = est["tas"] + 0.3                                   # 0.3 m/s everywhere
+    sig = np.full(n, 0.1)
+    sig[0], sig[1] = np.nan, 0.0                                     # left out
+    sig[2:6] = 0.3                                                   # (0.3/0.3)^2 = 1 at 4 instants
+    est["tas_sigma"] = ("time", sig)                                 # (0.3/0.1)^2 = 9 at n - 6
+    est["wind_d"] = est["wind_d"] - 0.2                              # wind_up = -wind_d: +0.2
+    est["wind_d_sigma"] = ("time", np.full(n, 0.4))                  # (0.2/0.4)^2 = 0.25
+    meas = xr.Dataset({"tas": ("time", np.zeros(n))})
+    values, units = score_estimate(est, meas, truth, ("tas", "wind_up", "phi"))
+    assert values["tas_nees"] == pytest.approx((4 * 1.0 + (n - 6) * 9.0) / (n - 2), rel=1e-12)
+    assert units["tas_nees"] == "1"
+    assert values["wind_up_nees"] == pytest.approx(0.25, rel=1e-12)
+    assert "phi_nees" not in values                                  # no phi_sigma in the file
+
+
+def test_score_sigmas_key_and_point_keys():
+    base = study()
+    assert base.score_sigmas is False
+    on = study(STUDY.replace('seeds = 3', 'seeds = 3\nscore_sigmas = true'))
+    assert on.score_sigmas is True
+    # a scored-sigmas point is other content than a lean one; a lean one keeps the old key
+    assert {p.key for p in points(on)}.isdisjoint(p.key for p in points(base))
+    with pytest.raises(ConfigError, match=r"t.toml.*score_sigmas.*expected"):
+        study(STUDY.replace('seeds = 3', 'seeds = 3\nscore_sigmas = "yes"'))
 
 
 def _fake_record(seeds, scale):

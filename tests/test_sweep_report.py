@@ -35,7 +35,8 @@ from testbed.report import figures as F
 from testbed.report.document import TEXT_WIDTH_IN, render_html
 from testbed.study import store
 from testbed.study.report import (PANELS_PER_FIGURE, build_sweep_report, error_vs_setting_figure, load_sweep,
-                                  method_comparison_figure, scored_variables, sweep_document)
+                                  method_comparison_figure, nees_rows, nees_vs_setting_figure, scored_variables,
+                                  sweep_document)
 from testbed.study.spec import parse_study
 from testbed.synthetic import kinematic_truth
 
@@ -46,6 +47,7 @@ maneuvers = ["{truth}"]
 examples = [1]
 methods = ["smack", "ekf-rts"]
 seeds = 2
+score_sigmas = true
 
 [[axis]]
 name = "noise_scale"
@@ -113,6 +115,9 @@ def _expected_ids(ds: xr.Dataset) -> tuple[set, set]:
     figs = {f"fig-{a}-0" for a in axes}
     tables = {"study", "axes", "completeness", "prov-sweep", "prov-versions", "prov-times"}
     tables |= {f"sens-{a}" for a in axes}
+    if any(str(v).endswith("_nees") for v in ds.data_vars):
+        tables.add("nees")
+        figs |= {f"fig-nees-{a}" for a in axes}
     if ((ds["status"] == 0) | (ds["status"] == -1)).any():
         tables.add("problems")
     return figs, tables
@@ -284,6 +289,46 @@ def test_figures_fit_the_page_and_nothing_overlaps(engine_sweep, two_method_swee
             assert "[" in ax.get_xlabel() or ax.get_xlabel() == "measurement_set", (name, ax.get_xlabel())
             bb = ax.get_tightbbox(fig.canvas.get_renderer())
             assert fb.x0 - 1 <= bb.x0 and bb.x1 <= fb.x1 + 1 and fb.y0 - 1 <= bb.y0 and bb.y1 <= fb.y1 + 1, name
+
+
+def test_scored_sigmas_reach_the_result_and_the_report(engine_sweep):
+    """``score_sigmas = true``: every converged estimate has its quantities' normalized errors,
+    the report tabulates their mean (hand-recomputed here from the result) and plots it."""
+    ds = load_sweep(engine_sweep)
+    ok = (ds["status"] == 1).values
+    for q in ds.attrs["quantities"].split():
+        v = ds[f"{q}_nees"].values
+        assert np.isfinite(v[ok]).all() and (v[ok] > 0).all(), q
+        assert np.isnan(v[~ok]).all(), q          # failed and not-run estimates score nothing
+    rows = {r["name"]: r for r in nees_rows(ds) if r["method"] == "smack"}
+    v = ds["wind_speed_nees"].sel(method="smack").values
+    m = (ds["status"].sel(method="smack") == 1).values
+    assert rows["wind_speed_nees"]["mean"] == pytest.approx(float(v[m].mean()), rel=1e-12)
+    assert rows["wind_speed_nees"]["n"] == CONVERGED and rows["wind_speed_nees"]["interval"] is None
+    text = (engine_sweep / "report.html").read_text()
+    assert "Honesty of the sigmas" in text
+    assert _table_rows(text, "nees")[0][:4] == ["wind horizontal magnitude", F.method_label("smack"), "1",
+                                                f"{CONVERGED} (2)"]
+    fig = nees_vs_setting_figure(ds, "noise_scale")
+    assert [a.get_title() for a in fig.axes if a.get_visible()][:1] == ["wind horizontal magnitude"]
+    assert F.text_overlaps(fig) == []
+
+
+def test_constants_get_a_chi_square_interval(two_method_sweep):
+    """Estimated constants: mean of (error/sigma)^2 against the chi-square(n)/n interval, by hand."""
+    from scipy.stats import chi2
+
+    ds = load_sweep(two_method_sweep)
+    n = int(ds["status"].isel(method=0, example=0).size)                   # every estimate converged
+    k = ds.sizes["seed"]                                                  # the independent samples
+    ds["alpha_bias_error"] = xr.full_like(ds["status"], 0.2, dtype=float)
+    ds["alpha_bias_sigma"] = xr.full_like(ds["status"], 0.1, dtype=float)   # every error is 2 sigma
+    rows = [r for r in nees_rows(ds) if r["name"] == "alpha_bias_error" and r["method"] == "smack"]
+    assert len(rows) == 1
+    r = rows[0]
+    assert r["n"] == n and r["seeds"] == k and r["mean"] == pytest.approx(4.0) and r["within_3sigma"] == 1.0
+    assert r["interval"] == pytest.approx((chi2.ppf(0.025, k) / k, chi2.ppf(0.975, k) / k))
+    assert "Honesty of the sigmas" in render_html(sweep_document(ds))
 
 
 def test_report_of_something_else_is_a_clear_error(tmp_path):

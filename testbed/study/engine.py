@@ -157,7 +157,8 @@ def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_t
                     size = max(1, min(size, math.ceil(left / (2 * taper * len(ms)))))
                 batch = tuple(run[i:i + size])
                 tasks.append(TaskSpec(point_key=p.key, truth=truths[p.maneuver], suite=p.suite,
-                                      example=p.example, methods=ms, seeds=batch, quantities=study.quantities))
+                                      example=p.example, methods=ms, seeds=batch, quantities=study.quantities,
+                                      score_sigmas=study.score_sigmas))
                 left -= len(batch) * len(ms)
                 i += len(batch)
     return tasks

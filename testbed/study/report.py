@@ -28,6 +28,12 @@ What is shown
   error deviation at the axis's smallest and largest values (first and last label of a
   measurement-set axis) (median over seeds, then mean over the other axes), their ratio,
   and the log-log slope ``d ln(err) / d ln(setting)`` when every value is positive.
+* **Honesty of the sigmas** (when the study scored them, ``score_sigmas = true``, or
+  estimated constants): per scored quantity the mean over converged estimates of the
+  per-record normalized error squared ``*_nees`` (1 if the estimators' 1-sigmas are honest),
+  per constant the mean of ``(error / sigma)^2`` and the share within 3 sigma, with the
+  interval that 95 % of honest sweeps would fall in (chi-square over the seeds, the independent samples); then, per axis, that
+  mean against the setting.
 * **Method against method**: per quantity, each (point, seed)'s error deviation of one
   method against the first method's, with the line y = x (converged estimates of both).
 * **Provenance**: the result file, the study file as run (text), the software versions
@@ -49,7 +55,8 @@ from testbed.metrics import QUANTITIES
 
 __all__ = ["is_sweep", "load_sweep", "error_vs_setting_figure", "method_comparison_figure",
            "sensitivity_rows", "sensitivity_table", "seed_summary", "scored_variables", "status_counts",
-           "sweep_document", "build_sweep_report", "STATUS_TEXT", "PANELS_PER_FIGURE"]
+           "sweep_document", "build_sweep_report", "STATUS_TEXT", "PANELS_PER_FIGURE", "nees_variables",
+           "nees_rows", "nees_vs_setting_figure"]
 
 _BAND = (16.0, 84.0)  # percentiles of the band: +-1 sigma of a normal spread
 
@@ -570,6 +577,172 @@ def _axis_section(ds: xr.Dataset, axis: str, sens_rows: list):
     return sec
 
 
+def nees_variables(ds: xr.Dataset) -> list[tuple[str, str]]:
+    """[(name, label)] of the normalized errors the result holds: each quantity's ``*_nees``
+    (scored with ``score_sigmas``) and each estimated constant (``*_error`` with ``*_sigma``)."""
+    out = []
+    for q in str(ds.attrs.get("quantities", "")).split():
+        if f"{q}_nees" in ds and np.isfinite(ds[f"{q}_nees"].values).any():
+            out.append((f"{q}_nees", QUANTITIES[q][0] if q in QUANTITIES else q))
+    for name in sorted(ds.data_vars):
+        base = name[: -len("_error")] if name.endswith("_error") else None
+        if base and f"{base}_sigma" in ds and np.isfinite(ds[name].values).any():
+            out.append((name, f"{base} (estimated constant)"))
+    return out
+
+
+def _nees_values(ds: xr.Dataset, name: str) -> xr.DataArray:
+    """Per (point, seed) normalized error squared of ``name`` (a ``*_nees`` or a constant's ``*_error``)."""
+    if name.endswith("_nees"):
+        return ds[name]
+    sig = ds[f"{name[: -len('_error')]}_sigma"]
+    return (ds[name] / sig.where(sig > 0)) ** 2
+
+
+def nees_rows(ds: xr.Dataset) -> list[dict]:
+    """Rows of the honesty table: per (variable, method, example) over converged estimates of
+    every point: ``mean`` (mean normalized error squared), ``n`` (estimates), ``worst`` (the
+    largest mean over seeds at one point), ``within_3sigma`` (constants: share with
+    ``|error| <= 3 sigma``) and, for constants, the 95 % interval ``(lo, hi)`` of the mean of
+    ``seeds`` honest chi-square(1) draws, ``seeds`` the distinct seeds among them: a sweep's
+    points share their noise draws (common random numbers), so only the seeds are
+    independent samples (per-record means of time-correlated errors have no such simple
+    interval: None)."""
+    from scipy.stats import chi2
+
+    ok = ds["status"] == 1
+    rows = []
+    for name, label in nees_variables(ds):
+        v = _nees_values(ds, name).where(ok)
+        for method in ds["method"].values:
+            for example in ds["example"].values:
+                x = v.sel({"method": method, "example": example})
+                flat = x.values.ravel()
+                flat = flat[np.isfinite(flat)]
+                if not flat.size:
+                    continue
+                with warnings.catch_warnings():
+                    warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+                    per_point = np.nanmean(np.moveaxis(x.values, x.get_axis_num("seed"), -1), axis=-1)
+                constant = not name.endswith("_nees")
+                seed_ok = np.isfinite(np.moveaxis(x.values, x.get_axis_num("seed"), 0).reshape(x.sizes["seed"], -1))
+                k = int(np.count_nonzero(seed_ok.any(axis=1)))       # distinct seeds
+                rows.append(dict(name=name, label=label, method=str(method), example=int(example), n=flat.size,
+                                 seeds=k, mean=float(flat.mean()), worst=float(np.nanmax(per_point)),
+                                 within_3sigma=float(np.mean(flat <= 9.0)) if constant else None,
+                                 interval=(float(chi2.ppf(0.025, k) / k), float(chi2.ppf(0.975, k) / k))
+                                 if constant else None))
+    return rows
+
+
+def _nees_table(rows: list[dict]):
+    from testbed.report.document import Table
+
+    body, marks = [], []
+    for r in rows:
+        lo_hi = r["interval"]
+        outside = lo_hi is not None and not lo_hi[0] <= r["mean"] <= lo_hi[1]
+        body.append([r["label"], _method_label(r["method"]), str(r["example"]), f"{r['n']} ({r['seeds']})",
+                     _g(r["mean"]),
+                     f"{_g(lo_hi[0])} – {_g(lo_hi[1])}" if lo_hi else "—", _g(r["worst"]),
+                     f"{100 * r['within_3sigma']:.0f}%" if r["within_3sigma"] is not None else "—"])
+        marks.append([""] * 4 + ["diff" if outside else ""] + [""] * 3)
+    return Table(["variable", "method", "ex", "estimates (seeds)", "mean (error/σ)²", "honest 95 %", "worst point",
+                  "within 3σ"], body, "Normalized errors of the estimators' 1-sigmas", marks,
+                 notes="Converged estimates of every point. Quantities: each estimate's mean over the record of "
+                       "(estimate - truth)^2 / sigma^2, then the mean over estimates; the record's errors are "
+                       "correlated in time, so no simple interval applies, but far from 1 the sigmas are not "
+                       "honest (above 1: optimistic). Constants: (estimate - applied)^2 / sigma^2; highlighted "
+                       "when outside the interval that 95 % of sweeps with honest sigmas would give: the points "
+                       "share their noise draws (common random numbers), so the interval counts the seeds, not "
+                       "the estimates. Worst point: the largest mean over the seeds of one point.",
+                 ident="nees", align="lll")
+
+
+def nees_vs_setting_figure(ds: xr.Dataset, axis: str):
+    """Figure: mean normalized error squared over converged seeds against ``axis``, one panel
+    per :func:`nees_variables` entry (the other axes at their first value), a line at 1.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        None when the result holds no normalized errors.
+    """
+    from testbed.report.document import TEXT_WIDTH_IN
+
+    panels = nees_variables(ds)
+    if not panels:
+        return None
+    ok = ds["status"] == 1
+    others = {a: 0 for a in _axes(ds) if a != axis}
+    n = len(panels)
+    ncol = min(2, n)
+    nrow = math.ceil(n / ncol)
+    fig = _figure((TEXT_WIDTH_IN, 2.3 * nrow + 0.7))
+    axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
+    coord = ds[axis]
+    categorical = coord.dtype.kind in "OUS"
+    order = np.arange(coord.size) if categorical else np.argsort(coord.values.astype(float), kind="stable")
+    x = np.arange(coord.size) if categorical else coord.values.astype(float)[order]
+    n_ex = ds.sizes["example"]
+    legend = {}
+    for k, (name, label) in enumerate(panels):
+        ax = axes[k]
+        v = _nees_values(ds, name).where(ok)
+        for im, method in enumerate(ds["method"].values):
+            for ie, example in enumerate(ds["example"].values):
+                part = v.isel(dict(others, method=im, example=ie, maneuver=0)).isel({axis: order})
+                with warnings.catch_warnings():
+                    warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+                    mean = np.nanmean(part.transpose(axis, "seed").values, axis=1)
+                if not np.isfinite(mean).any():
+                    continue
+                tag = _method_label(method) + (f" ex{example}" if n_ex > 1 else "")
+                line, = ax.plot(x, mean, ["-", "--", ":", "-."][im % 4], color=f"C{(im * n_ex + ie) % 10}",
+                                marker="o", ms=3, label=tag)
+                legend.setdefault(tag, line)
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_title(label, fontsize="small")
+        ax.set_ylabel("mean (error/σ)² [1]")
+        ax.set_xlabel(_axis_label(ds, axis))
+        if categorical:
+            ax.set_xticks(x, [str(c) for c in coord.values], rotation=15)
+        elif _log_axis(x):
+            ax.set_xscale("log")
+        ax.grid(True, alpha=0.3)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=min(3, len(legend)),
+                   fontsize="small")
+    return fig
+
+
+def _sigmas_section(ds: xr.Dataset):
+    from testbed.report.document import FigureBlock, Paragraph, Section
+
+    sec = Section("Honesty of the sigmas", ident="sigmas")
+    rows = nees_rows(ds)
+    if not rows:
+        sec.blocks.append(Paragraph("No converged estimate has a normalized error."))
+        return sec
+    if not any(name.endswith("_nees") for name, _ in nees_variables(ds)):
+        sec.blocks.append(Paragraph("The per-instant sigmas of the quantities were not scored (set score_sigmas "
+                                    "= true in the study file); the estimated constants' are below."))
+    sec.blocks.append(_nees_table(rows))
+    for axis in _axes(ds):
+        fig = nees_vs_setting_figure(ds, axis)
+        if fig is not None:
+            held = [a for a in _axes(ds) if a != axis]
+            sec.blocks.append(FigureBlock(
+                fig, f"Mean normalized error squared against {axis} (converged seeds; dotted: 1, honest sigmas; "
+                     "above: optimistic)" + (". Other axes at their first value: " + ", ".join(
+                         f"{a} = {ds[a].values[0]}" for a in held) if held else "") + ".",
+                ident=f"fig-nees-{axis}"))
+    return sec
+
+
 def _methods_section(ds: xr.Dataset):
     from testbed.report.document import FigureBlock, Section
 
@@ -662,6 +835,8 @@ def sweep_document(ds: xr.Dataset, source=None):
     rows = sensitivity_rows(ds)
     for axis in axes:
         doc.sections.append(_axis_section(ds, axis, rows))
+    if nees_variables(ds):
+        doc.sections.append(_sigmas_section(ds))
     if len(_methods_with_results(ds)) > 1:
         doc.sections.append(_methods_section(ds))
     doc.sections.append(_provenance_section(ds, src))

@@ -15,6 +15,10 @@ optional unless noted)::
     first_seed = 0                      # seed numbers are first_seed .. first_seed + seeds - 1
     seeds_per_task = 5                  # seeds estimated by one dask task (default: automatic)
     quantities = ["wind_speed"]         # Table-2 quantities scored (default: the examples' rows)
+    score_sigmas = false                # also score the estimators' own 1-sigmas: per quantity the
+                                        #   mean over the record of (error / sigma)^2 (``*_nees``;
+                                        #   1 if the sigmas are honest). Costs the smoothed
+                                        #   covariance of every instant (a sweep normally skips it)
 
     [[axis]]                            # one swept setting = one dimension of the result
     name = "radar_rate"                 # dimension name (required, an identifier)
@@ -163,6 +167,7 @@ class Study:
     quantities: tuple[str, ...]
     sensors: str | None = None
     seeds_per_task: int | None = None
+    score_sigmas: bool = False
     source: str = "<study>"
     text: str = field(default="", repr=False)
     base_dir: Path = field(default=Path("."), repr=False)
@@ -317,6 +322,7 @@ def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir
     for i, q in enumerate(quantities):
         if q not in QUANTITIES:
             raise ConfigError(source, f"quantities[{i}]", f"expected one of {list(QUANTITIES)}, got {q!r}")
+    score_sigmas = t.get("score_sigmas", bool, False)
     axes = []
     used: set = set()
     for tab in t.tables("axis"):
@@ -327,7 +333,7 @@ def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir
     return Study(name=name, description=description, maneuvers=maneuvers, examples=examples,
                  methods=methods, seeds=seeds, first_seed=first_seed, axes=tuple(axes),
                  quantities=quantities, sensors=sensors, seeds_per_task=seeds_per_task,
-                 source=source, text=text, base_dir=base)
+                 score_sigmas=score_sigmas, source=source, text=text, base_dir=base)
 
 
 def load_study(path: str | Path) -> Study:
@@ -453,10 +459,11 @@ def expand(study: Study, truth_keys: dict[str, str]) -> list[Point]:
             for ie, ex in enumerate(study.examples):
                 suite = apply_settings(bases[ex], study, settings)
                 h = hashlib.sha256()
-                h.update(json.dumps({"truth": truth_keys[label], "example": ex,
-                                     "quantities": list(study.quantities),
-                                     "axes": [a.canonical() for a in study.axes],
-                                     "settings": settings}, sort_keys=True, default=repr).encode())
+                content = {"truth": truth_keys[label], "example": ex, "quantities": list(study.quantities),
+                           "axes": [a.canonical() for a in study.axes], "settings": settings}
+                if study.score_sigmas:  # (absent otherwise: the chunks of earlier sweeps keep their keys)
+                    content["score_sigmas"] = True
+                h.update(json.dumps(content, sort_keys=True, default=repr).encode())
                 h.update(_suite_fingerprint(suite).encode())
                 points.append(Point(index=(im, *combo, ie), maneuver=label, example=ex,
                                     settings=settings, suite=suite, key=h.hexdigest()[:20]))

@@ -243,7 +243,8 @@ def _labels(study):
 
 
 def _long_name(name: str) -> str:
-    for suffix, text in (("_error_mean", "mean error"), ("_error_dev", "standard deviation of the error"),
+    for suffix, text in (("_nees", "mean over the record of (error / estimator's 1-sigma)^2"),
+                         ("_error_mean", "mean error"), ("_error_dev", "standard deviation of the error"),
                          ("_error_max", "largest absolute error"), ("_error", "estimate minus applied value"),
                          ("_sigma", "estimator's 1-sigma"), ("_true", "value applied by the sensor models")):
         if name.endswith(suffix):

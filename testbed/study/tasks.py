@@ -73,6 +73,9 @@ class TaskSpec:
     seeds : tuple of int
     quantities : tuple of str
         Table-2 quantities scored.
+    score_sigmas : bool
+        Also score the estimators' per-instant 1-sigmas (``*_nees``): the full estimate
+        output (the smoothed covariance of every instant) instead of the lean one.
     """
 
     point_key: str
@@ -82,6 +85,7 @@ class TaskSpec:
     methods: tuple
     seeds: tuple
     quantities: tuple
+    score_sigmas: bool = False
 
 
 def _file_key(path: Path) -> str:
@@ -208,8 +212,11 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
     """Error summary of one estimate: ({name: value}, {name: units}).
 
     For each quantity ``q`` (Table-2 report units): ``q_error_mean``, ``q_error_dev``
-    (standard deviation over the record) and ``q_error_max`` (largest absolute error).
-    For each estimated constant ``p`` (``alpha_bias`` ...): ``p_error`` (estimate minus
+    (standard deviation over the record) and ``q_error_max`` (largest absolute error); when
+    the estimate holds the quantity's 1-sigma ``q_sigma`` (a full estimate file, not a lean
+    one), also ``q_nees``, the mean over the record of ``(error / sigma)^2`` (the normalized
+    error squared of that one component: 1 on average if the sigmas are honest; instants
+    without a finite, positive sigma are left out). For each estimated constant ``p`` (``alpha_bias`` ...): ``p_error`` (estimate minus
     the value the sensor models applied), ``p_sigma`` (the estimator's 1-sigma) and
     ``p_true``, in the report unit of the channel.
     """
@@ -225,6 +232,9 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
         for suffix, v in zip(("mean", "dev", "max"), stats):
             values[f"{q}_error_{suffix}"] = float(v)
             units[f"{q}_error_{suffix}"] = unit
+        if _sigma_name(q) in est:
+            values[f"{q}_nees"] = _nees(est, truth, q)
+            units[f"{q}_nees"] = "1"
     for name in est.data_vars:
         name = str(name)
         for kind, attr in PARAMETER_KINDS.items():
@@ -242,14 +252,32 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
     return values, units
 
 
-def _one_estimate(meas, truth, example, method, quantities):
+def _sigma_name(q: str) -> str:
+    """The estimate variable holding the 1-sigma of Table-2 quantity ``q``."""
+    return ("wind_d" if q == "wind_up" else q) + "_sigma"   # wind_up = -wind_d: the same sigma
+
+
+def _nees(est, truth, q) -> float:
+    """Mean over the record of ``(error / sigma)^2`` of quantity ``q`` (NaN if no instant has a
+    finite, positive sigma)."""
+    try:
+        d = error_series(est, truth, q)
+    except KeyError:
+        return float("nan")
+    s = np.broadcast_to(est[_sigma_name(q)].values, d.shape)
+    ok = np.isfinite(d) & np.isfinite(s) & (s > 0)
+    return float(np.mean((d[ok] / s[ok]) ** 2)) if ok.any() else float("nan")
+
+
+def _one_estimate(meas, truth, example, method, quantities, score_sigmas=False):
     from testbed.estimation.api import estimate
 
     t0 = time.perf_counter()
     try:
-        # lean: the scorer reads values and the constants' sigmas only, so the per-instant
-        # sigmas (the smoothed covariance of every instant) and residuals are not built
-        res = estimate(meas, example=example, method=method, lean=True)
+        # lean unless the sigmas are scored: the scorer then reads values and the constants'
+        # sigmas only, so the per-instant sigmas (the smoothed covariance of every instant)
+        # and residuals are not built
+        res = estimate(meas, example=example, method=method, lean=not score_sigmas)
     except Exception as exc:  # a failed estimate is a result of the study, not a crash of it
         return {}, {}, STATUS_ERROR, 0, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}", 0.0
     values, units = ({}, {}) if res.dataset is None else score_estimate(res.dataset, meas, truth, quantities)
@@ -291,7 +319,7 @@ def run_task(spec: TaskSpec) -> dict:
             if meas is None:
                 row = ({}, {}, STATUS_ERROR, 0, np.nan, failure, 0.0)
             else:
-                row = _one_estimate(meas, truth, spec.example, m, spec.quantities)
+                row = _one_estimate(meas, truth, spec.example, m, spec.quantities, spec.score_sigmas)
             rec = out[m]
             values, units, status, iters, wall, msg, solve = row
             rec["seed"].append(int(seed))
