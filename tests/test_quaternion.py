@@ -332,10 +332,54 @@ def test_unsupported_configurations_are_refused():
     meas, _ = loop_measurements(EX4, rate=2.0, duration=10.0)
     with pytest.raises(EstimationConfigError, match="delay"):
         build_quaternion_problem(meas, config(EX4).with_(delay=("ax",)))
-    with pytest.raises(EstimationConfigError, match="Euler-angle"):
-        build_quaternion_problem(meas, config(EX4).with_(bias=("phi",)))
     with pytest.raises(EstimationConfigError, match="smack"):
         estimate_quaternion(meas, config(EX4).with_(method="iekf-rts"))
+
+
+def test_euler_angle_parameter_columns_match_finite_differences():
+    """Bias / scale-factor states of the Euler-angle channels enter the attitude-measurement
+    residual through the corrected angles (z - b) / (1 + s): their Jacobian columns against
+    central differences of the whitened residual (second-order remainder at eps = 1e-6:
+    ~1e-10 of the column)."""
+    meas, _ = loop_measurements(EX4, rate=2.0, duration=20.0)
+    qp = build_quaternion_problem(meas, config(EX4).with_(bias=("phi", "psi"), scale_factor=("theta",)))
+    q0, x0, d, _ = initial_guess(qp)
+    cols = [qp.model.index(nm) for nm in ("phi_bias", "psi_bias", "theta_scale_factor")]
+    x0 = x0.copy()
+    x0[cols] = (0.01, -0.02, 0.03)
+    Q, X, _ = qp.propagate(q0, x0, d)
+    _, H = qp.linearize(Q, X)
+    eps = 1e-6
+    for c in cols:
+        Xp, Xm = X.copy(), X.copy()
+        Xp[:, c] += eps
+        Xm[:, c] -= eps
+        num = -(qp.linearize(Q, Xp, jacobian=False)[0] - qp.linearize(Q, Xm, jacobian=False)[0]) / (2 * eps)
+        np.testing.assert_allclose(H[:, :, c], num, atol=1e-6 * np.abs(num).max(), err_msg=qp.names[c])
+        assert np.abs(num).max() > 0, qp.names[c]            # the column is not trivially zero
+
+
+def test_noiseless_loop_gives_back_euler_angle_biases():
+    """Through +-90 deg pitch, a heading bias of 2 deg, a roll bias of -0.5 deg and a pitch scale
+    factor of 1 % on the measured angles are estimated back from noiseless data (the
+    accelerometers and radar fix the attitude; the loop's horizontal acceleration fixes the
+    heading). Tolerance: the forcing trade-off of the noiseless loop test (~1e-3 deg)."""
+    meas, q_true = loop_measurements(EX4 + ("tas", "alpha", "beta"), rate=10.0)
+    meas["psi"] = meas["psi"] + 2.0 * DEG
+    meas["phi"] = meas["phi"] - 0.5 * DEG
+    meas["theta"] = meas["theta"] * 1.01
+    cfg = config(EX4 + ("tas", "alpha", "beta"), north=300.0, east=300.0, h=300.0).with_(
+        bias=("phi", "psi"), scale_factor=("theta",))
+    res = estimate_quaternion(meas, cfg)
+    assert res.success, res.message
+    ds = res.dataset
+    assert float(ds["psi_bias"]) == pytest.approx(2.0 * DEG, abs=1e-3 * DEG)
+    assert float(ds["phi_bias"]) == pytest.approx(-0.5 * DEG, abs=1e-3 * DEG)
+    assert float(ds["theta_scale_factor"]) == pytest.approx(0.01, abs=1e-5)
+    for nm in ("psi_bias", "phi_bias", "theta_scale_factor"):
+        assert 0 < float(ds[f"{nm}_sigma"]) < np.inf, nm
+    err = attitude_error(quats(ds), q_true)
+    assert np.degrees(err.max()) < 2e-3, np.degrees(err.max())
 
 
 def test_rotation_error_state_names_are_in_the_model(small_problem):

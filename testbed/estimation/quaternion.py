@@ -239,12 +239,17 @@ class QuaternionProblem(RecordProblem):
             if all(a in self.channels for a in ("phi", "theta", "psi")) else None
         self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
         self._block = np.zeros(self.N, bool)
+        self._eul_par = None
         if self._eul is not None:
             self._block = np.all(self.mask[:, self._eul], axis=1)
             # row of each sample in the attitude-measurement arrays (valid where _block)
             self._block_row = np.cumsum(self._block) - 1
             zm = self.z[self._block][:, self._eul]
+            self._z_eul = zm
             self._q_meas = frames.quat_from_euler(zm[:, 0], zm[:, 1], zm[:, 2])
+            # bias / scale-factor states of the three angle channels (None where not estimated)
+            pars = [self._par[c] for c in ("phi", "theta", "psi")]
+            self._eul_par = pars if any(i is not None for p in pars for i in p) else None
             sig = self.sigma[self._eul]
             E = frames.body_rate_matrix(zm[:, 0], zm[:, 1])
             C = E @ np.diag(sig ** 2) @ np.swapaxes(E, 1, 2) + (EULER_FLOOR * sig.min()) ** 2 * np.eye(3)
@@ -325,16 +330,49 @@ class QuaternionProblem(RecordProblem):
             b = block
             rows = self._block_row[sl][b]
             Wb = self._W[rows]
-            rv = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q[sl][b]), self._q_meas[rows]))
+            q_meas, eul_par = self._q_meas[rows], None
+            if self._eul_par is not None:
+                q_meas, eul_par = self._corrected_attitude(X[sl][b], rows)
+            rv = frames.rotation_vector_from_quat(_qmul(frames.quat_conjugate(Q[sl][b]), q_meas))
             r[np.ix_(b, self._eul)] = np.einsum("nij,nj->ni", Wb, rv)
             if jacobian:
                 Hb = np.zeros((int(b.sum()), 3, self.n))
                 # q_meas = q (x) exp(r): a model error dtheta changes r by -J_l^-1(r) dtheta
                 Hb[:, :, self.rot] = np.einsum("nij,njk->nik", Wb, left_jacobian_inverse(rv))
+                if eul_par is not None:
+                    # corrected angles eps = (z - b) / (1 + s); q_meas(eps + de) = q_meas (x)
+                    # exp(E(eps) de) (body-frame increment), which changes r by J_r^-1(r) E de
+                    # (J_r^-1(r) = J_l^-1(-r)); H = -dr/dx
+                    G = np.einsum("nij,njk,nkl->nil", Wb, left_jacobian_inverse(-rv), eul_par[0])
+                    for i, (ib, isc) in enumerate(self._eul_par):
+                        if ib is not None:
+                            Hb[:, :, ib] -= G[:, :, i] * eul_par[1][:, i, None]
+                        if isc is not None:
+                            Hb[:, :, isc] -= G[:, :, i] * eul_par[2][:, i, None]
                 Hsel = H[b]
                 Hsel[:, self._eul, :] = Hb
                 H[b] = Hsel
         return r, H
+
+    def _corrected_attitude(self, Xb, rows):
+        """The measured attitude with the estimated angle biases / scale factors taken out.
+
+        ``eps_i = (z_i - b_i) / (1 + s_i)`` per angle channel (``z = (1 + s) angle + b``).
+        Returns ``q(eps)`` (nb, 4) and ``(E(eps), deps/db, deps/ds)``: the body-rate matrix
+        (nb, 3, 3) and the partials (nb, 3) of each angle (0 where not estimated).
+        """
+        zb = self._z_eul[rows]
+        b = np.zeros_like(zb)
+        s = np.zeros_like(zb)
+        for i, (ib, isc) in enumerate(self._eul_par):
+            if ib is not None:
+                b[:, i] = Xb[:, ib]
+            if isc is not None:
+                s[:, i] = Xb[:, isc]
+        eps = (zb - b) / (1.0 + s)
+        q = frames.quat_from_euler(eps[:, 0], eps[:, 1], eps[:, 2])
+        E = frames.body_rate_matrix(eps[:, 0], eps[:, 1])
+        return q, (E, -1.0 / (1.0 + s), -(zb - b) / (1.0 + s) ** 2)
 
     # -- cost ----------------------------------------------------------------------------------
     def forcing_whitened(self, d):
@@ -605,18 +643,14 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
     FlightDataError
         As :func:`~testbed.estimation.problem.build_problem`.
     EstimationConfigError
-        Time delays, bias / scale factor of an Euler-angle channel, or a-priori
-        information on attitude states (not supported by this model).
+        Time delays, or a-priori information on attitude states (not supported by this
+        model).
     """
     cfg = config
     src = cfg.source
     if cfg.delay:
         raise EstimationConfigError(src, "parameters.delay", "the quaternion attitude model does not "
                                     f"estimate time delays yet (got {list(cfg.delay)}); use attitude = 'euler'")
-    bad = [c for c in tuple(cfg.bias) + tuple(cfg.scale_factor) if c in ("phi", "theta", "psi")]
-    if bad:
-        raise EstimationConfigError(src, "parameters", f"the quaternion attitude model does not estimate "
-                                    f"bias or scale factor of Euler-angle channels (got {bad})")
     att_prior = sorted(s for s in set(cfg.prior_sigma) | set(cfg.prior_mean) if s in _EULER_ATT)
     if att_prior:
         raise EstimationConfigError(src, "prior", f"a-priori information on Euler-model attitude states "
