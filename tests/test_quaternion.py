@@ -382,6 +382,41 @@ def test_noiseless_loop_gives_back_euler_angle_biases():
     assert np.degrees(err.max()) < 2e-3, np.degrees(err.max())
 
 
+def test_heading_scale_factor_through_plus_minus_180_deg():
+    """A heading scale factor on a turn through +-180 deg heading (sense.py scales the
+    continuous heading): the quaternion model, whose angles from the quaternion are wrapped,
+    agrees with the Euler model (continuous psi state) and with the applied 2 %, within 3
+    sigma; before the measurement was unwrapped it gave -0.1 % and 3.8 deg heading errors."""
+    from testbed.sensors import load_suite, sense
+    from testbed.synthetic import kinematic_truth
+
+    truth = kinematic_truth(duration=180.0, rate=10.0, heading_deg=90.0)   # heading 90 -> -90 via 180
+    suite = load_suite("example4")
+    suite = dataclasses.replace(suite, channels=tuple(
+        dataclasses.replace(c, scale_factor=0.02, bias=0.0) if c.name == "psi" else c for c in suite.channels))
+    meas = sense(truth, suite, seed=2)
+    out = {}
+    for att in ("euler", "quaternion"):
+        res = estimate(meas, example_config(4, attitude=att).with_(scale_factor=("psi",)))
+        assert res.success, res.message
+        ds = res.dataset
+        out[att] = float(ds["psi_scale_factor"]), float(ds["psi_scale_factor_sigma"])
+        assert abs(out[att][0] - 0.02) < 3 * out[att][1], (att, out[att])
+        err = frames.wrap_angle(ds["psi"].values - truth.interp(time=ds["time"].values)["psi"].values)
+        assert np.sqrt(np.mean(err ** 2)) < 0.5 * DEG, att
+    # the two attitude models (their attitude chains and forcing differ: body rates against
+    # Euler-angle derivatives) agree to a fraction of the sigma (measured: 0.09 sigma)
+    assert abs(out["euler"][0] - out["quaternion"][0]) < 0.3 * out["euler"][1]
+
+
+def test_roll_or_heading_scale_factor_through_the_vertical_is_refused():
+    meas, _ = loop_measurements(EX4, rate=2.0, duration=20.0)
+    for c in ("phi", "psi"):
+        with pytest.raises(EstimationConfigError, match=rf"scale_factor.*{c} is not defined"):
+            build_quaternion_problem(meas, config(EX4).with_(scale_factor=(c,)))
+    build_quaternion_problem(meas, config(EX4).with_(scale_factor=("theta",), bias=("phi", "psi")))
+
+
 def test_rotation_error_state_names_are_in_the_model(small_problem):
     qp = small_problem[0]
     assert [qp.names[i] for i in qp.rot] == list(ROT)

@@ -61,7 +61,8 @@ def _savgol(yg, win, h, max_deriv):
     windows = np.lib.stride_tricks.sliding_window_view(yg, win) if win <= _FFT_WINDOW else None
     out = []
     for d in range(max_deriv + 1):
-        center = math.factorial(d) * P[d]          # the window's cubic's derivative d at its centre
+        # the window's cubic's derivative d at its centre (a cubic's 4th and higher are 0)
+        center = math.factorial(d) * P[d] if d < 4 else np.zeros(win)
         v = np.empty_like(yg)
         if windows is not None:
             v[half:len(yg) - half] = windows @ center

@@ -238,6 +238,17 @@ class QuaternionProblem(RecordProblem):
         self._eul = [self.channels.index(a) for a in ("phi", "theta", "psi")] \
             if all(a in self.channels for a in ("phi", "theta", "psi")) else None
         self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        # A scale factor multiplies the continuous angle (the contract's measured = (1 + s)
+        # true + b, with true continuous in time, as the sensor models apply it); the model's
+        # angles from the quaternion are wrapped. For a scaled angle channel the measurement
+        # is unwrapped in time once here, and the model angle is put on its branch (below).
+        self._z_unw = self.z.copy()
+        self._scaled_angle = {}
+        for j, c in enumerate(self.channels):
+            if c in ("phi", "theta", "psi") and self._par[c][1] is not None:
+                ok = np.isfinite(self.z[:, j])
+                self._z_unw[ok, j] = np.unwrap(self.z[ok, j])
+                self._scaled_angle[c] = j
         self._block = np.zeros(self.N, bool)
         self._eul_par = None
         if self._eul is not None:
@@ -245,7 +256,7 @@ class QuaternionProblem(RecordProblem):
             # row of each sample in the attitude-measurement arrays (valid where _block)
             self._block_row = np.cumsum(self._block) - 1
             zm = self.z[self._block][:, self._eul]
-            self._z_eul = zm
+            self._z_eul = self._z_unw[self._block][:, self._eul]
             self._q_meas = frames.quat_from_euler(zm[:, 0], zm[:, 1], zm[:, 2])
             # bias / scale-factor states of the three angle channels (None where not estimated)
             pars = [self._par[c] for c in ("phi", "theta", "psi")]
@@ -299,13 +310,19 @@ class QuaternionProblem(RecordProblem):
             ib, isc = self._par[c]
             s = X[:, isc] if isc is not None else 0.0
             b = X[:, ib] if ib is not None else 0.0
-            y[:, j] = (1.0 + s) * qv.val + b
+            val = qv.val
+            if c in self._scaled_angle:
+                # the model angle on the branch of the unwrapped measurement, (z - b) / (1 + s)
+                # (a piecewise constant 2 pi k: no change to the Jacobian)
+                ref = (self._z_unw[sl, j] - b) / (1.0 + s)
+                val = np.where(np.isfinite(ref), ref + frames.wrap_angle(val - np.nan_to_num(ref)), val)
+            y[:, j] = (1.0 + s) * val + b
             if jacobian:
                 for st, dd in qv.jac.items():
                     H[:, j, idx[st]] = dd
                 H[:, j, :] *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]
                 if isc is not None:
-                    H[:, j, isc] += qv.val
+                    H[:, j, isc] += val
                 if ib is not None:
                     H[:, j, ib] += 1.0
         return y, H
@@ -630,6 +647,37 @@ def negative_log_likelihood(problem: QuaternionProblem, sol: QuaternionSolution)
 
 
 # -- building the problem ---------------------------------------------------------------------
+#: Measured pitch beyond which roll and heading have no continuous branch (they jump by
+#: 180 deg as pitch passes +-90 deg), so a scale factor of them is not defined. [rad]
+SCALED_ANGLE_PITCH_LIMIT = np.radians(80.0)
+
+
+def _check_scaled_angles(pb, cfg):
+    """Refuse a scale factor of roll or heading on a record through the vertical.
+
+    ``measured = (1 + s) true + b`` needs the true angle continuous in time; roll and
+    heading jump by 180 deg where pitch passes +-90 deg, and which way the jump is unwrapped
+    (+180 or -180) changes ``s true`` by ``2 pi s``. Seen as a jump of the measured angle
+    of more than 0.75 pi between samples, or as measured pitch beyond 80 deg.
+    """
+    for c in ("phi", "psi"):
+        if c not in cfg.scale_factor or c not in pb.channels:
+            continue
+        z = pb.z[:, pb.channels.index(c)]
+        z = z[np.isfinite(z)]
+        jumps = np.abs(frames.wrap_angle(np.diff(z))) > 0.75 * np.pi
+        steep = False
+        if "theta" in pb.channels:
+            th = pb.z[:, pb.channels.index("theta")]
+            steep = bool(np.any(np.abs(th[np.isfinite(th)]) > SCALED_ANGLE_PITCH_LIMIT))
+        if jumps.any() or steep:
+            raise EstimationConfigError(cfg.source, "parameters.scale_factor", (
+                f"a scale factor of {c} is not defined on this record: it passes the vertical (measured "
+                f"pitch beyond {np.degrees(SCALED_ANGLE_PITCH_LIMIT):.0f} deg or a 180 deg jump of {c}), where "
+                f"roll and heading jump by 180 deg and (1 + s) {c} has no single branch; estimate a bias of {c}, "
+                "or a scale factor of theta"))
+
+
 def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
                              source: str | None = None) -> QuaternionProblem:
     """The :class:`QuaternionProblem` of one record and a config (``attitude`` may be either).
@@ -644,7 +692,8 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
         As :func:`~testbed.estimation.problem.build_problem`.
     EstimationConfigError
         Time delays, or a-priori information on attitude states (not supported by this
-        model).
+        model); a scale factor of roll or heading on a record through the vertical
+        (:func:`_check_scaled_angles`).
     """
     cfg = config
     src = cfg.source
@@ -656,6 +705,7 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
         raise EstimationConfigError(src, "prior", f"a-priori information on Euler-model attitude states "
                                     f"{att_prior} has no meaning in the quaternion model; remove it")
     pb = build_problem(meas, cfg.with_(attitude="euler"), source)
+    _check_scaled_angles(pb, cfg)
     winds = pb.model.has("wind_n")
     keep = set(pb.model.names[: pb.model.nd]) | set(_EULER_ATT)
     if winds:

@@ -166,6 +166,42 @@ def _panel_text(ds: xr.Dataset, name: str) -> tuple[str, str]:
     return f"{name[: -len('_error')]} (estimated constant)", f"|estimate - applied| [{unit}]"
 
 
+def _setting_panels(ds: xr.Dataset, axis: str, n: int):
+    """A figure of ``n`` panels (two a row) against ``axis``: ``(fig, axes, order, x)``, with
+    the axis's values in increasing order (``order``) and their plotting positions ``x``."""
+    from testbed.report.document import TEXT_WIDTH_IN
+
+    ncol = min(2, n)
+    nrow = math.ceil(n / ncol)
+    fig = _figure((TEXT_WIDTH_IN, 2.3 * nrow + 0.7))
+    axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
+    coord = ds[axis]
+    # Numeric axes are drawn in increasing order (a study lists its baseline first).
+    order = np.arange(coord.size) if coord.dtype.kind in "OUS" else np.argsort(coord.values.astype(float),
+                                                                               kind="stable")
+    x = np.arange(coord.size) if coord.dtype.kind in "OUS" else coord.values.astype(float)[order]
+    return fig, axes, order, x
+
+
+def _finish_setting_panels(fig, axes, n: int, ds: xr.Dataset, axis: str, x, legend: dict):
+    """The x axis of every used panel (labels of a categorical axis, log scale of a wide one),
+    the unused panels hidden, one legend below."""
+    coord = ds[axis]
+    for ax in axes[:n]:
+        ax.set_xlabel(_axis_label(ds, axis))
+        if coord.dtype.kind in "OUS":
+            ax.set_xticks(x, [str(v) for v in coord.values], rotation=15)
+        elif _log_axis(x):
+            ax.set_xscale("log")
+        ax.grid(True, alpha=0.3)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=min(3, len(legend)),
+                   fontsize="small")
+    return fig
+
+
 def error_vs_setting_figure(ds: xr.Dataset, axis: str, variables=None, converged_panel: bool = True):
     """Figure: scored variables (and the converged fraction) against ``axis``.
 
@@ -185,8 +221,6 @@ def error_vs_setting_figure(ds: xr.Dataset, axis: str, variables=None, converged
     matplotlib.figure.Figure
         ``TEXT_WIDTH_IN`` wide (A4 text width), two panels a row, legend below.
     """
-    from testbed.report.document import TEXT_WIDTH_IN
-
     scored = list(scored_variables(ds) if variables is None else variables)
     others = [a for a in _axes(ds) if a != axis]
     split = others[0] if len(others) == 1 and ds.sizes[others[0]] <= 6 else None
@@ -194,15 +228,7 @@ def error_vs_setting_figure(ds: xr.Dataset, axis: str, variables=None, converged
     ok = ds["status"] == 1
     panels = scored + ([("converged", "fraction converged")] if converged_panel else [])
     n = len(panels)
-    ncol = min(2, n)
-    nrow = math.ceil(n / ncol)
-    fig = _figure((TEXT_WIDTH_IN, 2.3 * nrow + 0.7))
-    axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
-    coord = ds[axis]
-    categorical = coord.dtype.kind in "OUS"
-    # Numeric axes are drawn in increasing order (a study lists its baseline first).
-    order = np.arange(coord.size) if categorical else np.argsort(coord.values.astype(float), kind="stable")
-    x = np.arange(coord.size) if categorical else coord.values.astype(float)[order]
+    fig, axes, order, x = _setting_panels(ds, axis, n)
     styles = ["-", "--", ":", "-."]
     n_ex = ds.sizes["example"]
     legend = {}
@@ -243,18 +269,7 @@ def error_vs_setting_figure(ds: xr.Dataset, axis: str, variables=None, converged
             title, ylabel = _panel_text(ds, name)
             ax.set_title(title, fontsize="small")
             ax.set_ylabel(ylabel)
-        ax.set_xlabel(_axis_label(ds, axis))
-        if categorical:
-            ax.set_xticks(x, [str(v) for v in coord.values], rotation=15)
-        elif _log_axis(x):
-            ax.set_xscale("log")
-        ax.grid(True, alpha=0.3)
-    for ax in axes[n:]:
-        ax.set_visible(False)
-    if legend:
-        fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=min(3, len(legend)),
-                   fontsize="small")
-    return fig
+    return _finish_setting_panels(fig, axes, n, ds, axis, x, legend)
 
 
 def _axis_label(ds: xr.Dataset, axis: str) -> str:
@@ -668,22 +683,13 @@ def nees_vs_setting_figure(ds: xr.Dataset, axis: str):
     matplotlib.figure.Figure or None
         None when the result holds no normalized errors.
     """
-    from testbed.report.document import TEXT_WIDTH_IN
-
     panels = nees_variables(ds)
     if not panels:
         return None
     ok = ds["status"] == 1
     others = {a: 0 for a in _axes(ds) if a != axis}
     n = len(panels)
-    ncol = min(2, n)
-    nrow = math.ceil(n / ncol)
-    fig = _figure((TEXT_WIDTH_IN, 2.3 * nrow + 0.7))
-    axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
-    coord = ds[axis]
-    categorical = coord.dtype.kind in "OUS"
-    order = np.arange(coord.size) if categorical else np.argsort(coord.values.astype(float), kind="stable")
-    x = np.arange(coord.size) if categorical else coord.values.astype(float)[order]
+    fig, axes, order, x = _setting_panels(ds, axis, n)
     n_ex = ds.sizes["example"]
     legend = {}
     for k, (name, label) in enumerate(panels):
@@ -705,18 +711,7 @@ def nees_vs_setting_figure(ds: xr.Dataset, axis: str):
         ax.set_yscale("log")
         ax.set_title(label, fontsize="small")
         ax.set_ylabel("mean (error/σ)² [1]")
-        ax.set_xlabel(_axis_label(ds, axis))
-        if categorical:
-            ax.set_xticks(x, [str(c) for c in coord.values], rotation=15)
-        elif _log_axis(x):
-            ax.set_xscale("log")
-        ax.grid(True, alpha=0.3)
-    for ax in axes[n:]:
-        ax.set_visible(False)
-    if legend:
-        fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=min(3, len(legend)),
-                   fontsize="small")
-    return fig
+    return _finish_setting_panels(fig, axes, n, ds, axis, x, legend)
 
 
 def _sigmas_section(ds: xr.Dataset):
@@ -738,7 +733,9 @@ def _sigmas_section(ds: xr.Dataset):
             sec.blocks.append(FigureBlock(
                 fig, f"Mean normalized error squared against {axis} (converged seeds; dotted: 1, honest sigmas; "
                      "above: optimistic)" + (". Other axes at their first value: " + ", ".join(
-                         f"{a} = {ds[a].values[0]}" for a in held) if held else "") + ".",
+                         f"{a} = {ds[a].values[0]}" for a in held) if held else "")
+                + (f"; maneuver {ds['maneuver'].values[0]} (the table covers every maneuver)"
+                   if ds.sizes["maneuver"] > 1 else "") + ".",
                 ident=f"fig-nees-{axis}"))
     return sec
 
