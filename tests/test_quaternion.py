@@ -36,7 +36,8 @@ UNITS = {"ax": "m s-2", "ay": "m s-2", "az": "m s-2", "p": "rad s-1", "q": "rad 
          "wind_d": "m s-1"}
 
 
-def analytic_loop(rate=10.0, duration=36.0, V=200.0, omega=0.15, heading=30 * DEG, wind=(5.0, -3.0, 0.0)):
+def analytic_loop(rate=10.0, duration=36.0, V=200.0, omega=0.15, heading=30 * DEG, wind=(5.0, -3.0, 0.0),
+                  t_shift=0.0):
     """Exact truth of a vertical circle flown at constant speed and pitch rate (alpha = 0 in still air).
 
     Flight-path angle = pitch = ``omega t``; it passes +90 deg at 10.5 s and -90 deg at 31.4 s.
@@ -44,7 +45,7 @@ def analytic_loop(rate=10.0, duration=36.0, V=200.0, omega=0.15, heading=30 * DE
     body rates ``[0, omega, 0]``; every channel from :mod:`testbed.frames`.
     """
     t = np.arange(0.0, duration + 1e-9, 1.0 / rate)
-    g = omega * t
+    g = omega * (t + t_shift)         # t_shift: the flight's state t_shift later (a delay: negative)
     R = V / omega
     q = _qmul(frames.quat_from_euler(0.0, 0.0, heading)[None, :], _qexp(np.stack([0 * g, g, 0 * g], 1)))
     L = frames.dcm_from_quat(q)
@@ -64,10 +65,13 @@ def analytic_loop(rate=10.0, duration=36.0, V=200.0, omega=0.15, heading=30 * DE
     return t, vals, q
 
 
-def loop_measurements(channels, **kw):
-    """Noiseless measurement record of :func:`analytic_loop` (sigma attrs are the weights)."""
+def loop_measurements(channels, delays=None, **kw):
+    """Noiseless measurement record of :func:`analytic_loop` (sigma attrs are the weights);
+    ``delays`` {channel: tau}: that channel reads the flight ``tau`` seconds late (exactly)."""
     t, vals, q = analytic_loop(**kw)
-    data = {c: ("time", vals[c], {"units": UNITS[c], **({"sigma": SIGMA[c]} if c in SIGMA else {})})
+    delays = delays or {}
+    late = {c: analytic_loop(t_shift=-tau, **kw)[1][c] for c, tau in delays.items()}
+    data = {c: ("time", late.get(c, vals[c]), {"units": UNITS[c], **({"sigma": SIGMA[c]} if c in SIGMA else {})})
             for c in tuple(channels) + ("wind_n", "wind_e", "wind_d")}
     ds = xr.Dataset(data, coords={"time": ("time", t, {"units": "s"})}, attrs={"kind": "measurements"})
     return ds, q
@@ -330,8 +334,8 @@ def test_rising_turn_matches_euler_model(example):
 # -- configuration errors ----------------------------------------------------------------------------
 def test_unsupported_configurations_are_refused():
     meas, _ = loop_measurements(EX4, rate=2.0, duration=10.0)
-    with pytest.raises(EstimationConfigError, match="delay"):
-        build_quaternion_problem(meas, config(EX4).with_(delay=("ax",)))
+    with pytest.raises(EstimationConfigError, match=r"parameters.delay.*Euler-angle channels"):
+        build_quaternion_problem(meas, config(EX4).with_(delay=("psi",)))
     with pytest.raises(EstimationConfigError, match="smack"):
         estimate_quaternion(meas, config(EX4).with_(method="iekf-rts"))
 
@@ -415,6 +419,67 @@ def test_roll_or_heading_scale_factor_through_the_vertical_is_refused():
         with pytest.raises(EstimationConfigError, match=rf"scale_factor.*{c} is not defined"):
             build_quaternion_problem(meas, config(EX4).with_(scale_factor=(c,)))
     build_quaternion_problem(meas, config(EX4).with_(scale_factor=("theta",), bias=("phi", "psi")))
+
+
+def test_delayed_channel_columns_match_finite_differences():
+    """A delayed channel is read from its sample's state extrapolated over
+    ``delta = m dt - tau`` (attitude through the rate chain's rotation): its Jacobian, the
+    delay's column included, against central differences of the whitened residuals in the
+    error state (rotation errors applied as q (x) exp(dtheta/2)); eps = 1e-6, remainder
+    second order (~1e-6 of the largest entry)."""
+    fit = EX5 + ("tas", "alpha", "beta")
+    meas, _ = loop_measurements(fit, rate=5.0, duration=20.0)
+    qp = build_quaternion_problem(meas, config(fit).with_(delay=("ax", "q", "tas", "range")))
+    q0, x0, d, _ = initial_guess(qp)
+    x0 = x0.copy()
+    for c, tau in (("ax", 0.13), ("q", -0.07), ("tas", 0.31), ("range", 0.05)):
+        x0[qp.model.index(f"{c}_delay")] = tau
+    Q, X, _ = qp.propagate(q0, x0, d)
+    qp._shift["tas"] = 2                    # a re-indexed channel too (delta = 2 dt - tau = 0.09 s)
+    r0, H = qp.linearize(Q, X)
+    rng = np.random.default_rng(5)
+    eps = 1e-6
+    cols = [qp.channels.index(c) for c in ("ax", "q", "tas", "range")]
+    for trial in range(3):
+        dx = rng.normal(size=qp.n)
+        dx[[qp.model.index(f"{c}_delay") for c in ("ax", "q", "tas", "range")]] *= 0.1
+        out = []
+        for sgn in (1.0, -1.0):
+            Qp = _qmul(Q, _qexp(sgn * eps * np.broadcast_to(dx[qp.rot], (qp.N, 3))))
+            Xp = X + sgn * eps * dx
+            out.append(qp.linearize(Qp, Xp, jacobian=False)[0])
+        num = -(out[0] - out[1]) / (2 * eps)
+        pred = H @ dx
+        scale = np.abs(num[:, cols]).max()
+        np.testing.assert_allclose(pred[:, cols], num[:, cols], atol=1e-5 * scale)
+
+
+def test_noiseless_loop_gives_back_delays_through_the_vertical():
+    """Accelerometer z, airspeed and radar range read the loop 0.15, 0.35 and 0.25 s late
+    (exactly: the analytic flight at t - tau), at 10 Hz through +-90 deg pitch. The delays
+    come back within their 1-sigma (at the preset weights: 0.016, 0.14, 0.005 s), the channels
+    are re-indexed by 2-3 whole samples, J' falls to the undelayed record's (the noiseless
+    loop's forcing trade-off, 121.47) to 1e-3, and the attitude error is the undelayed fit's
+    (3e-3 deg) where leaving the delays out makes it 0.9 deg."""
+    fit = EX5 + ("tas", "alpha", "beta")
+    delays = {"az": 0.15, "tas": 0.35, "range": 0.25}
+    meas, q_true = loop_measurements(fit, delays=delays, rate=10.0)
+    res = estimate_quaternion(meas, config(fit).with_(delay=tuple(delays)))
+    assert res.success, res.message
+    ds = res.dataset
+    for c, tau in delays.items():
+        assert abs(float(ds[f"{c}_delay"]) - tau) < float(ds[f"{c}_delay_sigma"]), c
+        assert ds[f"{c}_delay"].attrs["units"] == "s"
+        # re-indexed by whole samples: the nearest, or its neighbour within the hysteresis
+        assert abs(res.problem.delay_shift(c) - tau / 0.1) <= 0.6, c
+    clean = estimate_quaternion(loop_measurements(fit, rate=10.0)[0], config(fit))
+    assert res.cost_history[-1] == pytest.approx(clean.cost_history[-1], rel=1e-3)
+    err = attitude_error(quats(ds), q_true)
+    assert np.degrees(err.max()) < 0.01, np.degrees(err.max())
+    ref = estimate_quaternion(meas, config(fit))                     # the delays left out
+    assert np.degrees(attitude_error(quats(ref.dataset), q_true).max()) > 0.5
+    # residuals are on the samples' own times: NaN where a re-indexed channel has no row
+    assert np.isnan(ds["residual_range"].values[:2]).all() and np.isfinite(ds["residual_range"].values[2:]).all()
 
 
 def test_rotation_error_state_names_are_in_the_model(small_problem):

@@ -169,44 +169,18 @@ class RecordProblem:
     def names(self) -> list:
         return self.model.names
 
-    def prior_whitened(self, x0) -> np.ndarray:
-        """``P0^-1/2 (x0 - xbar0)`` over the states with a-priori information."""
-        sel = np.diag(self.P0_inv) > 0
-        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
-
-
-@dataclass
-class Problem(RecordProblem):
-    """One discretized estimation problem with the Euler attitude model; see the module
-    docstring for the cost, :class:`RecordProblem` for the data."""
-
-    def __post_init__(self):
-        self.dts = np.diff(self.t)
-        self.mask = np.isfinite(self.z)
-        self._par = {}
-        for c in self.channels:
-            self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
-                                 for kind in ("bias", "scale_factor", "delay"))
-        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
-        # Delayed channels are re-indexed by whole samples (update_delay_shifts): z's column
-        # of such a channel holds at row i the sample taken at t_{i+m}. Uniform sampling only.
+    def _init_delays(self):
+        """State of the whole-sample re-indexing of delayed channels (:meth:`update_delay_shifts`):
+        the raw measurements, the shift of each channel, the uniform step (None if not)."""
+        self._delay = {c: (self.model.index(f"{c}_delay") if self.model.has(f"{c}_delay") else None)
+                       for c in self.channels}
+        # Delayed channels are re-indexed by whole samples: z's column of such a channel holds
+        # at row i the sample taken at t_{i+m}. Uniform sampling only.
         self._z_raw = self.z.copy()
         self._shift = {c: 0 for c in self.channels}
-        dts = self.dts
+        dts = np.diff(self.t)
         self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
                             else None)
-
-    # -- model ----------------------------------------------------------------------------
-    def kinematics(self, X, sl=slice(None), partials=True):
-        wi = None if self.wind_input is None else self.wind_input[sl]
-        return EulerKinematics(X, self.names, wind_input=wi, partials=partials)
-
-    def with_prior(self, P0_inv, x0_prior) -> "Problem":
-        """The same problem with other a-priori information (e.g. a pinned state), keeping
-        the delayed channels' current re-indexing."""
-        out = dataclasses.replace(self, P0_inv=P0_inv, x0_prior=x0_prior, z=self._z_raw.copy())
-        out.z, out.mask, out._shift = self.z.copy(), self.mask.copy(), dict(self._shift)
-        return out
 
     def update_delay_shifts(self, X, hysteresis=0.1) -> bool:
         """Re-index each delayed channel by whole samples at the delays ``X[0, delay]``.
@@ -230,7 +204,7 @@ class Problem(RecordProblem):
         changed = False
         N = self.N
         for j, c in enumerate(self.channels):
-            idl = self._par[c][2]
+            idl = self._delay[c]
             if idl is None:
                 continue
             r = float(X[0, idl]) / self._dt_uniform
@@ -266,6 +240,69 @@ class Problem(RecordProblem):
             out[m:] = col[:self.N - m]
         else:
             out[:self.N + m] = col[-m:]
+        return out
+
+    def wind_input_at(self, tq):
+        """Known winds at arbitrary instants, and their rates there.
+
+        The known wind is defined on the record's samples (``wind_input``); between them it
+        is the straight line (as gaps of an exact input are filled, and as the random-walk
+        smoother of a noisy measured wind interpolates), before the first and after the last
+        sample it holds the end value.
+
+        Parameters
+        ----------
+        tq : ndarray, shape (Nb,)
+            Instants. [s]
+
+        Returns
+        -------
+        w : ndarray, shape (Nb, 3)
+            ``[wind_n, wind_e, wind_d]`` at ``tq``. [m s-1]
+        w_dot : ndarray, shape (Nb, 3)
+            Their time derivative (slope of the segment holding ``tq``; 0 outside the
+            record). [m s-2]
+        """
+        t, W = self.t, self.wind_input
+        tq = np.asarray(tq, float)
+        i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 2)
+        slope = (W[i + 1] - W[i]) / (t[i + 1] - t[i])[:, None]
+        inside = (tq >= t[0]) & (tq <= t[-1])
+        w = np.where(inside[:, None], W[i] + slope * (tq - t[i])[:, None],
+                     np.where((tq < t[0])[:, None], W[0], W[-1]))
+        return w, np.where(inside[:, None], slope, 0.0)
+
+    def prior_whitened(self, x0) -> np.ndarray:
+        """``P0^-1/2 (x0 - xbar0)`` over the states with a-priori information."""
+        sel = np.diag(self.P0_inv) > 0
+        return (np.asarray(x0, float) - self.x0_prior)[sel] * np.sqrt(np.diag(self.P0_inv)[sel])
+
+
+@dataclass
+class Problem(RecordProblem):
+    """One discretized estimation problem with the Euler attitude model; see the module
+    docstring for the cost, :class:`RecordProblem` for the data."""
+
+    def __post_init__(self):
+        self.dts = np.diff(self.t)
+        self.mask = np.isfinite(self.z)
+        self._par = {}
+        for c in self.channels:
+            self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
+                                 for kind in ("bias", "scale_factor", "delay"))
+        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        self._init_delays()
+
+    # -- model ----------------------------------------------------------------------------
+    def kinematics(self, X, sl=slice(None), partials=True):
+        wi = None if self.wind_input is None else self.wind_input[sl]
+        return EulerKinematics(X, self.names, wind_input=wi, partials=partials)
+
+    def with_prior(self, P0_inv, x0_prior) -> "Problem":
+        """The same problem with other a-priori information (e.g. a pinned state), keeping
+        the delayed channels' current re-indexing."""
+        out = dataclasses.replace(self, P0_inv=P0_inv, x0_prior=x0_prior, z=self._z_raw.copy())
+        out.z, out.mask, out._shift = self.z.copy(), self.mask.copy(), dict(self._shift)
         return out
 
     def predict(self, X, sl=slice(None), jacobian=False):
@@ -333,36 +370,6 @@ class Problem(RecordProblem):
                     row[:, ib] += 1.0
                 H[:, j, :] = row
         return y, H
-
-    def wind_input_at(self, tq):
-        """Known winds at arbitrary instants, and their rates there.
-
-        The known wind is defined on the record's samples (``wind_input``); between them it
-        is the straight line (as gaps of an exact input are filled, and as the random-walk
-        smoother of a noisy measured wind interpolates), before the first and after the last
-        sample it holds the end value.
-
-        Parameters
-        ----------
-        tq : ndarray, shape (Nb,)
-            Instants. [s]
-
-        Returns
-        -------
-        w : ndarray, shape (Nb, 3)
-            ``[wind_n, wind_e, wind_d]`` at ``tq``. [m s-1]
-        w_dot : ndarray, shape (Nb, 3)
-            Their time derivative (slope of the segment holding ``tq``; 0 outside the
-            record). [m s-2]
-        """
-        t, W = self.t, self.wind_input
-        tq = np.asarray(tq, float)
-        i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 2)
-        slope = (W[i + 1] - W[i]) / (t[i + 1] - t[i])[:, None]
-        inside = (tq >= t[0]) & (tq <= t[-1])
-        w = np.where(inside[:, None], W[i] + slope * (tq - t[i])[:, None],
-                     np.where((tq < t[0])[:, None], W[0], W[-1]))
-        return w, np.where(inside[:, None], slope, 0.0)
 
     def residuals(self, X, sl=slice(None)) -> np.ndarray:
         """Weighted residuals ``(z - y) / sigma`` (angles wrapped), 0 where no sample. (Nb, m)"""

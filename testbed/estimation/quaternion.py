@@ -14,7 +14,10 @@ State
   forcing ``a_dddot``, so the spectral densities ``forcing.phi/theta/psi`` of a config are
   read as those of the body x / y / z axes (same units, (rad s-3)^2 s);
 * positions, velocities, accelerations per axis, winds (states or known inputs) and
-  appended constants exactly as in the Euler model (:mod:`.state_models`).
+  appended constants exactly as in the Euler model (:mod:`.state_models`): biases, scale
+  factors (of angle channels through the corrected measured attitude) and time delays
+  (re-indexed by whole samples as on the Euler path, extrapolated on the manifold over the
+  remaining fraction of a step: :meth:`QuaternionProblem._delayed_value`).
 
 Discrete model
 --------------
@@ -66,7 +69,7 @@ from .config import EstimationConfig, EstimationConfigError
 from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem
 from .smack import NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, solve_initial_step, weak_directions
-from .state_models import LinearStateModel, build_euler_model, euler_chains
+from .state_models import WIND_STATES, LinearStateModel, build_euler_model, euler_chains
 
 __all__ = [
     "ROT", "RATES", "RATE_DOTS", "EULER_TO_BODY",
@@ -168,8 +171,8 @@ class QuaternionKinematics(EulerKinematics):
     wind_input : ndarray, shape (N, 3), optional
     """
 
-    def __init__(self, Q, X, names, wind_input=None):
-        super().__init__(X, names, wind_input=wind_input)
+    def __init__(self, Q, X, names, wind_input=None, input_partials=False):
+        super().__init__(X, names, wind_input=wind_input, input_partials=input_partials)
         self.Q = np.asarray(Q, float)
 
     def dcm(self):
@@ -238,6 +241,7 @@ class QuaternionProblem(RecordProblem):
         self._eul = [self.channels.index(a) for a in ("phi", "theta", "psi")] \
             if all(a in self.channels for a in ("phi", "theta", "psi")) else None
         self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        self._init_delays()
         # A scale factor multiplies the continuous angle (the contract's measured = (1 + s)
         # true + b, with true continuous in time, as the sensor models apply it); the model's
         # angles from the quaternion are wrapped. For a scaled angle channel the measurement
@@ -306,7 +310,11 @@ class QuaternionProblem(RecordProblem):
         y = np.empty((N, m))
         H = np.zeros((N, m, self.n)) if jacobian else None
         for j, c in enumerate(self.channels):
-            qv = channel_value(c, k, self.geometry)
+            delayed = self._delay[c] is not None
+            if delayed:
+                qv, T, dtau = self._delayed_value(c, Q, X, sl, jacobian)
+            else:
+                qv = channel_value(c, k, self.geometry)
             ib, isc = self._par[c]
             s = X[:, isc] if isc is not None else 0.0
             b = X[:, ib] if ib is not None else 0.0
@@ -319,13 +327,74 @@ class QuaternionProblem(RecordProblem):
             y[:, j] = (1.0 + s) * val + b
             if jacobian:
                 for st, dd in qv.jac.items():
-                    H[:, j, idx[st]] = dd
+                    if st in idx:
+                        H[:, j, idx[st]] = dd
+                if delayed:
+                    # back to the error state of sample i; the delay's own column
+                    H[:, j, :] = np.einsum("ni,nij->nj", H[:, j, :], T)
+                    H[:, j, self._delay[c]] = dtau
                 H[:, j, :] *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]
                 if isc is not None:
                     H[:, j, isc] += val
                 if ib is not None:
                     H[:, j, ib] += 1.0
         return y, H
+
+    def _delayed_value(self, c, Q, X, sl, jacobian):
+        """Model of delayed channel ``c`` on ``Q``, ``X``, the histories over the samples ``sl``
+        (already sliced): the reading at
+        ``t_i + delta``, ``delta = m dt - tau`` (``m`` the channel's whole-sample re-indexing,
+        :meth:`update_delay_shifts`), from sample ``i``'s state extrapolated without forcing.
+
+        The linear states go to ``Phi(delta) x_i``; the attitude to
+        ``q_i (x) exp(rho / 2)``, ``rho`` the body rotation of the rate chain over ``delta``
+        (``[Phi(delta) x_i]_rot`` from a zero head, as :meth:`propagate` steps). Known winds
+        are taken at ``t_i + delta``.
+
+        Returns
+        -------
+        qv : Quantity
+            Value (Nb,) and partials with respect to the error state at ``t_i + delta``.
+        T : ndarray, shape (Nb, n, n) or None
+            Error transition from sample ``i`` to ``t_i + delta`` (as :func:`transitions`:
+            ``dtheta' = R(rho)' dtheta + J_r(rho) [Phi(delta) dx]_rot``).
+        dtau : ndarray, shape (Nb,) or None
+            ``dy / dtau = -dy / d delta``: the value's rate along the extrapolation, plus the
+            known wind's rate.
+        """
+        idl, rot = self._delay[c], self.rot
+        tau = float(X[0, idl])
+        offset = (self._shift[c] * self._dt_uniform if self._shift[c] else 0.0) - tau
+        Pm = self.model.transition(offset)
+        Xl = X.copy()
+        Xl[:, rot] = 0.0
+        Xd = Xl @ Pm.T
+        rho = Xd[:, rot]
+        Qd = _qmul(Q, _qexp(rho))
+        wi = wdot = None
+        if self.wind_input is not None:
+            wi, wdot = self.wind_input_at(self.t[sl] + offset)
+        kd = QuaternionKinematics(Qd, Xd, self.names, wind_input=wi, input_partials=wi is not None)
+        qv = channel_value(c, kd, self.geometry)
+        if not jacobian:
+            return qv, None, None
+        n = self.n
+        Jr = right_jacobian(rho)
+        T = np.broadcast_to(Pm, (len(X), n, n)).copy()
+        T[:, rot, :] = np.einsum("nij,jk->nik", Jr, Pm[rot, :])
+        T[:, rot[:, None], rot[None, :]] = frames.dcm_from_quat(_qexp(rho))      # R(rho)'
+        rate = Xd @ self.model.F.T                         # d/d delta of the extrapolated states
+        rate[:, rot] = np.einsum("nij,nj->ni", Jr, rate[:, rot])  # body rotation rate at t + delta
+        idx = {s: i for i, s in enumerate(self.names)}
+        ddelta = np.zeros(len(X))
+        for st, dd in qv.jac.items():
+            if st in idx:
+                ddelta += dd * rate[:, idx[st]]
+        if wdot is not None:
+            for i, w in enumerate(WIND_STATES):
+                if w in qv.jac:
+                    ddelta += qv.jac[w] * wdot[:, i]
+        return qv, T, -ddelta
 
     def linearize(self, Q, X, jacobian=True, sl=slice(None)):
         """Whitened residuals ``r`` (Nb, m) and Jacobian ``H`` (Nb, m, n): data cost
@@ -549,6 +618,10 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
                                   "measurements)", iterations=0, wall_time_s=time.perf_counter() - t_start,
                                   q0=q0, Q=Q)
     for it in range(1, max_iterations + 1):
+        if problem.update_delay_shifts(X):
+            # a delayed channel was re-indexed by whole samples (see smack.solve): go on from
+            # the same (q0, x0, d) under the new indexing
+            J = problem.cost_at(Q, X, x0, d)
         Phi, E = transitions(problem, rho)
         Y, yv = _info(problem, Q, X)
         M0, a0, K, kappa, _ = backward_pass(problem, Y, yv, Phi, E, d)
@@ -578,6 +651,9 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
         q0, x0, d, J, Q, X, rho = q0n, x0n, dn, Jn, Qn, Xn, rhon
         hist.append(J)
         if fall <= rel_tol * max(J, 1e-300):
+            if problem.update_delay_shifts(X):
+                J = problem.cost_at(Q, X, x0, d)   # converged under the old indexing: go on
+                continue
             converged = True
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
             break
@@ -691,15 +767,17 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
     FlightDataError
         As :func:`~testbed.estimation.problem.build_problem`.
     EstimationConfigError
-        Time delays, or a-priori information on attitude states (not supported by this
-        model); a scale factor of roll or heading on a record through the vertical
+        Time delays of the Euler-angle channels, or a-priori information on attitude states
+        (not supported by this model); a scale factor of roll or heading on a record through the vertical
         (:func:`_check_scaled_angles`).
     """
     cfg = config
     src = cfg.source
-    if cfg.delay:
+    bad = [c for c in cfg.delay if c in ("phi", "theta", "psi")]
+    if bad:
         raise EstimationConfigError(src, "parameters.delay", "the quaternion attitude model does not "
-                                    f"estimate time delays yet (got {list(cfg.delay)}); use attitude = 'euler'")
+                                    f"estimate time delays of the Euler-angle channels (got {bad}; they are "
+                                    "fitted as one attitude measurement); use attitude = 'euler'")
     att_prior = sorted(s for s in set(cfg.prior_sigma) | set(cfg.prior_mean) if s in _EULER_ATT)
     if att_prior:
         raise EstimationConfigError(src, "prior", f"a-priori information on Euler-model attitude states "

@@ -90,7 +90,7 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     for i in problem.model.const:
         nm = problem.names[i]
         ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
-        unit = "1" if nm.endswith("_scale_factor") else _SI[CHANNELS[ch]]
+        unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
         data[nm] = ((), float(sol.X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
         data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P[0, i, i], 0.0))), {"units": unit})
     y, _ = problem.predict(sol.Q, sol.X)
@@ -98,7 +98,9 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
         e = problem.z[:, j] - y[:, j]
         if CHANNELS[c] == "angle":
             e = frames.wrap_angle(e)
-        data[f"residual_{c}"] = (("time",), np.where(problem.mask[:, j], e, np.nan),
+        # a re-indexed delayed channel: its residuals back on the times of its samples
+        e = problem.on_sample_times(j, np.where(problem.mask[:, j], e, np.nan))
+        data[f"residual_{c}"] = (("time",), e,
                                  {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
                                   "sigma": float(problem.sigma[j])})
     hist = np.asarray(sol.cost_history, float)
