@@ -482,6 +482,23 @@ def test_noiseless_loop_gives_back_delays_through_the_vertical():
     assert np.isnan(ds["residual_range"].values[:2]).all() and np.isfinite(ds["residual_range"].values[2:]).all()
 
 
+def test_whole_sample_delay_search_finds_a_delayed_accelerometer():
+    """Accelerometer x 0.2 s late on the loop: the continuous iteration alone stops at
+    -0.01 s (its extrapolation over half a step misses the centripetal jerk, 0.2 m/s^2 along
+    body x, more than the delay's signal), J' 254; the search over neighbouring whole-sample
+    shifts (smack.refine_delay_shifts) re-indexes by 2 samples and gives 0.2 s back, J' at
+    the undelayed record's 121 (the noiseless loop's forcing trade-off)."""
+    fit = EX5 + ("tas", "alpha", "beta")
+    meas, q_true = loop_measurements(fit, delays={"ax": 0.2}, rate=10.0)
+    res = estimate_quaternion(meas, config(fit).with_(delay=("ax",)))
+    assert res.success, res.message
+    assert float(res.dataset["ax_delay"]) == pytest.approx(0.2, abs=float(res.dataset["ax_delay_sigma"]))
+    assert res.problem.delay_shift("ax") == 2 and res.solution.delay_moves == 2
+    assert "whole-sample delay search" in res.message
+    assert res.cost_history[-1] < 125.0
+    assert np.degrees(attitude_error(quats(res.dataset), q_true).max()) < 0.01
+
+
 def test_rotation_error_state_names_are_in_the_model(small_problem):
     qp = small_problem[0]
     assert [qp.names[i] for i in qp.rot] == list(ROT)

@@ -236,6 +236,9 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
     t_solve = time.perf_counter()
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
+    if cfg.method == "smack" and cfg.delay:
+        # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
+        sol = smack.refine_delay_shifts(pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check))
     if cfg.method == "smack" and sol.converged and needs_heading_profile(pb):
         # the heading's honest sigma where only the wind's variation determines it
         sol.heading_profile = heading_profile(pb, sol)

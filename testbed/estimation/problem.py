@@ -211,23 +211,27 @@ class RecordProblem:
             m = self._shift[c]
             if abs(r - m) <= 0.5 + hysteresis:
                 continue
-            m = int(np.clip(np.round(r), -(N - 2), N - 2))
-            col = np.full(N, np.nan)
-            src = self._z_raw[:, j]
-            if m >= 0:
-                col[:N - m] = src[m:]
-            else:
-                col[-m:] = src[:N + m]
-            self.z[:, j] = col
-            self._shift[c] = m
+            self.set_delay_shift(c, int(np.clip(np.round(r), -(N - 2), N - 2)))
             changed = True
-        if changed:
-            self.mask = np.isfinite(self.z)
         return changed
 
     def delay_shift(self, channel) -> int:
         """Samples by which a delayed channel is re-indexed (:meth:`update_delay_shifts`)."""
         return self._shift[channel]
+
+    def set_delay_shift(self, channel, m: int) -> None:
+        """Re-index delayed ``channel`` by ``m`` whole samples: its column of ``z`` holds at
+        row ``j`` the sample of ``t_{j+m}`` (NaN where none)."""
+        N, j = self.N, self.channels.index(channel)
+        col = np.full(N, np.nan)
+        src = self._z_raw[:, j]
+        if m >= 0:
+            col[:N - m] = src[m:]
+        else:
+            col[-m:] = src[:N + m]
+        self.z[:, j] = col
+        self._shift[channel] = int(m)
+        self.mask = np.isfinite(self.z)
 
     def on_sample_times(self, j, col):
         """A per-row series of channel ``j`` (e.g. its residual) back on the times of its

@@ -68,7 +68,8 @@ from testbed import frames
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem
-from .smack import NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, solve_initial_step, weak_directions
+from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, refine_delay_shifts, solve_initial_step,
+                    weak_directions)
 from .state_models import WIND_STATES, LinearStateModel, build_euler_model, euler_chains
 
 __all__ = [
@@ -868,6 +869,9 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         sol = solve_single_pass(qp, q0, x0, d)       # carries its RTS covariance
     else:
         sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
+        if cfg.delay:
+            sol = refine_delay_shifts(qp, sol, lambda s, x0_: solve(
+                qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol))
         sol.covariance = smoothed_covariance(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)

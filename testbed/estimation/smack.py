@@ -39,7 +39,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
-           "smoothed_covariance", "weak_directions", "CHUNK"]
+           "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK"]
 
 #: Messages of an iteration that no step along its direction improves.
 NO_STEP_CONVERGED = "converged: no step lowers J' further"
@@ -462,6 +462,74 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
     return SmackSolution(x0=x0, d=d, X=X, cost_history=hist, converged=converged, message=message,
                          iterations=it, unresolved=unresolved, wall_time_s=time.perf_counter() - t_start,
                          backward_info=backward_info)
+
+
+def _fitted_samples(problem) -> int:
+    return int(np.count_nonzero(problem.mask))
+
+
+def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
+    """Whole-sample search over the delayed channels' re-indexing, after convergence.
+
+    The iteration moves a delay continuously and re-indexes its channel only past half a
+    step (``update_delay_shifts``). Where extrapolating the model over that half step is
+    worse than the delay's own signal (a delayed accelerometer on a loop: the centripetal
+    jerk), the iteration stays at the wrong whole sample, with a small sigma. So, per
+    delayed channel, the neighbouring shifts ``m -+ 1`` are tried: the channel re-indexed,
+    its delay set to ``(m -+ 1) dt``, everything re-solved warm from the solution. A
+    converged candidate with a lower J' is kept and the search goes on that way (at most
+    ``max_moves`` moves per channel). The comparison charges each sample a shift drops off
+    the record's end its expected share of J', 1/2, so fewer fitted samples do not pass for
+    a better fit.
+
+    Parameters
+    ----------
+    problem : RecordProblem
+        Its re-indexing is left as the returned solution's.
+    sol : solution
+        A converged solution (``x0``, ``cost_history``, ``converged``).
+    resolve : callable(sol, x0) -> solution
+        The solver, warm from ``sol`` with the initial state ``x0``.
+
+    Returns
+    -------
+    solution
+        ``sol`` or a better one; ``delay_moves`` (int) attribute set: shifts taken; the
+        message says how many shifts were tried and taken.
+    """
+    delayed = [(c, i) for c, i in getattr(problem, "_delay", {}).items() if i is not None]
+    moves_taken = tries = 0
+    if not delayed or problem._dt_uniform is None or not sol.converged:
+        sol.delay_moves = 0
+        return sol
+    dt = problem._dt_uniform
+    best = sol
+    best_score = best.cost_history[-1] + 0.5 * (problem.mask.size - _fitted_samples(problem))
+    for c, idl in delayed:
+        for direction in (1, -1):
+            for _ in range(max_moves):
+                saved = dict(problem._shift)
+                m = saved[c] + direction
+                if abs(m) > problem.N - 2:
+                    break
+                problem.set_delay_shift(c, m)
+                x0 = np.array(best.x0, float).copy()
+                x0[idl] = m * dt
+                cand = resolve(best, x0)
+                tries += 1
+                score = cand.cost_history[-1] + 0.5 * (problem.mask.size - _fitted_samples(problem))
+                if cand.converged and score < best_score - 1e-9 * abs(best_score):
+                    best, best_score = cand, score
+                    moves_taken += 1
+                    continue
+                for ch, mm in saved.items():          # back to the best solution's indexing
+                    if problem._shift[ch] != mm:
+                        problem.set_delay_shift(ch, mm)
+                break
+    best.delay_moves = moves_taken
+    best.message = (f"{best.message}; whole-sample delay search: {tries} neighbouring shift(s) re-solved, "
+                    f"{moves_taken} taken")
+    return best
 
 
 def _robust_inv(A):
