@@ -170,3 +170,22 @@ def test_delayed_channel_sees_the_known_wind_at_t_minus_tau(turn):
     w, wdot = pb.wind_input_at(tq)
     for i, c in enumerate(WINDS):
         np.testing.assert_allclose(w[:, i], np.interp(tq, pb.t, pb.wind_input[:, i]), atol=1e-12)
+
+
+def test_a_delay_that_cycles_between_indexings_ends_with_a_clear_message(turn):
+    """A tas delay of 0 at 5 Hz with noise at the stated sigmas (seed 3): under each
+    whole-sample indexing the delay's best value lies in another's window (its signal is
+    weaker than what extrapolating over a fraction of a step changes). The iteration used to
+    cycle between two indexings until max_iterations ("J' still falling" with a negative
+    fall); it now converges under one, the whole-sample search re-solves the shifts the delay
+    asks for, and where none is consistent the estimate is NOT converged and says so."""
+    ds = _record(turn, "tas", 0.0, step=4)
+    rng = np.random.default_rng(3)
+    for c in CHANNELS_FIT:
+        a = dict(ds[c].attrs)
+        ds[c] = ds[c] + rng.normal(0.0, a["sigma"], ds.sizes["time"])
+        ds[c].attrs.update(a)
+    res = estimate(ds, _config("tas"))
+    assert not res.success
+    assert "delay of tas" in res.message and "does not settle on a whole-sample re-indexing" in res.message
+    assert res.dataset.attrs["converged"] == 0

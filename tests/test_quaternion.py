@@ -495,6 +495,11 @@ def test_whole_sample_delay_search_finds_a_delayed_accelerometer():
     assert float(res.dataset["ax_delay"]) == pytest.approx(0.2, abs=float(res.dataset["ax_delay_sigma"]))
     assert res.problem.delay_shift("ax") == 2 and res.solution.delay_moves == 2
     assert "whole-sample delay search" in res.message
+    # the file reports every iteration run (first solve and each candidate's), and the cost
+    # history of the first solve followed by the kept candidates'
+    ds = res.dataset
+    assert ds.attrs["iterations"] == res.iterations > len(ds["cost"]) - 1 >= 6
+    assert ds["cost"].values[0] > 1e3 and ds["cost"].values[-1] == pytest.approx(res.cost_history[-1])
     assert res.cost_history[-1] < 125.0
     assert np.degrees(attitude_error(quats(res.dataset), q_true).max()) < 0.01
 

@@ -238,7 +238,8 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
     if cfg.method == "smack" and cfg.delay:
         # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
-        sol = smack.refine_delay_shifts(pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check))
+        sol = smack.refine_delay_shifts(pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check),
+                                        lambda s: pb.residuals(s.X))
     if cfg.method == "smack" and sol.converged and needs_heading_profile(pb):
         # the heading's honest sigma where only the wind's variation determines it
         sol.heading_profile = heading_profile(pb, sol)

@@ -178,6 +178,10 @@ class RecordProblem:
         # at row i the sample taken at t_{i+m}. Uniform sampling only.
         self._z_raw = self.z.copy()
         self._shift = {c: 0 for c in self.channels}
+        self._visited = {c: {0} for c in self.channels}
+        #: True: update_delay_shifts never re-indexes (pinned profile solves keep the indexing
+        #: their J' is compared under)
+        self.freeze_delay_shifts = False
         dts = np.diff(self.t)
         self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
                             else None)
@@ -192,14 +196,18 @@ class RecordProblem:
         derivatives by ``tau^2 / 2`` and lets the channel fit noise through them. The
         channel's column of ``z`` then holds at row ``j`` the sample of ``t_{j+m}`` (NaN
         where none); ``m`` changes only once ``|tau / dt - m| > 1/2 + hysteresis`` (no
-        flip-flop at a half step). Uniform sampling only (else ``m = 0``).
+        flip-flop at a half step). Uniform sampling only (else ``m = 0``). A shift already
+        left since :meth:`reset_delay_history` is not taken again: a weakly determined delay
+        whose best value under each of two indexings lies in the other's window would cycle
+        between them forever; the iteration then converges under the current one and
+        :func:`~.smack.refine_delay_shifts` compares the neighbours.
 
         Returns
         -------
         bool
             Whether a shift changed (``cost`` then differs at the same ``(x0, d)``).
         """
-        if self._dt_uniform is None:
+        if self._dt_uniform is None or self.freeze_delay_shifts:
             return False
         changed = False
         N = self.N
@@ -211,9 +219,17 @@ class RecordProblem:
             m = self._shift[c]
             if abs(r - m) <= 0.5 + hysteresis:
                 continue
-            self.set_delay_shift(c, int(np.clip(np.round(r), -(N - 2), N - 2)))
+            m_new = int(np.clip(np.round(r), -(N - 2), N - 2))
+            if m_new in self._visited[c]:
+                continue
+            self.set_delay_shift(c, m_new)
             changed = True
         return changed
+
+    def reset_delay_history(self) -> None:
+        """Forget the shifts left so far (a solve starts here): only the current ones count
+        as visited for :meth:`update_delay_shifts`."""
+        self._visited = {c: {m} for c, m in self._shift.items()}
 
     def delay_shift(self, channel) -> int:
         """Samples by which a delayed channel is re-indexed (:meth:`update_delay_shifts`)."""
@@ -231,6 +247,7 @@ class RecordProblem:
             col[-m:] = src[:N + m]
         self.z[:, j] = col
         self._shift[channel] = int(m)
+        self._visited.setdefault(channel, set()).add(int(m))
         self.mask = np.isfinite(self.z)
 
     def on_sample_times(self, j, col):
@@ -307,6 +324,8 @@ class Problem(RecordProblem):
         the delayed channels' current re-indexing."""
         out = dataclasses.replace(self, P0_inv=P0_inv, x0_prior=x0_prior, z=self._z_raw.copy())
         out.z, out.mask, out._shift = self.z.copy(), self.mask.copy(), dict(self._shift)
+        out._visited = {c: set(v) for c, v in self._visited.items()}
+        out.freeze_delay_shifts = self.freeze_delay_shifts
         return out
 
     def predict(self, X, sl=slice(None), jacobian=False):

@@ -108,6 +108,7 @@ def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
     prior = problem.x0_prior.copy()
     prior[ip] = sol.x0[ip] + delta
     pinned = problem.with_prior(P0, prior)
+    pinned.freeze_delay_shifts = True     # J' is compared under the solution's indexing
     res = solve(pinned, Xr[0].copy(), problem.forcing_of(Xr), max_iterations=max_iterations, rel_tol=rel_tol)
     # the profile value is the original J' (no pin term) at the pinned optimum
     return problem.cost(res.x0, res.d), res

@@ -618,11 +618,13 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
                                   message="initial cost is not finite (check the initial guess and the "
                                   "measurements)", iterations=0, wall_time_s=time.perf_counter() - t_start,
                                   q0=q0, Q=Q)
+    problem.reset_delay_history()
     for it in range(1, max_iterations + 1):
         if problem.update_delay_shifts(X):
             # a delayed channel was re-indexed by whole samples (see smack.solve): go on from
             # the same (q0, x0, d) under the new indexing
             J = problem.cost_at(Q, X, x0, d)
+            hist.append(J)
         Phi, E = transitions(problem, rho)
         Y, yv = _info(problem, Q, X)
         M0, a0, K, kappa, _ = backward_pass(problem, Y, yv, Phi, E, d)
@@ -654,6 +656,7 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
         if fall <= rel_tol * max(J, 1e-300):
             if problem.update_delay_shifts(X):
                 J = problem.cost_at(Q, X, x0, d)   # converged under the old indexing: go on
+                hist.append(J)
                 continue
             converged = True
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
@@ -871,7 +874,8 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
         if cfg.delay:
             sol = refine_delay_shifts(qp, sol, lambda s, x0_: solve(
-                qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol))
+                qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol),
+                lambda s: qp.linearize(s.Q, s.X, jacobian=False)[0])
         sol.covariance = smoothed_covariance(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)

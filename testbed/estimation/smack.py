@@ -379,6 +379,8 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
     unresolved = []
     bend = forcing and getattr(problem, "has_heading_retraction", False)
     backward_info = None
+    if getattr(problem, "reset_delay_history", None) is not None:
+        problem.reset_delay_history()
     if not np.isfinite(J):
         return SmackSolution(x0, d, X, hist, False, "initial cost is not finite (check the initial guess "
                              "and the measurements)", 0, [], time.perf_counter() - t_start)
@@ -393,6 +395,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             # a delayed channel was re-indexed by whole samples (Problem.update_delay_shifts):
             # the same (x0, d) has a slightly different J'; the iteration goes on from it
             J = problem.cost(x0, d)
+            hist.append(J)
         if forcing:
             disc, inv = _intervals(problem)
             M0, a0, ck, first = _backward_checkpoints(problem, X, d, disc, inv)
@@ -448,6 +451,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         if fall <= rel_tol * max(J, 1e-300):
             if getattr(problem, "update_delay_shifts", None) is not None and problem.update_delay_shifts(X):
                 J = problem.cost(x0, d)      # converged under the old indexing: go on under the new
+                hist.append(J)
                 continue
             converged = True
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
@@ -468,66 +472,119 @@ def _fitted_samples(problem) -> int:
     return int(np.count_nonzero(problem.mask))
 
 
-def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
+#: A neighbouring shift is kept only if it lowers the score by more than this: one unit of
+#: chi-square (2 J'). Smaller differences between two indexings are what extrapolating over
+#: a different fraction of a step changes; the iteration's own choice then stands.
+KEEP_SHIFT = 0.5
+
+
+def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
     """Whole-sample search over the delayed channels' re-indexing, after convergence.
 
     The iteration moves a delay continuously and re-indexes its channel only past half a
-    step (``update_delay_shifts``). Where extrapolating the model over that half step is
-    worse than the delay's own signal (a delayed accelerometer on a loop: the centripetal
-    jerk), the iteration stays at the wrong whole sample, with a small sigma. So, per
-    delayed channel, the neighbouring shifts ``m -+ 1`` are tried: the channel re-indexed,
-    its delay set to ``(m -+ 1) dt``, everything re-solved warm from the solution. A
-    converged candidate with a lower J' is kept and the search goes on that way (at most
-    ``max_moves`` moves per channel). The comparison charges each sample a shift drops off
-    the record's end its expected share of J', 1/2, so fewer fitted samples do not pass for
-    a better fit.
+    step (``update_delay_shifts``), and never back to a shift it left. Where extrapolating
+    the model over that half step is worse than the delay's own signal (a delayed
+    accelerometer on a loop: the centripetal jerk), or where a weakly determined delay would
+    cycle between two indexings, the iteration stays at a wrong whole sample, with a small
+    sigma. So, per delayed channel, the neighbouring shifts ``m -+ 1`` are tried: the
+    channel re-indexed, its delay set to ``(m -+ 1) dt``, everything re-solved warm from the
+    solution. A converged candidate whose score is lower by more than :data:`KEEP_SHIFT` is
+    kept and the search goes on that way (at most ``max_moves`` moves per channel; after a move the other way is not tried:
+    it holds the solution just left). The score is J' plus, for the samples a shift drops off
+    the record's end (or gains), their expected share of J' -- each channel's mean
+    ``r^2 / 2`` at the solution, so that fewer fitted samples do not pass for a better fit,
+    whatever the sigmas' scale.
 
     Parameters
     ----------
     problem : RecordProblem
         Its re-indexing is left as the returned solution's.
     sol : solution
-        A converged solution (``x0``, ``cost_history``, ``converged``).
+        A converged solution (``x0``, ``cost_history``, ``iterations``, ``converged``).
     resolve : callable(sol, x0) -> solution
         The solver, warm from ``sol`` with the initial state ``x0``.
+    residuals : callable(sol) -> ndarray, shape (N, m)
+        Whitened residuals of a solution under the problem's current indexing.
 
     Returns
     -------
     solution
-        ``sol`` or a better one; ``delay_moves`` (int) attribute set: shifts taken; the
-        message says how many shifts were tried and taken.
+        ``sol`` or a better one, with ``iterations`` the total over every solve (the first,
+        and every candidate tried), ``cost_history`` the first solve's followed by each
+        kept candidate's, ``delay_moves`` the shifts taken, and the message saying how many
+        were tried and taken.
     """
     delayed = [(c, i) for c, i in getattr(problem, "_delay", {}).items() if i is not None]
-    moves_taken = tries = 0
     if not delayed or problem._dt_uniform is None or not sol.converged:
         sol.delay_moves = 0
         return sol
     dt = problem._dt_uniform
+    hist = list(sol.cost_history)
+    iterations = int(sol.iterations)
+    moves_taken = tries = 0
+
+    def counts():
+        return np.count_nonzero(problem.mask, axis=0)
+
     best = sol
-    best_score = best.cost_history[-1] + 0.5 * (problem.mask.size - _fitted_samples(problem))
+    r = residuals(best)
+    n_best = counts()
+    share = 0.5 * np.sum(np.where(problem.mask, r * r, 0.0), axis=0) / np.maximum(n_best, 1)
+
+    def attempt(c, idl, m, force=False):
+        """Re-solve with channel ``c`` re-indexed by ``m``; keep it if better (or ``force``)."""
+        nonlocal best, r, n_best, share, tries, iterations, moves_taken, hist
+        saved = dict(problem._shift)
+        problem.set_delay_shift(c, m)
+        x0 = np.array(best.x0, float).copy()
+        x0[idl] = m * dt
+        cand = resolve(best, x0)
+        tries += 1
+        iterations += int(cand.iterations)
+        score = cand.cost_history[-1] + float(share @ (n_best - counts()))
+        if cand.converged and (score < best.cost_history[-1] - KEEP_SHIFT
+                               or (force and score < best.cost_history[-1] + KEEP_SHIFT)):
+            best = cand
+            hist += list(cand.cost_history)
+            moves_taken += 1
+            r = residuals(best)
+            n_best = counts()
+            share = 0.5 * np.sum(np.where(problem.mask, r * r, 0.0), axis=0) / np.maximum(n_best, 1)
+            return True
+        for ch, mm in saved.items():          # back to the best solution's indexing
+            if problem._shift[ch] != mm:
+                problem.set_delay_shift(ch, mm)
+        return False
+
     for c, idl in delayed:
+        # a delay left outside its indexing's window (the iteration does not go back to a
+        # shift it left): first the shift the delay itself asks for, kept unless clearly worse
+        m_tau = int(np.round(best.x0[idl] / dt))
+        if abs(best.x0[idl] / dt - problem._shift[c]) > 0.6 and abs(m_tau) <= problem.N - 2:
+            attempt(c, idl, m_tau, force=True)
+        moved = False
         for direction in (1, -1):
-            for _ in range(max_moves):
-                saved = dict(problem._shift)
-                m = saved[c] + direction
-                if abs(m) > problem.N - 2:
-                    break
-                problem.set_delay_shift(c, m)
-                x0 = np.array(best.x0, float).copy()
-                x0[idl] = m * dt
-                cand = resolve(best, x0)
-                tries += 1
-                score = cand.cost_history[-1] + 0.5 * (problem.mask.size - _fitted_samples(problem))
-                if cand.converged and score < best_score - 1e-9 * abs(best_score):
-                    best, best_score = cand, score
-                    moves_taken += 1
-                    continue
-                for ch, mm in saved.items():          # back to the best solution's indexing
-                    if problem._shift[ch] != mm:
-                        problem.set_delay_shift(ch, mm)
+            if moved:
                 break
+            for _ in range(max_moves):
+                m = problem._shift[c] + direction
+                if abs(m) > problem.N - 2 or not attempt(c, idl, m):
+                    break
+                moved = True
     best.delay_moves = moves_taken
-    best.message = (f"{best.message}; whole-sample delay search: {tries} neighbouring shift(s) re-solved, "
+    unsettled = [(c, float(best.x0[idl]), problem._shift[c]) for c, idl in delayed
+                 if abs(best.x0[idl] / dt - problem._shift[c]) > 0.6]
+    if unsettled:
+        best.converged = False
+        best.message = "not converged: " + "; ".join(
+            f"the delay of {c} ({tau:.3g} s) does not settle on a whole-sample re-indexing (left at {m} samples "
+            f"of {dt:.3g} s, it asks for {int(np.round(tau / dt))}): under each indexing its best value lies in "
+            "another's window, a delay the data barely determine (the extrapolation over a fraction of a step "
+            "weighs more than its signal); fix it, or estimate it with a larger sigma of the channel"
+            for c, tau, m in unsettled)
+    best.iterations = iterations
+    best.cost_history = hist
+    best.message = (f"{best.message}; whole-sample delay search: {tries} shift(s) re-solved, "
                     f"{moves_taken} taken")
     return best
 
