@@ -504,6 +504,19 @@ def test_whole_sample_delay_search_finds_a_delayed_accelerometer():
     assert np.degrees(attitude_error(quats(res.dataset), q_true).max()) < 0.01
 
 
+def test_quaternion_fit_gets_the_goodness_of_fit_verdict():
+    """The Euler path's verdict (api.goodness_of_fit) on the quaternion path too: a good fit
+    reports its 2J'/m; an unmodelled 30 deg heading bias (2J'/m = 117 against the limit of 25;
+    10 deg gives 13.5) is a misfit, not a converged answer."""
+    meas, _ = loop_measurements(EX4, rate=5.0)
+    ok = estimate_quaternion(meas, config(EX4))
+    assert ok.success and 0 < ok.dataset.attrs["reduced_chi2"] < 1.0
+    meas["psi"] = meas["psi"] + 30.0 * DEG
+    bad = estimate_quaternion(meas, config(EX4))
+    assert not bad.success and "does not describe the data" in bad.message
+    assert bad.dataset.attrs["converged"] == 0 and bad.dataset.attrs["reduced_chi2"] > 25
+
+
 def test_rotation_error_state_names_are_in_the_model(small_problem):
     qp = small_problem[0]
     assert [qp.names[i] for i in qp.rot] == list(ROT)
