@@ -173,12 +173,14 @@ def test_delayed_channel_sees_the_known_wind_at_t_minus_tau(turn):
 
 
 def test_a_delay_that_cycles_between_indexings_ends_with_a_clear_message(turn):
-    """A tas delay of 0 at 5 Hz with noise at the stated sigmas (seed 3): under each
-    whole-sample indexing the delay's best value lies in another's window (its signal is
-    weaker than what extrapolating over a fraction of a step changes). The iteration used to
-    cycle between two indexings until max_iterations ("J' still falling" with a negative
-    fall); it now converges under one, the whole-sample search re-solves the shifts the delay
-    asks for, and where none is consistent the estimate is NOT converged and says so."""
+    """A tas delay on the 45-deg turn, where tas is constant (peak to peak 2e-13 m/s): the
+    delay has no signal at all, only what extrapolating over a fraction of a step changes
+    with the noise (seed 3, at the stated sigmas), so under each whole-sample indexing its
+    best value lies in another's window. The iteration used to re-index back and forth until
+    max_iterations ("J' still falling" with a negative fall); now a shift is entered at most
+    twice per solve, the whole-sample search re-solves the shifts the delay asks for, and as
+    none is consistent the estimate is NOT converged and says why (its Gauss-Newton sigma,
+    0.02-0.09 s on such records, is not to be believed: there is nothing to determine)."""
     ds = _record(turn, "tas", 0.0, step=4)
     rng = np.random.default_rng(3)
     for c in CHANNELS_FIT:

@@ -191,15 +191,18 @@ def euler_singularity(problem):
 MAX_REDUCED_CHI2 = 25.0
 
 
-def goodness_of_fit(problem, cost: float) -> tuple[float, str | None]:
-    """(2 J' / m, message or None): m = number of fitted samples; message when above the limit."""
+def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[float, str | None]:
+    """(2 J' / m, message or None): m = number of fitted samples; message when above the limit.
+    ``attitude``: the model that was fitted (its likely causes differ)."""
     m = int(np.count_nonzero(problem.mask))
     chi2 = 2.0 * cost / max(m, 1)
     if chi2 > MAX_REDUCED_CHI2:
+        causes = ("wrong attitude model (near the vertical, use --attitude quaternion), mis-stated sigmas or a "
+                  "wrong local minimum") if attitude == "euler" else (
+                  "mis-stated sigmas, forcing weights (Q) too stiff for the maneuver, an unmodelled instrument "
+                  "error, or a wrong local minimum")
         return chi2, (f"not converged: the fit does not describe the data -- 2J'/m = {chi2:.3g} over {m} "
-                      f"fitted samples (a consistent fit gives about 1; limit {MAX_REDUCED_CHI2:g}): wrong "
-                      "attitude model (near the vertical, use --attitude quaternion), mis-stated sigmas or "
-                      "a wrong local minimum")
+                      f"fitted samples (a consistent fit gives about 1; limit {MAX_REDUCED_CHI2:g}): {causes}")
     return chi2, None
 
 

@@ -192,7 +192,9 @@ def _constants(problem, X, P0):
 def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
     """The Dataset of ``data`` with ``cost`` per iteration and the file's attributes."""
     hist = np.asarray(sol.cost_history, float)
-    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution, per iteration"})
+    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
+                                               "and after each re-indexing of a delayed channel (after a whole-sample "
+                                               "delay search: the first solve's, then each kept re-solve's)"})
     coords["iteration"] = ("iteration", np.arange(len(hist)))
     cfg = problem.config
     attrs = {

@@ -111,6 +111,11 @@ class Linearization:
     H: np.ndarray
 
 
+#: Times a delayed channel may enter one whole-sample shift within a solve
+#: (:meth:`RecordProblem.update_delay_shifts`): a return is allowed, a ping-pong is not.
+MAX_SHIFT_VISITS = 2
+
+
 @dataclass
 class RecordProblem:
     """The data and sizes every attitude model's problem shares (the Euler :class:`Problem`,
@@ -178,7 +183,7 @@ class RecordProblem:
         # at row i the sample taken at t_{i+m}. Uniform sampling only.
         self._z_raw = self.z.copy()
         self._shift = {c: 0 for c in self.channels}
-        self._visited = {c: {0} for c in self.channels}
+        self._visits = {c: {0: 1} for c in self.channels}
         #: True: update_delay_shifts never re-indexes (pinned profile solves keep the indexing
         #: their J' is compared under)
         self.freeze_delay_shifts = False
@@ -196,11 +201,12 @@ class RecordProblem:
         derivatives by ``tau^2 / 2`` and lets the channel fit noise through them. The
         channel's column of ``z`` then holds at row ``j`` the sample of ``t_{j+m}`` (NaN
         where none); ``m`` changes only once ``|tau / dt - m| > 1/2 + hysteresis`` (no
-        flip-flop at a half step). Uniform sampling only (else ``m = 0``). A shift already
-        left since :meth:`reset_delay_history` is not taken again: a weakly determined delay
-        whose best value under each of two indexings lies in the other's window would cycle
-        between them forever; the iteration then converges under the current one and
-        :func:`~.smack.refine_delay_shifts` compares the neighbours.
+        flip-flop at a half step). Uniform sampling only (else ``m = 0``). A shift is
+        entered at most :data:`MAX_SHIFT_VISITS` times since :meth:`reset_delay_history`: a
+        weakly determined delay whose best value under each of two indexings lies in the
+        other's window would cycle between them forever; a return after an early overshoot
+        is still allowed. The iteration then converges under the current indexing and
+        :func:`~.smack.refine_delay_shifts` settles it.
 
         Returns
         -------
@@ -220,16 +226,16 @@ class RecordProblem:
             if abs(r - m) <= 0.5 + hysteresis:
                 continue
             m_new = int(np.clip(np.round(r), -(N - 2), N - 2))
-            if m_new in self._visited[c]:
+            if self._visits[c].get(m_new, 0) >= MAX_SHIFT_VISITS:
                 continue
             self.set_delay_shift(c, m_new)
             changed = True
         return changed
 
     def reset_delay_history(self) -> None:
-        """Forget the shifts left so far (a solve starts here): only the current ones count
-        as visited for :meth:`update_delay_shifts`."""
-        self._visited = {c: {m} for c, m in self._shift.items()}
+        """Forget the shifts entered so far (a solve starts here): only the current ones
+        count, once, for :meth:`update_delay_shifts`."""
+        self._visits = {c: {m: 1} for c, m in self._shift.items()}
 
     def delay_shift(self, channel) -> int:
         """Samples by which a delayed channel is re-indexed (:meth:`update_delay_shifts`)."""
@@ -247,7 +253,8 @@ class RecordProblem:
             col[-m:] = src[:N + m]
         self.z[:, j] = col
         self._shift[channel] = int(m)
-        self._visited.setdefault(channel, set()).add(int(m))
+        visits = self._visits.setdefault(channel, {})
+        visits[int(m)] = visits.get(int(m), 0) + 1
         self.mask = np.isfinite(self.z)
 
     def on_sample_times(self, j, col):
@@ -324,7 +331,7 @@ class Problem(RecordProblem):
         the delayed channels' current re-indexing."""
         out = dataclasses.replace(self, P0_inv=P0_inv, x0_prior=x0_prior, z=self._z_raw.copy())
         out.z, out.mask, out._shift = self.z.copy(), self.mask.copy(), dict(self._shift)
-        out._visited = {c: set(v) for c, v in self._visited.items()}
+        out._visits = {c: dict(v) for c, v in self._visits.items()}
         out.freeze_delay_shifts = self.freeze_delay_shifts
         return out
 

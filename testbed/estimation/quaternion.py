@@ -882,7 +882,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
     # the Euler path's goodness-of-fit verdict (api.goodness_of_fit), the same here
     success, message = bool(sol.converged), sol.message
-    chi2, misfit = goodness_of_fit(qp, float(sol.cost_history[-1]))
+    chi2, misfit = goodness_of_fit(qp, float(sol.cost_history[-1]), attitude="quaternion")
     ds.attrs["reduced_chi2"] = chi2
     if success and misfit:
         success, message = False, misfit

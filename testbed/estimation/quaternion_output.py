@@ -104,7 +104,9 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
                                  {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
                                   "sigma": float(problem.sigma[j])})
     hist = np.asarray(sol.cost_history, float)
-    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution, per iteration"})
+    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
+                                               "and after each re-indexing of a delayed channel (after a whole-sample "
+                                               "delay search: the first solve's, then each kept re-solve's)"})
     coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
                                            "standard_name": "time"}),
               "iteration": ("iteration", np.arange(len(hist)))}

@@ -488,8 +488,9 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
     cycle between two indexings, the iteration stays at a wrong whole sample, with a small
     sigma. So, per delayed channel, the neighbouring shifts ``m -+ 1`` are tried: the
     channel re-indexed, its delay set to ``(m -+ 1) dt``, everything re-solved warm from the
-    solution. A converged candidate whose score is lower by more than :data:`KEEP_SHIFT` is
-    kept and the search goes on that way (at most ``max_moves`` moves per channel; after a move the other way is not tried:
+    solution. A converged candidate is kept if it is settled (every delay within its
+    indexing's window) and the solution is not, or if both are alike and its score is lower
+    by more than :data:`KEEP_SHIFT`; the search goes on that way (at most ``max_moves`` moves per channel; after a move the other way is not tried:
     it holds the solution just left). The score is J' plus, for the samples a shift drops off
     the record's end (or gains), their expected share of J' -- each channel's mean
     ``r^2 / 2`` at the solution, so that fewer fitted samples do not pass for a better fit,
@@ -531,9 +532,17 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
     n_best = counts()
     share = 0.5 * np.sum(np.where(problem.mask, r * r, 0.0), axis=0) / np.maximum(n_best, 1)
 
-    def attempt(c, idl, m, force=False):
-        """Re-solve with channel ``c`` re-indexed by ``m``; keep it if better (or ``force``)."""
-        nonlocal best, r, n_best, share, tries, iterations, moves_taken, hist
+    def settled(s):
+        """Every delay within its indexing's window (the extrapolation the model is meant for)."""
+        return all(abs(s.x0[i] / dt - problem._shift[ch]) <= 0.6 for ch, i in delayed)
+
+    best_settled = settled(best)
+
+    def attempt(c, idl, m):
+        """Re-solve with channel ``c`` re-indexed by ``m``; keep it if better: a settled
+        solution beats an unsettled one whatever their J' (an unsettled one's lower J' is
+        noise fitted through an extrapolation over more than a step), else by KEEP_SHIFT."""
+        nonlocal best, best_settled, r, n_best, share, tries, iterations, moves_taken, hist
         saved = dict(problem._shift)
         problem.set_delay_shift(c, m)
         x0 = np.array(best.x0, float).copy()
@@ -542,8 +551,10 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
         tries += 1
         iterations += int(cand.iterations)
         score = cand.cost_history[-1] + float(share @ (n_best - counts()))
-        if cand.converged and (score < best.cost_history[-1] - KEEP_SHIFT
-                               or (force and score < best.cost_history[-1] + KEEP_SHIFT)):
+        cand_settled = settled(cand)
+        if cand.converged and ((cand_settled and not best_settled)
+                               or (cand_settled == best_settled and score < best.cost_history[-1] - KEEP_SHIFT)):
+            best_settled = cand_settled
             best = cand
             hist += list(cand.cost_history)
             moves_taken += 1
@@ -561,7 +572,7 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
         # shift it left): first the shift the delay itself asks for, kept unless clearly worse
         m_tau = int(np.round(best.x0[idl] / dt))
         if abs(best.x0[idl] / dt - problem._shift[c]) > 0.6 and abs(m_tau) <= problem.N - 2:
-            attempt(c, idl, m_tau, force=True)
+            attempt(c, idl, m_tau)
         moved = False
         for direction in (1, -1):
             if moved:
