@@ -206,6 +206,20 @@ def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[floa
     return chi2, None
 
 
+def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
+    """(success, message) of a solution: its convergence, then :func:`goodness_of_fit`; the
+    estimate dataset ``ds`` gets ``reduced_chi2`` (and ``converged = 0`` with the misfit's
+    message when the fit does not describe the data)."""
+    success, message = bool(sol.converged), sol.message
+    chi2, misfit = goodness_of_fit(problem, float(sol.cost_history[-1]), attitude=attitude)
+    ds.attrs["reduced_chi2"] = chi2
+    if success and misfit:
+        success, message = False, misfit
+        ds.attrs["converged"] = 0
+        ds.attrs["message"] = message
+    return success, message
+
+
 def _call_method(method, problem, x0, d, check):
     """``method(problem, x0, d)`` (the registry contract), with ``check=`` only for a method
     that takes it (SMACK, EKF-RTS: the Euler-singularity check of a nominal)."""
@@ -258,13 +272,7 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         ds.attrs["heading_sigma_note"] = ("the heading's profile likelihood could not be computed (a pinned "
                                           "solve did not converge): psi_sigma is the Gauss-Newton one, which "
                                           "understates the heading's uncertainty here (docs/estimation.md)")
-    success, message = bool(sol.converged), sol.message
-    chi2, misfit = goodness_of_fit(pb, float(sol.cost_history[-1]))
-    ds.attrs["reduced_chi2"] = chi2
-    if success and misfit:
-        success, message = False, misfit
-        ds.attrs["converged"] = 0
-        ds.attrs["message"] = message
+    success, message = verdict(pb, sol, ds, cfg.attitude)
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
                           cfg, pb, sol, time.perf_counter() - t0, {"solve_time_s": t_solve})
 

@@ -852,7 +852,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         qw..qz with sigmas), ``problem`` a :class:`QuaternionProblem`, ``solution`` a
         :class:`QuaternionSolution` (with ``covariance``).
     """
-    from .api import EstimateResult, goodness_of_fit
+    from .api import EstimateResult, verdict
     from .quaternion_init import initial_guess
     from .quaternion_output import estimate_dataset
 
@@ -880,14 +880,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
-    # the Euler path's goodness-of-fit verdict (api.goodness_of_fit), the same here
-    success, message = bool(sol.converged), sol.message
-    chi2, misfit = goodness_of_fit(qp, float(sol.cost_history[-1]), attitude="quaternion")
-    ds.attrs["reduced_chi2"] = chi2
-    if success and misfit:
-        success, message = False, misfit
-        ds.attrs["converged"] = 0
-        ds.attrs["message"] = message
+    success, message = verdict(qp, sol, ds, "quaternion")    # the Euler path's goodness of fit too
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
                           cfg, qp, sol, time.perf_counter() - t0)
 
