@@ -114,6 +114,21 @@ class Linearization:
 #: Times a delayed channel may enter one whole-sample shift within a solve
 #: (:meth:`RecordProblem.update_delay_shifts`): a return is allowed, a ping-pong is not.
 MAX_SHIFT_VISITS = 2
+#: Hysteresis of the whole-sample re-indexing, in steps: a channel is re-indexed once its
+#: delay is more than ``1/2 + SHIFT_HYSTERESIS`` steps from its shift (its window).
+SHIFT_HYSTERESIS = 0.1
+
+
+def wind_rate_term(jac, wdot):
+    """``sum_i dy/dw_i * dw_i/dt`` (Nb,): a quantity's rate through the known wind's rate.
+
+    ``jac`` holds the partials with respect to the wind inputs (``input_partials``), ``wdot``
+    (Nb, 3) the known wind's rate (:meth:`RecordProblem.wind_input_at`)."""
+    out = 0.0
+    for i, w in enumerate(WIND_STATES):
+        if w in jac:
+            out = out + jac[w] * wdot[:, i]
+    return out
 
 
 @dataclass
@@ -191,7 +206,30 @@ class RecordProblem:
         self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
                             else None)
 
-    def update_delay_shifts(self, X, hysteresis=0.1) -> bool:
+    @property
+    def delayed(self) -> list:
+        """``[(channel, index of its delay state)]`` of the delayed channels."""
+        return [(c, i) for c, i in self._delay.items() if i is not None]
+
+    @property
+    def uniform_step(self) -> float | None:
+        """The sample interval of a uniformly sampled record, else None (no re-indexing). [s]"""
+        return self._dt_uniform
+
+    def delay_offset(self, channel, tau) -> float:
+        """``delta = m dt - tau``: the delayed channel's model instant relative to its row's. [s]"""
+        m = self._shift[channel]
+        return (m * self._dt_uniform if m else 0.0) - tau
+
+    def unsettled_delays(self, x0) -> list:
+        """``[(channel, tau, m)]`` of the delays of ``x0`` outside their indexing's window
+        (``|tau / dt - m| > 1/2 + SHIFT_HYSTERESIS``); none on irregular records."""
+        if self._dt_uniform is None:
+            return []
+        return [(c, float(x0[i]), self._shift[c]) for c, i in self.delayed
+                if abs(x0[i] / self._dt_uniform - self._shift[c]) > 0.5 + SHIFT_HYSTERESIS]
+
+    def update_delay_shifts(self, X, hysteresis=SHIFT_HYSTERESIS) -> bool:
         """Re-index each delayed channel by whole samples at the delays ``X[0, delay]``.
 
         A delayed sample ``z(t_k) = y(t_k - tau)`` is modelled from the state of the sample
@@ -365,7 +403,7 @@ class Problem(RecordProblem):
             if idl is not None:
                 # row i holds the sample of t_{i+m} = t_i + m dt: the model is h(Phi(m dt - tau) x_i)
                 tau = float(Xs[0, idl])
-                offset = (self._shift[c] * self._dt_uniform if self._shift[c] else 0.0) - tau
+                offset = self.delay_offset(c, tau)
                 Pm = self.model.transition(offset)
                 Xd = Xs @ Pm.T
                 if self.wind_input is None:
@@ -388,9 +426,7 @@ class Problem(RecordProblem):
                 if idl is not None:
                     dtau = -np.einsum("ni,ni->n", row, Xd @ self.model.F.T)  # d/dtau of h(Phi(m dt - tau) x)
                     if wdot is not None:  # ... and of h(., w(t - tau)): the known wind's rate
-                        for i, w in enumerate(WIND_STATES):
-                            if w in qv.jac:
-                                dtau = dtau - qv.jac[w] * wdot[:, i]
+                        dtau = dtau - wind_rate_term(qv.jac, wdot)
                     row = row @ Pm
                     row[:, idl] = dtau
                 row *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]

@@ -67,10 +67,10 @@ from testbed import frames
 
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, _skew, channel_value
-from .problem import RecordProblem, build_problem
+from .problem import RecordProblem, build_problem, wind_rate_term
 from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, refine_delay_shifts, solve_initial_step,
                     weak_directions)
-from .state_models import WIND_STATES, LinearStateModel, build_euler_model, euler_chains
+from .state_models import LinearStateModel, build_euler_model, euler_chains
 
 __all__ = [
     "ROT", "RATES", "RATE_DOTS", "EULER_TO_BODY",
@@ -237,6 +237,7 @@ class QuaternionProblem(RecordProblem):
         self.dts = np.diff(self.t)
         self.mask = np.isfinite(self.z)
         self.rot = np.array([self.model.index(s) for s in ROT])
+        self._index = {s: i for i, s in enumerate(self.names)}
         self._par = {c: tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
                               for kind in ("bias", "scale_factor")) for c in self.channels}
         self._eul = [self.channels.index(a) for a in ("phi", "theta", "psi")] \
@@ -307,7 +308,7 @@ class QuaternionProblem(RecordProblem):
         N, m = len(X), len(self.channels)
         wi = None if self.wind_input is None else self.wind_input[sl]
         k = QuaternionKinematics(Q, X, self.names, wind_input=wi)
-        idx = {s: i for i, s in enumerate(self.names)}
+        idx = self._index
         y = np.empty((N, m))
         H = np.zeros((N, m, self.n)) if jacobian else None
         for j, c in enumerate(self.channels):
@@ -365,7 +366,7 @@ class QuaternionProblem(RecordProblem):
         """
         idl, rot = self._delay[c], self.rot
         tau = float(X[0, idl])
-        offset = (self._shift[c] * self._dt_uniform if self._shift[c] else 0.0) - tau
+        offset = self.delay_offset(c, tau)
         Pm = self.model.transition(offset)
         Xl = X.copy()
         Xl[:, rot] = 0.0
@@ -386,15 +387,12 @@ class QuaternionProblem(RecordProblem):
         T[:, rot[:, None], rot[None, :]] = frames.dcm_from_quat(_qexp(rho))      # R(rho)'
         rate = Xd @ self.model.F.T                         # d/d delta of the extrapolated states
         rate[:, rot] = np.einsum("nij,nj->ni", Jr, rate[:, rot])  # body rotation rate at t + delta
-        idx = {s: i for i, s in enumerate(self.names)}
         ddelta = np.zeros(len(X))
         for st, dd in qv.jac.items():
-            if st in idx:
-                ddelta += dd * rate[:, idx[st]]
+            if st in self._index:
+                ddelta += dd * rate[:, self._index[st]]
         if wdot is not None:
-            for i, w in enumerate(WIND_STATES):
-                if w in qv.jac:
-                    ddelta += qv.jac[w] * wdot[:, i]
+            ddelta = ddelta + wind_rate_term(qv.jac, wdot)
         return qv, T, -ddelta
 
     def linearize(self, Q, X, jacobian=True, sl=slice(None)):

@@ -23,8 +23,7 @@ from .quaternion import QuaternionKinematics, QuaternionProblem, QuaternionSolut
 
 __all__ = ["estimate_dataset", "quat_jacobian"]
 
-_SI = {"angle": "rad", "angular_rate": "rad s-1", "acceleration": "m s-2", "velocity": "m s-1",
-       "length": "m"}
+_SI = _euler_output._SI     # SI unit of each channel kind: one table
 
 
 def quat_jacobian(q):
@@ -87,12 +86,7 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     data["attitude_error_sigma"] = (("time",), np.sqrt(np.linalg.eigvalsh(Prot)[:, -1]),
                                     {"units": "rad", "long_name": "1-sigma of the attitude error about "
                                      "its worst axis (body rotation vector)"})
-    for i in problem.model.const:
-        nm = problem.names[i]
-        ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
-        unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
-        data[nm] = ((), float(sol.X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
-        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P[0, i, i], 0.0))), {"units": unit})
+    data.update(_euler_output._constants(problem, sol.X, P[0]))      # the same constants block
     y, _ = problem.predict(sol.Q, sol.X)
     for j, c in enumerate(problem.channels):
         e = problem.z[:, j] - y[:, j]

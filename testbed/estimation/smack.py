@@ -468,10 +468,6 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
                          backward_info=backward_info)
 
 
-def _fitted_samples(problem) -> int:
-    return int(np.count_nonzero(problem.mask))
-
-
 #: A neighbouring shift is kept only if it lowers the score by more than this: one unit of
 #: chi-square (2 J'). Smaller differences between two indexings are what extrapolating over
 #: a different fraction of a step changes; the iteration's own choice then stands.
@@ -482,16 +478,17 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
     """Whole-sample search over the delayed channels' re-indexing, after convergence.
 
     The iteration moves a delay continuously and re-indexes its channel only past half a
-    step (``update_delay_shifts``), and never back to a shift it left. Where extrapolating
-    the model over that half step is worse than the delay's own signal (a delayed
-    accelerometer on a loop: the centripetal jerk), or where a weakly determined delay would
-    cycle between two indexings, the iteration stays at a wrong whole sample, with a small
-    sigma. So, per delayed channel, the neighbouring shifts ``m -+ 1`` are tried: the
-    channel re-indexed, its delay set to ``(m -+ 1) dt``, everything re-solved warm from the
-    solution. A converged candidate is kept if it is settled (every delay within its
-    indexing's window) and the solution is not, or if both are alike and its score is lower
-    by more than :data:`KEEP_SHIFT`; the search goes on that way (at most ``max_moves`` moves per channel; after a move the other way is not tried:
-    it holds the solution just left). The score is J' plus, for the samples a shift drops off
+    step, entering a shift at most twice (``update_delay_shifts``). Where extrapolating the
+    model over that half step is worse than the delay's own signal (a delayed accelerometer
+    on a loop: the centripetal jerk), or where a weakly determined delay would cycle between
+    two indexings, the iteration stays at a wrong whole sample, with a small sigma. So, per
+    delayed channel, the shift its delay asks for (if the delay is outside its window) and
+    then the neighbouring shifts ``m -+ 1`` are tried: the channel re-indexed, its delay set
+    to ``m dt``, everything re-solved warm from the solution. A converged candidate is kept
+    if it is settled (every delay within its indexing's window) and the solution is not, or
+    if both are alike and its score is lower by more than :data:`KEEP_SHIFT`; the search goes
+    on that way (at most ``max_moves`` moves per channel; after a move the other way is not
+    tried: it holds the solution just left). The score is J' plus, for the samples a shift drops off
     the record's end (or gains), their expected share of J' -- each channel's mean
     ``r^2 / 2`` at the solution, so that fewer fitted samples do not pass for a better fit,
     whatever the sigmas' scale.
@@ -515,11 +512,11 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
         kept candidate's, ``delay_moves`` the shifts taken, and the message saying how many
         were tried and taken.
     """
-    delayed = [(c, i) for c, i in getattr(problem, "_delay", {}).items() if i is not None]
-    if not delayed or problem._dt_uniform is None or not sol.converged:
+    delayed = problem.delayed
+    dt = problem.uniform_step
+    if not delayed or dt is None or not sol.converged:
         sol.delay_moves = 0
         return sol
-    dt = problem._dt_uniform
     hist = list(sol.cost_history)
     iterations = int(sol.iterations)
     moves_taken = tries = 0
@@ -527,23 +524,25 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
     def counts():
         return np.count_nonzero(problem.mask, axis=0)
 
-    best = sol
-    r = residuals(best)
-    n_best = counts()
-    share = 0.5 * np.sum(np.where(problem.mask, r * r, 0.0), axis=0) / np.maximum(n_best, 1)
+    def shares(s):
+        """Each channel's mean ``r^2 / 2`` at solution ``s``, and its fitted samples."""
+        res, n = residuals(s), counts()
+        return 0.5 * np.sum(np.where(problem.mask, res * res, 0.0), axis=0) / np.maximum(n, 1), n
 
     def settled(s):
         """Every delay within its indexing's window (the extrapolation the model is meant for)."""
-        return all(abs(s.x0[i] / dt - problem._shift[ch]) <= 0.6 for ch, i in delayed)
+        return not problem.unsettled_delays(s.x0)
 
+    best = sol
+    share, n_best = shares(best)
     best_settled = settled(best)
 
     def attempt(c, idl, m):
         """Re-solve with channel ``c`` re-indexed by ``m``; keep it if better: a settled
         solution beats an unsettled one whatever their J' (an unsettled one's lower J' is
         noise fitted through an extrapolation over more than a step), else by KEEP_SHIFT."""
-        nonlocal best, best_settled, r, n_best, share, tries, iterations, moves_taken, hist
-        saved = dict(problem._shift)
+        nonlocal best, best_settled, n_best, share, tries, iterations, moves_taken, hist
+        saved = {ch: problem.delay_shift(ch) for ch, _ in delayed}
         problem.set_delay_shift(c, m)
         x0 = np.array(best.x0, float).copy()
         x0[idl] = m * dt
@@ -558,12 +557,10 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
             best = cand
             hist += list(cand.cost_history)
             moves_taken += 1
-            r = residuals(best)
-            n_best = counts()
-            share = 0.5 * np.sum(np.where(problem.mask, r * r, 0.0), axis=0) / np.maximum(n_best, 1)
+            share, n_best = shares(best)
             return True
         for ch, mm in saved.items():          # back to the best solution's indexing
-            if problem._shift[ch] != mm:
+            if problem.delay_shift(ch) != mm:
                 problem.set_delay_shift(ch, mm)
         return False
 
@@ -571,20 +568,19 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
         # a delay left outside its indexing's window (the iteration does not go back to a
         # shift it left): first the shift the delay itself asks for, kept unless clearly worse
         m_tau = int(np.round(best.x0[idl] / dt))
-        if abs(best.x0[idl] / dt - problem._shift[c]) > 0.6 and abs(m_tau) <= problem.N - 2:
+        if any(ch == c for ch, _, _ in problem.unsettled_delays(best.x0)) and abs(m_tau) <= problem.N - 2:
             attempt(c, idl, m_tau)
         moved = False
         for direction in (1, -1):
             if moved:
                 break
             for _ in range(max_moves):
-                m = problem._shift[c] + direction
+                m = problem.delay_shift(c) + direction
                 if abs(m) > problem.N - 2 or not attempt(c, idl, m):
                     break
                 moved = True
     best.delay_moves = moves_taken
-    unsettled = [(c, float(best.x0[idl]), problem._shift[c]) for c, idl in delayed
-                 if abs(best.x0[idl] / dt - problem._shift[c]) > 0.6]
+    unsettled = problem.unsettled_delays(best.x0)
     if unsettled:
         best.converged = False
         best.message = "not converged: " + "; ".join(

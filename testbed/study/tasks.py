@@ -216,24 +216,25 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
     the estimate holds the quantity's 1-sigma ``q_sigma`` (a full estimate file, not a lean
     one), also ``q_nees``, the mean over the record of ``(error / sigma)^2`` (the normalized
     error squared of that one component: 1 on average if the sigmas are honest; instants
-    without a finite, positive sigma are left out). For each estimated constant ``p`` (``alpha_bias`` ...): ``p_error`` (estimate minus
-    the value the sensor models applied), ``p_sigma`` (the estimator's 1-sigma) and
-    ``p_true``, in the report unit of the channel.
+    without a finite, positive sigma are left out). For each estimated constant ``p``
+    (``alpha_bias`` ...): ``p_error`` (estimate minus the value the sensor models applied),
+    ``p_sigma`` (the estimator's 1-sigma) and ``p_true``, in the report unit of the channel.
     """
     values, units = {}, {}
     for q in quantities:
         _, unit, factor, _ = QUANTITIES[q]
         try:
-            d = error_series(est, truth, q) * factor
+            err = error_series(est, truth, q)                     # SI
         except KeyError:  # the estimate does not hold what this quantity needs
-            d = np.array([])
+            err = None
+        d = np.array([]) if err is None else err * factor
         d = d[np.isfinite(d)]
         stats = (np.mean(d), np.std(d), np.max(np.abs(d))) if d.size else (np.nan,) * 3
         for suffix, v in zip(("mean", "dev", "max"), stats):
             values[f"{q}_error_{suffix}"] = float(v)
             units[f"{q}_error_{suffix}"] = unit
         if _sigma_name(q) in est:
-            values[f"{q}_nees"] = _nees(est, truth, q)
+            values[f"{q}_nees"] = _nees(err, est[_sigma_name(q)].values)
             units[f"{q}_nees"] = "1"
     for name in est.data_vars:
         name = str(name)
@@ -257,14 +258,12 @@ def _sigma_name(q: str) -> str:
     return ("wind_d" if q == "wind_up" else q) + "_sigma"   # wind_up = -wind_d: the same sigma
 
 
-def _nees(est, truth, q) -> float:
-    """Mean over the record of ``(error / sigma)^2`` of quantity ``q`` (NaN if no instant has a
-    finite, positive sigma)."""
-    try:
-        d = error_series(est, truth, q)
-    except KeyError:
+def _nees(d, sigma) -> float:
+    """Mean over the record of ``(d / sigma)^2``, error ``d`` and 1-sigma in the same units
+    (NaN if there is no error series or no instant with a finite, positive sigma)."""
+    if d is None:
         return float("nan")
-    s = np.broadcast_to(est[_sigma_name(q)].values, d.shape)
+    s = np.broadcast_to(sigma, d.shape)
     ok = np.isfinite(d) & np.isfinite(s) & (s > 0)
     return float(np.mean((d[ok] / s[ok]) ** 2)) if ok.any() else float("nan")
 
