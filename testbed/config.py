@@ -5,6 +5,8 @@ expected, e.g. ``maneuvers/x.toml: initial.altitude_m: expected a number, got 'h
 """
 from __future__ import annotations
 
+import difflib
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -47,12 +49,21 @@ class Table:
             raise ConfigError(source, prefix, f"expected a table, got {type(data).__name__}")
         self.data, self.source, self.prefix = data, str(source), prefix
         self._seen: set[str] = set()
+        self._known: set[str] = set()     # optional keys asked about with has()
 
     def key(self, name: str) -> str:
         return f"{self.prefix}.{name}" if self.prefix else name
 
     def has(self, name: str) -> bool:
+        """Whether optional key ``name`` is present (it then counts as a known key)."""
+        self._known.add(name)
         return name in self.data
+
+    def _misspelt(self, name: str) -> str:
+        """A hint naming a key of the table that looks like a misspelling of ``name``."""
+        others = [k for k in self.data if k not in self._seen and k not in self._known]
+        close = difflib.get_close_matches(name, others, n=1, cutoff=0.6)
+        return f" (the table has {close[0]!r}: a misspelling of {name!r}?)" if close else ""
 
     def get(self, name: str, kind: type, default: Any = ..., *, choices=None,
             minimum: float | None = None, maximum: float | None = None,
@@ -61,7 +72,8 @@ class Table:
         self._seen.add(name)
         if name not in self.data:
             if default is ...:
-                raise ConfigError(self.source, self.key(name), f"missing; expected {_TYPE_NAMES.get(kind, kind.__name__)}")
+                raise ConfigError(self.source, self.key(name), f"missing; expected {_TYPE_NAMES.get(kind, kind.__name__)}"
+                                  f"{self._misspelt(name)}")
             return default
         value = self.data[name]
         ok = isinstance(value, kind) and not (kind in (int, float) and isinstance(value, bool))
@@ -70,6 +82,8 @@ class Table:
         if not ok:
             raise ConfigError(self.source, self.key(name),
                               f"expected {_TYPE_NAMES.get(kind, kind.__name__)}, got {value!r}")
+        if kind is float and not math.isfinite(value):      # TOML has inf and nan
+            raise ConfigError(self.source, self.key(name), f"expected a finite number, got {value!r}")
         if choices is not None and value not in choices:
             raise ConfigError(self.source, self.key(name), f"expected one of {sorted(choices)}, got {value!r}")
         if positive and not value > 0:
@@ -97,7 +111,10 @@ class Table:
 
     def done(self) -> None:
         """Refuse every key that was not asked for (a typo must not be silently ignored)."""
-        unknown = sorted(set(self.data) - self._seen)
+        known = self._seen | self._known
+        unknown = sorted(set(self.data) - known)
         if unknown:
+            close = difflib.get_close_matches(unknown[0], sorted(known), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ConfigError(self.source, self.key(unknown[0]),
-                              f"unknown key; expected one of {sorted(self._seen)}")
+                              f"unknown key{hint}; expected one of {sorted(known)}")

@@ -14,7 +14,7 @@ import pytest
 import xarray as xr
 
 from testbed import frames
-from testbed.estimation import estimate, example_config
+from testbed.estimation import api, estimate, example_config
 from testbed.estimation.config import EstimationConfigError
 from testbed.estimation.quaternion import (LOOP_FORCING, ROT, attitude_error, backward_pass,
                                            build_quaternion_problem, estimate_quaternion, euler_errors,
@@ -506,7 +506,7 @@ def test_whole_sample_delay_search_finds_a_delayed_accelerometer():
 
 def test_quaternion_fit_gets_the_goodness_of_fit_verdict():
     """The Euler path's verdict (api.goodness_of_fit) on the quaternion path too: a good fit
-    reports its 2J'/m; an unmodelled 30 deg heading bias (2J'/m = 117 against the limit of 25;
+    reports its 2J'/m; an unmodelled 30 deg heading bias (2J'/m = 117 against the limit of 4;
     10 deg gives 13.5) is a misfit, not a converged answer."""
     meas, _ = loop_measurements(EX4, rate=5.0)
     ok = estimate_quaternion(meas, config(EX4))
@@ -514,7 +514,7 @@ def test_quaternion_fit_gets_the_goodness_of_fit_verdict():
     meas["psi"] = meas["psi"] + 30.0 * DEG
     bad = estimate_quaternion(meas, config(EX4))
     assert not bad.success and "does not describe the data" in bad.message
-    assert bad.dataset.attrs["converged"] == 0 and bad.dataset.attrs["reduced_chi2"] > 25
+    assert bad.dataset.attrs["converged"] == 0 and bad.dataset.attrs["reduced_chi2"] > api.MAX_REDUCED_CHI2
 
 
 def test_rotation_error_state_names_are_in_the_model(small_problem):

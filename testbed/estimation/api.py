@@ -187,8 +187,12 @@ def euler_singularity(problem):
 
 #: A converged fit whose residuals are this many times their stated variance (2 J' per
 #: fitted sample) does not describe the data: wrong model (e.g. Euler angles through the
-#: vertical), wrong sigmas, or a wrong local minimum.  A good fit gives about 1.
-MAX_REDUCED_CHI2 = 25.0
+#: vertical), wrong sigmas, or a wrong local minimum.  A good fit gives about 1 (1.15-1.25
+#: for SMACK on the JSBSim flight, whose flat-Earth model error adds the rest); at 4 the
+#: residuals are twice their stated sigmas and the estimate's sigmas understated about as
+#: much. (The limit was 25 until a one-pass EKF-RTS estimate of example 5 at 10.2 -- heading
+#: 18 deg off, 32 sigmas -- and a hand-written record at 24.7 passed as converged.)
+MAX_REDUCED_CHI2 = 4.0
 
 
 def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[float, str | None]:
@@ -207,16 +211,29 @@ def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[floa
 
 
 def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
-    """(success, message) of a solution: its convergence, then :func:`goodness_of_fit`; the
-    estimate dataset ``ds`` gets ``reduced_chi2`` (and ``converged = 0`` with the misfit's
-    message when the fit does not describe the data)."""
+    """(success, message) of a solution: its convergence, then :func:`goodness_of_fit`, then
+    whether the data determine every state asked for. The estimate dataset ``ds`` gets
+    ``reduced_chi2`` (and ``converged = 0`` with the message when the fit does not describe
+    the data or leaves states undetermined)."""
     success, message = bool(sol.converged), sol.message
     chi2, misfit = goodness_of_fit(problem, float(sol.cost_history[-1]), attitude=attitude)
     ds.attrs["reduced_chi2"] = chi2
-    if success and misfit:
-        success, message = False, misfit
-        ds.attrs["converged"] = 0
-        ds.attrs["message"] = message
+    undetermined = None
+    if getattr(sol, "unresolved", None):
+        # e.g. one radar plot and no air data: the track's offset and velocity trade freely
+        undetermined = (f"not determined: the data do not determine {len(sol.unresolved)} direction(s) of the "
+                        f"initial state ({'; '.join(sol.unresolved)}); along them the estimate is the initial "
+                        "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
+                        "information (P0) in an estimation file")
+    for bad in (misfit, undetermined):
+        if success and bad:
+            success, message = False, bad
+            ds.attrs["converged"] = 0
+            ds.attrs["message"] = message
+    notes = list(getattr(problem, "notes", []) or [])
+    if notes:
+        ds.attrs["notes"] = "; ".join(notes)
+        message = f"{message}; note: {'; '.join(notes)}"
     return success, message
 
 

@@ -131,23 +131,76 @@ def _series(problem, name):
     return z if np.isfinite(z).sum() >= 2 else None
 
 
-def measured_position(problem):
-    """Raw position series the channels give: ``{"north", "east", "h"}`` (any of them),
-    north/east from north/east channels or else from radar range and bearing with the
-    altitude (interpolated over its gaps; 0 without one). NaN where no sample. [m]"""
+#: Samples of a position axis below which it is not smoothed into a track (its velocity would
+#: be meaningless) but only anchors the integrated velocity (:func:`anchor_positions`).
+MIN_TRACK_SAMPLES = 4
+
+
+def _raw(problem, name):
+    if name not in problem.channels:
+        return None
+    z = problem.z[:, problem.channels.index(name)]
+    return z if np.isfinite(z).any() else None
+
+
+def _interp_finite(t, y, unwrap=False):
+    """``y`` (NaN where no sample) interpolated at every ``t`` inside its sampled span, NaN
+    outside it."""
+    ok = np.isfinite(y)
+    tt, yy = t[ok], y[ok]
+    if unwrap:
+        yy = np.unwrap(yy)
+    out = np.interp(t, tt, yy)
+    out[(t < tt[0]) | (t > tt[-1])] = np.nan
+    return out
+
+
+def raw_positions(problem):
+    """Position samples the channels give: ``{"north", "east", "h"}`` (any of them), NaN
+    where none. [m]
+
+    North/east come from north/east channels or else from radar range and bearing: each of
+    the two interpolated at the other's sample times within both spans (a radar need not
+    report range and bearing on the same clock), with the altitude interpolated over its
+    gaps (0 without one)."""
     t = problem.t
     pos = {}
-    h = _series(problem, "h")
-    if _series(problem, "north") is not None and _series(problem, "east") is not None:
-        pos["north"], pos["east"] = _series(problem, "north"), _series(problem, "east")
-    elif _series(problem, "range") is not None and _series(problem, "bearing") is not None:
-        R, B = _series(problem, "range"), _series(problem, "bearing")
-        hh = np.interp(t, t[np.isfinite(h)], h[np.isfinite(h)]) if h is not None else np.zeros(len(t))
-        rh = np.sqrt(np.maximum(R ** 2 - hh ** 2, 0.0))
-        pos["north"], pos["east"] = rh * np.cos(B), rh * np.sin(B)
+    h = _raw(problem, "h")
+    north, east = _raw(problem, "north"), _raw(problem, "east")
+    R, B = _raw(problem, "range"), _raw(problem, "bearing")
+    if north is not None and east is not None:
+        pos["north"], pos["east"] = north, east
+    elif R is not None and B is not None:
+        either = np.isfinite(R) | np.isfinite(B)
+        Ri, Bi = _interp_finite(t, R), _interp_finite(t, B, unwrap=True)
+        hh = _interp_finite(t, h) if h is not None else np.zeros(len(t))
+        if h is not None:     # hold the end altitudes outside the altitude's span
+            ok = np.isfinite(h)
+            hh = np.where(np.isfinite(hh), hh, np.where(t < t[ok][0], h[ok][0], h[ok][-1]))
+        rh = np.sqrt(np.maximum(Ri ** 2 - hh ** 2, 0.0))
+        keep = either & np.isfinite(rh) & np.isfinite(Bi)
+        pos["north"] = np.where(keep, rh * np.cos(Bi), np.nan)
+        pos["east"] = np.where(keep, rh * np.sin(Bi), np.nan)
     if h is not None:
         pos["h"] = h
-    return pos
+    return {k: v for k, v in pos.items() if np.isfinite(v).any()}
+
+
+def measured_position(problem):
+    """The position axes with enough samples to smooth into a track
+    (:data:`MIN_TRACK_SAMPLES`), from :func:`raw_positions`; NaN where no sample. [m]"""
+    return {k: v for k, v in raw_positions(problem).items() if np.count_nonzero(np.isfinite(v)) >= MIN_TRACK_SAMPLES}
+
+
+def anchor_positions(problem, t, name, integrated):
+    """A position axis integrated from the velocity, shifted to pass through the few
+    position samples the record has of it (one radar plot is enough to place the track),
+    else unchanged. [m]"""
+    raw = raw_positions(problem).get(name)
+    if raw is None:
+        return integrated
+    ok = np.isfinite(raw)
+    return integrated + float(np.mean(raw[ok] - integrated[ok]))
 
 
 def _relative_attitude(t, rates):
@@ -334,7 +387,7 @@ def initial_guess(problem):
         setv(f"{ax_name}_dot", v_series)
         setv(f"{ax_name}_ddot", a_series)
         if ax_name not in pos and ax_name in names:
-            setv(ax_name, _cumtrapz(t, v_series[:, None])[:, 0])
+            setv(ax_name, anchor_positions(problem, t, ax_name, _cumtrapz(t, v_series[:, None])[:, 0]))
 
     # --- winds ------------------------------------------------------------------------
     if "wind_n" in names:

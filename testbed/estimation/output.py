@@ -77,6 +77,17 @@ def _first_covariance(problem, sol):
     return P
 
 
+def time_coordinate(problem) -> tuple:
+    """The estimate's ``time`` coordinate: the record's times in s, and the reference time of
+    a file whose time units were ``seconds since <epoch>`` (attribute ``time_origin``)."""
+    attrs = {"units": "s", "standard_name": "time",
+             "long_name": "time from the start of the record" if problem.t[0] == 0 else "time"}
+    origin = problem.raw.get("time", {}).get("time_origin")
+    if origin:
+        attrs.update(time_origin=origin, long_name=f"time since {origin}")
+    return ("time", problem.t, attrs)
+
+
 def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covariance=None,
                      extra_attrs=None, lean=False) -> xr.Dataset:
     """Estimate dataset of a solution (see module docstring).
@@ -122,8 +133,7 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
     else:
         for k0 in range(0, N, 4096):
             consume(k0, min(N, k0 + 4096), covariance[k0:k0 + 4096])
-    coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
-                                           "standard_name": "time"})}
+    coords = {"time": time_coordinate(problem)}
     data = {}
     for q in quantities:
         v = vals[q]
@@ -162,8 +172,7 @@ def _values(problem, X, quantities):
 
 def _lean_dataset(problem, sol, quantities, covariance, method, attitude, extra_attrs):
     """``estimate_dataset(..., lean=True)``: see the module docstring."""
-    coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
-                                           "standard_name": "time"})}
+    coords = {"time": time_coordinate(problem)}
     data = {}
     for q, v in _values(problem, sol.X, quantities).items():
         known = q.startswith("wind") and not problem.model.has("wind_n")

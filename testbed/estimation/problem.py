@@ -43,7 +43,8 @@ from .measurement import (ANGLE_CHANNELS, CHANNELS, EarthModel, EulerKinematics,
                           channel_value)
 from .state_models import LinearStateModel, WIND_STATES, build_euler_model, euler_chains
 
-__all__ = ["Problem", "RecordProblem", "build_problem", "channel_si", "Linearization", "earth_model_of"]
+__all__ = ["Problem", "RecordProblem", "build_problem", "channel_si", "Linearization", "earth_model_of",
+           "earth_model_note"]
 
 #: Samples per block when a whole history is evaluated (memory of the partials).
 _BLOCK = 4096
@@ -72,6 +73,23 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     return EarthModel.at_site(np.radians(lat), alt)
 
 
+def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
+    """A note when the flat Earth is taken only because the record does not say where it
+    is (no ``origin_lat``, no ``earth_model = "flat"``) and accelerometers are fitted: on
+    real flight data Earth rotation and the local vertical's tilt then enter the specific
+    force as unmodelled errors (on the JSBSim flight, roll and pitch 0.1-0.2 deg off,
+    several of their sigmas)."""
+    if choice != "auto" or not {"ax", "ay", "az"} & set(fit):
+        return None
+    if meas.attrs.get("origin_lat", meas.attrs.get("truth_origin_lat")) is not None:
+        return None
+    if str(meas.attrs.get("earth_model", "")).strip().lower() == "flat":
+        return None
+    return ("flat Earth taken for the accelerometers (the file has no global attribute origin_lat): for real "
+            "flight data give the site's latitude in degrees as origin_lat (and origin_alt in m) for the "
+            "rotating round-Earth model, or declare earth_model = \"flat\" where the data are flat by construction")
+
+
 def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict]:
     """Values of variable ``name`` in SI and its sigma/bias attributes converted alike.
 
@@ -93,8 +111,12 @@ def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict
     vals = to_si(var.values, unit, dimension=dim, name=name, source=source)
     sig = var.attrs.get("sigma")
     if sig is not None:
+        arr = np.asarray(sig)
+        if arr.size != 1 or not (np.issubdtype(arr.dtype, np.number) and not np.issubdtype(arr.dtype, np.complexfloating)):
+            raise FlightDataError(f"{source}: variable {name!r} has sigma {sig!r}; expected one positive number "
+                                  f"(the 1-sigma noise of every sample, in the variable's units {unit!r})")
         # a 1-sigma is a difference: convert with the unit's factor only (no offset)
-        sig = float(to_si(float(sig), unit, dimension=dim, name=f"{name}.sigma", source=source)
+        sig = float(to_si(float(arr.reshape(())), unit, dimension=dim, name=f"{name}.sigma", source=source)
                     - to_si(0.0, unit, dimension=dim, name=name, source=source))
     return vals, {"sigma": sig, **var.attrs}
 
@@ -157,6 +179,8 @@ class RecordProblem:
     dropped : list of str
         States of the full model that no fitted channel sees (left out, unobservable).
     source : str
+    notes : list of str
+        Notes for the estimate's message and attributes (:func:`earth_model_note`).
     """
 
     t: np.ndarray
@@ -172,6 +196,9 @@ class RecordProblem:
     dropped: list = field(default_factory=list)
     source: str = "<dataset>"
     raw: dict = field(default_factory=dict)
+    #: What the estimate should tell its user about how the record was read (e.g. a flat
+    #: Earth taken because the file does not say where it is); set by :func:`build_problem`.
+    notes: list = field(default_factory=list)
 
     @property
     def N(self) -> int:
@@ -674,7 +701,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     model = build_euler_model(keep, cfg.parameter_names, cfg.forcing)
     z = np.full((len(t), len(fit)), np.nan)
     sigma = np.empty(len(fit))
-    raw = {}
+    raw = {"time": dict(meas["time"].attrs)}
     for j, c in enumerate(fit):
         vals, attrs = channel_si(meas, c, source)
         if np.any(np.isinf(vals)):
@@ -723,4 +750,4 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw)
+                   source=source, raw=raw, notes=[n for n in (earth_model_note(meas, cfg.earth_model, fit),) if n])

@@ -807,7 +807,8 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
     dropped = [s for s in full if s not in keep]
     return QuaternionProblem(t=pb.t, model=model, channels=list(pb.channels), z=pb.z, sigma=pb.sigma,
                              wind_input=pb.wind_input, geometry=pb.geometry, P0_inv=P0_inv,
-                             x0_prior=x0_prior, config=cfg, dropped=dropped, source=pb.source, raw=pb.raw)
+                             x0_prior=x0_prior, config=cfg, dropped=dropped, source=pb.source, raw=pb.raw,
+                             notes=list(pb.notes))
 
 
 def check_quaternion_observability(problem: QuaternionProblem, q0, x0, d, **kw):

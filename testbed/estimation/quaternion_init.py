@@ -22,7 +22,7 @@ import numpy as np
 
 from testbed import frames
 
-from .init import _cumtrapz, _series, measured_position, smooth_series
+from .init import _cumtrapz, _series, anchor_positions, measured_position, smooth_series
 from .quaternion import RATES, RATE_DOTS, QuaternionProblem, _qexp, _qmul
 
 __all__ = ["initial_guess", "wahba", "integrate_rates", "sign_continuous"]
@@ -203,7 +203,7 @@ def initial_guess(problem: QuaternionProblem):
         setv(f"{ax}_dot", v_series)
         setv(f"{ax}_ddot", a_series)
         if ax not in pos and ax in names:
-            setv(ax, _cumtrapz(t, v_series[:, None])[:, 0])
+            setv(ax, anchor_positions(problem, t, ax, _cumtrapz(t, v_series[:, None])[:, 0]))
 
     # --- winds (states) -----------------------------------------------------------------------
     if "wind_n" in names and uvw is not None:

@@ -17,7 +17,7 @@ from testbed import __version__, frames
 
 from .config import config_to_toml
 from .measurement import CHANNELS, channel_value
-from .output import OUTPUT_QUANTITIES
+from .output import OUTPUT_QUANTITIES, time_coordinate
 from . import output as _euler_output
 from .quaternion import QuaternionKinematics, QuaternionProblem, QuaternionSolution, _quantity_states
 
@@ -101,8 +101,7 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
                                                "and after each re-indexing of a delayed channel (after a whole-sample "
                                                "delay search: the first solve's, then each kept re-solve's)"})
-    coords = {"time": ("time", problem.t, {"units": "s", "long_name": "time from the start of the record",
-                                           "standard_name": "time"}),
+    coords = {"time": time_coordinate(problem),
               "iteration": ("iteration", np.arange(len(hist)))}
     cfg = problem.config
     attrs = {

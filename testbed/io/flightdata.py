@@ -134,8 +134,10 @@ def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
         raise FlightDataError(f"{source}: variable 'time' has dtype {t.dtype}; expected float seconds "
                               "(open with decode_times=False; units 's')")
     units = t.attrs.get("units")
+    origin = None
     if isinstance(units, str) and " since " in units:
-        units = units.split(" since ")[0]  # "seconds since <epoch>": seconds, origin ignored
+        # "seconds since <epoch>" (CF): seconds from the epoch; the epoch is kept as time_origin
+        units, origin = (part.strip() for part in units.split(" since ", 1))
     values = to_si(t.values, units, dimension="time", name="time", source=source)
     if values.size and not np.all(np.isfinite(values)):
         raise FlightDataError(f"{source}: variable 'time' has NaN or infinite values; expected finite s")
@@ -147,6 +149,8 @@ def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
                                   f"(index {i + 1}: {values[i + 1]!r} s after {values[i]!r} s)")
     if convert:
         attrs = dict(t.attrs, units="s")
+        if origin:
+            attrs["time_origin"] = origin
         ds = ds.assign_coords(time=xr.Variable("time", values, attrs))
     return ds
 

@@ -1,0 +1,147 @@
+"""What real records do to `estimate` (found by an exploratory review with hand-written files):
+a radar whose range and bearing never share a time stamp, a single radar plot, an array
+where a sigma belongs, inf in an estimation file, a misspelt key, sigmas that understate
+the noise, a file that does not say where on Earth it is, and an absolute time axis."""
+from __future__ import annotations
+
+import netCDF4
+import numpy as np
+import pytest
+
+from test_handwritten import _write  # the hand-written record (pytest puts tests/ on sys.path)
+from testbed.config import ConfigError, Table
+from testbed.errors import FlightDataError
+from testbed.estimation import api, estimate
+from testbed.estimation.config import load_config
+from testbed.io import read_flight_data
+from testbed.metrics import table2
+from testbed.sensors import load_suite, sense
+from testbed.synthetic import kinematic_truth
+
+
+@pytest.fixture(scope="module")
+def flat_truth():
+    tr = kinematic_truth(duration=130.0, rate=20.0, turn_deg=90.0)
+    for a in ("origin_lat", "origin_lon", "origin_alt"):
+        tr.attrs.pop(a, None)
+    return tr
+
+
+def _radar(path, truth, keep_range, keep_bearing):
+    """The hand-written record with its radar columns replaced: range where ``keep_range``,
+    bearing (taken from the truth at its own instants) where ``keep_bearing``."""
+    _write(path, truth, np.random.default_rng(5))
+    with netCDF4.Dataset(path, "a") as nc:
+        t = nc["time"][:]
+        rng = np.random.default_rng(6)
+        r = truth["range"].interp(time=t).values / 0.3048 + rng.normal(0, 30, len(t))
+        b = np.degrees(truth["bearing"].interp(time=t).values) + rng.normal(0, 0.05, len(t))
+        nc["range"][:] = np.where(keep_range, r, np.nan)
+        nc["bearing"][:] = np.where(keep_bearing, b, np.nan)
+
+
+def test_range_and_bearing_on_different_clocks_are_estimated(tmp_path, flat_truth):
+    """Range every 10 s, bearing every 10 s but 5 s later: no instant has both. The initial
+    guess used to put every position at the radar (0/0 in the bearing partial) and the
+    solve crashed; each is now interpolated at the other's instants for the guess (the fit
+    itself takes each at its own time)."""
+    n = 120
+    rows = np.arange(n)
+    path = tmp_path / "radar.nc"
+    _radar(path, flat_truth, rows % 10 == 0, rows % 10 == 5)
+    res = estimate(read_flight_data(path), example=4)
+    assert res.success, res.message
+    err = table2(res.dataset, flat_truth, 4)
+    # the same bounds as the co-sampled radar of test_handwritten (tas 0.7 kt, alpha 0.06 deg)
+    assert abs(err["tas"][0]) < 0.8 and err["tas"][1] < 1.5 and err["alpha"][1] < 0.2
+
+
+def test_a_single_radar_plot_is_reported_not_determined(tmp_path, flat_truth):
+    """One plot and no air data (example 4): the track's offset trades with its velocity.
+    The estimate used to crash, then (once the guess was anchored at the plot) "converged"
+    with airspeed 165 kt off; now it is not a success and names the undetermined directions."""
+    rows = np.arange(120)
+    path = tmp_path / "one.nc"
+    _radar(path, flat_truth, rows == 50, rows == 50)
+    res = estimate(read_flight_data(path), example=4)
+    assert not res.success
+    assert res.message.startswith("not determined") and "north" in res.message and "east" in res.message
+    assert res.dataset.attrs["converged"] == 0
+
+
+def test_an_array_sigma_is_refused_naming_the_variable(tmp_path, flat_truth):
+    path = tmp_path / "s.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    with netCDF4.Dataset(path, "a") as nc:
+        nc["theta"].sigma = np.array([0.1, 0.2])
+    with pytest.raises(FlightDataError, match=r"s\.nc: variable 'theta' has sigma .*expected one positive number"):
+        estimate(read_flight_data(path), example=4)
+
+
+def test_non_finite_numbers_in_an_estimation_file_are_refused(tmp_path):
+    p = tmp_path / "e.toml"
+    p.write_text('[channels]\nfit = ["phi", "theta", "psi"]\n[forcing]\nattitude = inf\n')
+    with pytest.raises(ConfigError, match=r"forcing\.attitude: expected a finite number, got inf"):
+        load_config(p)
+
+
+def test_a_misspelt_key_is_named_with_its_likely_meaning():
+    t = Table({"altitude_ft": 3000.0}, "m.toml", "initial")
+    with pytest.raises(ConfigError, match=r"initial\.altitude_m: missing.*'altitude_ft': a misspelling of 'altitude_m'"):
+        t.get("altitude_m", float)
+    # optional keys probed with has() are known keys: they are offered for an unknown one
+    t = Table({"wnd": 1e-2}, "e.toml", "forcing")
+    for k in ("wind", "phi", "theta"):
+        t.has(k)
+    with pytest.raises(ConfigError, match=r"forcing\.wnd: unknown key \(did you mean 'wind'\?\); "
+                                          r"expected one of \['phi', 'theta', 'wind'\]"):
+        t.done()
+
+
+def test_sigmas_that_understate_the_noise_fail_the_fit_check():
+    """The goodness-of-fit limit is 2J'/m = 4 (residuals twice their stated sigmas). Noise
+    at 3x the stated sigmas gives 6.7 (the forcing takes up part of it: 2.5x gives 4.8): a
+    misfit, not a converged answer; at the stated sigmas the same record fits (1.17)."""
+    tr = kinematic_truth(duration=180.0, rate=20.0)
+    meas = sense(tr, load_suite("example4"), seed=3)
+    ok = estimate(meas, example=4)
+    assert ok.success and ok.dataset.attrs["reduced_chi2"] < 1.5
+    loud = meas.copy(deep=True)
+    rng = np.random.default_rng(4)
+    for c in ok.problem.channels:      # the winds too: they are fitted (measured, with a sigma)
+        s = loud[c].attrs["sigma"]
+        loud[c] = loud[c] + rng.normal(0.0, np.sqrt(3.0 ** 2 - 1.0) * s, loud.sizes["time"])
+        loud[c].attrs.update(meas[c].attrs)
+    bad = estimate(loud, example=4)
+    assert not bad.success and "does not describe the data" in bad.message
+    assert api.MAX_REDUCED_CHI2 < bad.dataset.attrs["reduced_chi2"] < 10
+
+
+def test_a_file_that_does_not_say_where_it_is_gets_a_note(tmp_path, flat_truth):
+    """No origin_lat: the accelerometers are modelled on a flat Earth, and the estimate says
+    so (a real record then carries Earth rotation as an unmodelled error); a file that
+    declares earth_model = "flat" is flat by its own word and gets no note."""
+    path = tmp_path / "h.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    res = estimate(read_flight_data(path), example=4)
+    assert res.success and "note: flat Earth taken" in res.message and "origin_lat" in res.dataset.attrs["notes"]
+    with netCDF4.Dataset(path, "a") as nc:
+        nc.earth_model = "flat"
+    res = estimate(read_flight_data(path), example=4)
+    assert res.success and "note" not in res.message and "notes" not in res.dataset.attrs
+
+
+def test_an_absolute_time_axis_keeps_its_epoch(tmp_path, flat_truth):
+    """``seconds since <epoch>`` (CF) is read as seconds; the epoch used to be dropped, and
+    the estimate called 52000 s "time from the start of the record"."""
+    path = tmp_path / "t.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    with netCDF4.Dataset(path, "a") as nc:
+        nc["time"][:] = nc["time"][:] + 52000.0
+        nc["time"].units = "seconds since 2024-05-01 00:00:00"
+    ds = read_flight_data(path)
+    assert ds["time"].attrs["units"] == "s" and ds["time"].attrs["time_origin"] == "2024-05-01 00:00:00"
+    res = estimate(ds, example=4)
+    tc = res.dataset["time"]
+    assert float(tc[0]) == pytest.approx(52000.0)
+    assert tc.attrs["time_origin"] == "2024-05-01 00:00:00" and tc.attrs["long_name"] == "time since 2024-05-01 00:00:00"
