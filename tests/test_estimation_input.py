@@ -145,3 +145,17 @@ def test_an_absolute_time_axis_keeps_its_epoch(tmp_path, flat_truth):
     tc = res.dataset["time"]
     assert float(tc[0]) == pytest.approx(52000.0)
     assert tc.attrs["time_origin"] == "2024-05-01 00:00:00" and tc.attrs["long_name"] == "time since 2024-05-01 00:00:00"
+
+
+def test_the_site_vertical_without_position_is_noted():
+    """Round Earth (the sensor files carry origin_lat) but no position channel (example 2):
+    the accelerometers' vertical is the site's, and the estimate says that its tilt along the
+    track is an unmodelled error; with radar (example 5) there is no such note."""
+    from testbed.synthetic import kinematic_truth as kt
+
+    tr = kt(duration=180.0, rate=20.0)
+    tr.attrs.pop("earth_model", None)          # the analytic truth declares itself flat
+    tr.attrs["origin_lat"] = 37.0
+    for ex, noted in ((2, True), (5, False)):
+        res = estimate(sense(tr, load_suite(f"example{ex}"), seed=1), example=ex)
+        assert ("the accelerometers' local vertical is the site's" in res.message) is noted, (ex, res.message)

@@ -90,6 +90,17 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
             "rotating round-Earth model, or declare earth_model = \"flat\" where the data are flat by construction")
 
 
+def _notes(meas, cfg, fit, earth, model) -> list:
+    """The notes of :attr:`RecordProblem.notes` for a record read with a config."""
+    notes = [earth_model_note(meas, cfg.earth_model, fit)]
+    if earth is not None and {"ax", "ay", "az"} & set(fit) and not model.has("north"):
+        # measurement.EarthModel: without position states the vertical is the site's
+        notes.append("no position is estimated, so the accelerometers' local vertical is the site's: its tilt "
+                     "along the track (distance / Earth radius, 0.2 deg at 25 km) is an unmodelled error of roll "
+                     "and pitch, larger than their sigmas where the data are dense")
+    return [n for n in notes if n]
+
+
 def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict]:
     """Values of variable ``name`` in SI and its sigma/bias attributes converted alike.
 
@@ -750,4 +761,4 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, notes=[n for n in (earth_model_note(meas, cfg.earth_model, fit),) if n])
+                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model))
