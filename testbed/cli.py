@@ -31,9 +31,22 @@ def _add_fly(sub) -> None:
     p.set_defaults(run=_run_fly)
 
 
+def check_output(path, option: str = "-o", *, directory: bool = False) -> None:
+    """ConfigError naming ``option`` when ``path`` cannot be written: checked before any work."""
+    from testbed.io.atomic import output_problem
+
+    problem = output_problem(path, directory=directory)
+    if problem:
+        raise ConfigError("<command line>", option,
+                          f"{problem}; expected {'a directory' if directory else 'a file'} this process can write "
+                          "(missing parent directories are created)")
+
+
 def _run_fly(args) -> int:
     from testbed.io import write_flight_data
     from testbed.sim.fly import fly, fly_cached
+
+    check_output(args.output)  # before a flight of up to a minute
 
     if args.no_cache:
         ds = fly(args.maneuver, progress=True)
@@ -88,6 +101,9 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # e.g. `testbed estimate ... --check | head`: the reader left
         sys.stdout = open(os.devnull, "w")
         return 0
+    except OSError as exc:  # a file that cannot be read or written (it names itself); never half-written
+        print(f"testbed {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -19,13 +19,16 @@ files; stale files of methods or examples no longer run are ignored by the repor
 follows the manifest.
 
 A method that is not registered in :data:`testbed.estimation.api.METHODS` is recorded as
-``unavailable``; an estimator that raises is recorded as ``error`` with its message; a
-solution that did not converge is written and recorded as ``not converged``. None of those
-stops the run; the report says so on its first page.
+``unavailable`` (``testbed run --method`` refuses such a name as bad input); an estimator
+that raises is recorded as ``error`` with its message; a solution that did not converge is
+written and recorded as ``not converged``. None of those stops the run; the report says so
+on its first page. Bad input and a flight that fails are found before the run directory is
+touched; a stage that fails later leaves the manifest ``failed`` with its message.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import platform
@@ -135,8 +138,10 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-def _estimate_one(meas: xr.Dataset, example: int, method: str, max_iterations: int | None, source: str):
-    """(status, message, iterations, dataset or None, wall) of one estimate; never raises."""
+def _estimate_one(meas: xr.Dataset, example: int, method: str, max_iterations: int | None, source: str,
+                  attitude: str | None = None, forcing: dict | None = None):
+    """(status, message, iterations, dataset or None, wall) of one estimate; never raises.
+    ``forcing`` overrides the example's forcing weights (the maneuver's ``[estimation]``)."""
     from testbed.estimation.api import METHODS, estimate
     from testbed.estimation.examples import example_config
 
@@ -145,10 +150,12 @@ def _estimate_one(meas: xr.Dataset, example: int, method: str, max_iterations: i
         return ("unavailable", f"method {method!r} is not registered in testbed.estimation.api.METHODS "
                 f"(available: {', '.join(sorted(METHODS))})", 0, None, 0.0)
     cfg = example_config(example, method=method)
+    if forcing:
+        cfg = cfg.with_(forcing={**cfg.forcing, **forcing})
     if max_iterations is not None:
         cfg = cfg.with_(max_iterations=int(max_iterations))
     try:
-        res = estimate(meas, cfg, source=source)
+        res = estimate(meas, cfg, source=source, attitude=attitude)
     except Exception as exc:  # an estimator bug must not lose the rest of the run
         tb = traceback.format_exception_only(type(exc), exc)[-1].strip()
         return "error", tb, 0, None, time.perf_counter() - t0
@@ -162,7 +169,8 @@ def _estimate_one(meas: xr.Dataset, example: int, method: str, max_iterations: i
 
 def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_METHODS, progress: bool = True,
                  *, examples=EXAMPLES, truth: xr.Dataset | None = None, max_iterations: int | None = None,
-                 cache_dir=None, report: bool = True, command_line: str | None = None) -> Path:
+                 cache_dir=None, report: bool = True, command_line: str | None = None,
+                 attitude: str | None = None) -> Path:
     """Fly, sense the paper's five measurement sets, estimate each with each method, report.
 
     Parameters
@@ -191,17 +199,49 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
         Build ``report.html`` and ``report.pdf`` at the end.
     command_line : str, optional
         Recorded in the manifest (the CLI passes its argv).
+    attitude : {"euler", "quaternion"}, optional
+        Attitude model of every estimate (default: the examples', Euler angles). A method
+        the model refuses (the quaternion model takes ``smack`` and ``ekf-rts``) is recorded
+        as ``error`` with the estimator's message.
 
     Returns
     -------
     pathlib.Path
         The run directory.
+
+    Raises
+    ------
+    ConfigError, FlightError, FlightDataError
+        Bad input (a maneuver, settings, an output directory that cannot be written) or a
+        flight that cannot be completed: raised before the run directory is touched, so a
+        refused rerun leaves the earlier run as it was.
+    Exception
+        A later stage that cannot finish: the manifest is left with ``status: failed`` and
+        ``error: {stage, message}`` (the report says so), and the exception propagates.
     """
+    from testbed.config import ConfigError
+    from testbed.estimation.config import ATTITUDE_MODELS
     from testbed.io import read_flight_data, write_flight_data
+    from testbed.io.atomic import output_problem
     from testbed.sensors import load_suite, sense
 
+    # Everything that can be checked is checked before the run directory is touched: a
+    # refused rerun must leave the previous run's manifest and report as they were.
     examples = tuple(int(n) for n in examples)
     methods = tuple(dict.fromkeys(methods))
+    bad = [n for n in examples if n not in EXAMPLES]
+    if bad or not examples:
+        raise ConfigError("<run_pipeline>", "examples", f"expected paper examples among {list(EXAMPLES)}, "
+                                                        f"got {list(examples)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError("<run_pipeline>", "seed", f"expected a non-negative integer, got {seed!r}")
+    if max_iterations is not None and (isinstance(max_iterations, bool) or int(max_iterations) != max_iterations
+                                       or max_iterations < 1):
+        raise ConfigError("<run_pipeline>", "max_iterations",
+                          f"expected a positive integer, got {max_iterations!r}")
+    if attitude is not None and attitude not in ATTITUDE_MODELS:
+        raise ConfigError("<run_pipeline>", "attitude", f"expected one of {list(ATTITUDE_MODELS)}, got {attitude!r}")
+    suites = {n: load_suite(f"example{n}") for n in examples}
     if truth is None:
         from testbed.sim.maneuver import load_maneuver
 
@@ -210,14 +250,37 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
     else:
         m = None
         name = str(truth.attrs.get("maneuver", "truth"))
+    # how this maneuver's examples are estimated (its [estimation] table; a truth file made
+    # by `testbed fly` carries its maneuver's text)
+    est = m if m is not None else _maneuver_of_truth(truth)
+    est_forcing = dict(est.estimation_forcing) if est is not None else {}
+    if attitude is None and est is not None:
+        attitude = est.estimation_attitude
     run_dir = Path(out_dir) if out_dir is not None else default_out_dir(name)
+    problem = output_problem(run_dir, directory=True)
+    if problem:
+        raise ConfigError("<run_pipeline>", "out_dir (-o)", f"{problem}; expected a run directory to create or "
+                                                            "write into")
+    bar = _Progress(1 + len(examples) * (1 + len(methods)) + int(report), progress)
+
+    # 1. truth: flown before the directory is touched (a trim that fails, a stall or the
+    # ground end the flight with a FlightError and leave an earlier run in place)
+    t_run = time.perf_counter()
+    t0 = bar.start(f"fly {name}")
+    if truth is None:
+        from testbed.sim.fly import fly_cached
+
+        try:
+            truth_ds = fly_cached(m, cache_dir=cache_dir, progress=progress)
+        except BaseException:
+            if bar.enabled:  # end the stage line before the error message
+                print(file=sys.stderr)
+            raise
+    else:
+        truth_ds = truth
+
     (run_dir / "measurements").mkdir(parents=True, exist_ok=True)
     (run_dir / "estimates").mkdir(parents=True, exist_ok=True)
-    # Old reports must not outlive the data they describe.
-    for stale in ("report.html", "report.pdf"):
-        (run_dir / stale).unlink(missing_ok=True)
-
-    t_run = time.perf_counter()
     manifest = {
         "manifest_version": MANIFEST_VERSION,
         "status": "running",
@@ -230,6 +293,8 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
         "examples": list(examples),
         "methods": list(methods),
         "max_iterations_override": max_iterations,
+        "attitude": attitude,
+        "forcing_overrides": est_forcing,
         "versions": software_versions(),
         "stages": [],
         "truth": None,
@@ -242,48 +307,61 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
         manifest["stages"].append({"stage": name_, "wall_time_s": time.perf_counter() - t0})
         write_json_atomic(manifest, mpath)
 
+    # The new manifest first: from here on the report follows it, never the old files.
     write_json_atomic(manifest, mpath)
-    bar = _Progress(1 + len(examples) * (1 + len(methods)) + int(report), progress)
+    # Old reports must not outlive the data they describe.
+    for stale in ("report.html", "report.pdf"):
+        (run_dir / stale).unlink(missing_ok=True)
 
-    # 1. truth
-    t0 = bar.start(f"fly {name}")
-    if truth is None:
-        from testbed.sim.fly import fly_cached
-
-        truth_ds = fly_cached(m, cache_dir=cache_dir, progress=progress)
-    else:
-        truth_ds = truth
-    write_flight_data(truth_ds, run_dir / "truth.nc")
-    manifest["truth"] = {"file": "truth.nc", "flight_wall_time_s": truth_ds.attrs.get("wall_time_s"),
-                         "samples": int(truth_ds.sizes["time"])}
-    bar.done(t0)
-    stage("truth", t0)
-
-    # 2-3. measurements, estimates
-    for n in examples:
-        t0 = bar.start(f"sense example{n}")
-        meas = sense(truth_ds, load_suite(f"example{n}"), seed=seed)
-        mp = measurement_path(run_dir, n)
-        write_flight_data(meas, mp)
-        manifest["measurements"][str(n)] = {"file": str(mp.relative_to(run_dir)), "preset": f"example{n}",
-                                            "seed": int(seed)}
+    current = "truth"
+    try:
+        write_flight_data(truth_ds, run_dir / "truth.nc")
+        manifest["truth"] = {"file": "truth.nc", "flight_wall_time_s": truth_ds.attrs.get("wall_time_s"),
+                             "samples": int(truth_ds.sizes["time"])}
         bar.done(t0)
-        stage(f"sense example{n}", t0)
-        meas = read_flight_data(mp, kind="measurements")  # estimate exactly what the file holds
-        for method in methods:
-            t0 = bar.start(f"estimate example{n} {method}")
-            status, message, iters, ds, wall = _estimate_one(meas, n, method, max_iterations, str(mp))
-            ep = estimate_path(run_dir, n, method)
-            entry = {"example": n, "method": method, "status": status, "message": message,
-                     "iterations": iters, "wall_time_s": wall, "file": None}
-            if ds is not None:
-                write_flight_data(ds, ep)
-                entry["file"] = str(ep.relative_to(run_dir))
-            else:
-                ep.unlink(missing_ok=True)
-            manifest["estimates"][f"example{n}_{method}"] = entry
-            bar.done(t0, status)
-            stage(f"estimate example{n} {method}", t0)
+        stage("truth", t0)
+
+        # 2-3. measurements, estimates
+        for n in examples:
+            current = f"sense example{n}"
+            t0 = bar.start(current)
+            meas = sense(truth_ds, suites[n], seed=seed)
+            mp = measurement_path(run_dir, n)
+            write_flight_data(meas, mp)
+            manifest["measurements"][str(n)] = {"file": str(mp.relative_to(run_dir)), "preset": f"example{n}",
+                                                "seed": int(seed)}
+            bar.done(t0)
+            stage(current, t0)
+            meas = read_flight_data(mp, kind="measurements")  # estimate exactly what the file holds
+            for method in methods:
+                current = f"estimate example{n} {method}"
+                t0 = bar.start(current)
+                status, message, iters, ds, wall = _estimate_one(meas, n, method, max_iterations, str(mp),
+                                                                 attitude, est_forcing)
+                ep = estimate_path(run_dir, n, method)
+                entry = {"example": n, "method": method, "status": status, "message": message,
+                         "iterations": iters, "wall_time_s": wall, "file": None}
+                if ds is not None:
+                    write_flight_data(ds, ep)
+                    entry["file"] = str(ep.relative_to(run_dir))
+                else:
+                    ep.unlink(missing_ok=True)
+                manifest["estimates"][f"example{n}_{method}"] = entry
+                bar.done(t0, status)
+                stage(current, t0)
+    except Exception as exc:
+        # A stage that cannot finish (a file that cannot be written, a sensor model that
+        # refuses the truth) ends the run; the manifest says where and why, so that the
+        # report of what finished is marked failed rather than passed off as complete.
+        if bar.enabled:
+            print(file=sys.stderr)
+        manifest["status"] = "failed"
+        manifest["finished"] = _now()
+        manifest["error"] = {"stage": current,
+                             "message": traceback.format_exception_only(type(exc), exc)[-1].strip()}
+        with contextlib.suppress(OSError):  # the disk that refused the stage may refuse this too
+            write_json_atomic(manifest, mpath)
+        raise
 
     manifest["status"] = "complete"
     manifest["finished"] = _now()
@@ -301,11 +379,45 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
     return run_dir
 
 
+def _maneuver_of_truth(truth: xr.Dataset):
+    """The maneuver a truth file was flown from (its ``maneuver_text`` attribute), or None
+    when the file does not carry one or it no longer parses."""
+    from testbed.config import ConfigError
+    from testbed.sim.maneuver import parse_maneuver
+
+    text = truth.attrs.get("maneuver_text")
+    if not text:
+        return None
+    import tomllib
+
+    try:
+        return parse_maneuver(tomllib.loads(str(text)), text=str(text), source="<truth maneuver_text>")
+    except (tomllib.TOMLDecodeError, ConfigError):
+        return None
+
+
+#: The testbed's own method: a run fails when one of its estimates does not succeed.
+PRIMARY_METHOD = "smack"
+
+
 def run_status(run_dir: Path) -> int:
-    """0 if every available estimate of the run converged, else 1."""
+    """The exit code of a run: 1 if an estimate of the testbed's own method (SMACK) did not
+    converge or failed its verdict, if any estimator raised, or, in a run without SMACK, if
+    any estimate did not succeed; else 0.
+
+    A comparison method's estimate that does not succeed (the one-pass EKF-RTS of example 5
+    on the default run fails the fit check: heading 18 deg off) is a finding of the run, not
+    a failure of it: the report's first page shows it in red, and the exit code stays 0."""
     man = read_manifest(run_dir) or {}
-    bad = [e for e in man.get("estimates", {}).values() if e["status"] in ("not converged", "error")]
-    return 1 if bad else 0
+    estimates = list(man.get("estimates", {}).values())
+    with_primary = any(e.get("method") == PRIMARY_METHOD for e in estimates)
+
+    def fails(e):
+        if e["status"] == "error":
+            return True
+        return e["status"] == "not converged" and (e.get("method") == PRIMARY_METHOD or not with_primary)
+
+    return 1 if any(fails(e) for e in estimates) else 0
 
 
 # -- CLI ----------------------------------------------------------------------------------
@@ -315,23 +427,45 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "run", help="fly a maneuver, make the five measurement sets, estimate with both methods, report",
         description="Fly MANEUVER (default: the paper's rising 180-deg turn), make the paper's five measurement "
                     "sets, estimate each with every method, and write the datasets and report.html / report.pdf "
-                    "to the run directory. Exit code 0: every available estimate converged; 1: some estimate "
-                    "did not converge or failed (the report says so); 2: bad input.")
+                    "to the run directory. Exit code 0: every SMACK estimate succeeded (a comparison method's "
+                    "failure is shown in the report); 1: a SMACK estimate did not converge or failed its "
+                    "verdict, or an estimator raised (the report says so); 2: bad input.")
     p.add_argument("maneuver", nargs="?", default=None, help="maneuver TOML file or shipped name")
     p.add_argument("-o", "--output", type=Path, default=None, metavar="RUN_DIR",
                    help="run directory (default reports/<maneuver name>)")
     p.add_argument("--truth", type=Path, default=None, metavar="TRUTH.nc",
                    help="use this truth file instead of flying")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of the sensor noise (default 0)")
     p.add_argument("--method", action="append", dest="methods", default=None, metavar="METHOD",
-                   help="estimation method (repeatable; default: smack and ekf-rts)")
+                   help="estimation method, one of testbed.estimation.api.METHODS (repeatable; default: smack "
+                        "and ekf-rts)")
     p.add_argument("--example", action="append", type=int, dest="examples", default=None, metavar="N",
                    choices=EXAMPLES, help="paper example to run (repeatable; default all five)")
-    p.add_argument("--max-iterations", type=int, default=None, help="override the iteration limit")
+    p.add_argument("--attitude", choices=["euler", "quaternion"], default=None,
+                   help="attitude model of every estimate (default: Euler angles, the paper's; quaternion "
+                        "for flight through the vertical, e.g. f16_loop)")
+    p.add_argument("--max-iterations", type=_positive_int, default=None, help="override the iteration limit")
     p.add_argument("--cache-dir", type=Path, default=None, help="flight cache directory")
     p.add_argument("--no-report", action="store_true", help="write the datasets only")
     p.set_defaults(run=run)
     return p
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _nonnegative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def _command_line(args) -> str:
@@ -340,7 +474,8 @@ def _command_line(args) -> str:
     if args.maneuver is not None:
         parts.append(str(args.maneuver))
     for flag, value in (("-o", args.output), ("--truth", args.truth), ("--seed", args.seed),
-                        ("--max-iterations", args.max_iterations), ("--cache-dir", args.cache_dir)):
+                        ("--attitude", args.attitude), ("--max-iterations", args.max_iterations),
+                        ("--cache-dir", args.cache_dir)):
         if value is not None:
             parts += [flag, str(value)]
     for m in args.methods or ():
@@ -357,14 +492,29 @@ def run(args) -> int:
     from testbed.config import ConfigError
     from testbed.io import read_flight_data
 
+    from testbed.estimation.api import METHODS
+    from testbed.io.atomic import output_problem
+
     if args.truth is not None and args.maneuver is not None:
         raise ConfigError("<command line>", "--truth", f"give a maneuver ({args.maneuver}) or --truth, not both")
+    # A method name the registry does not know is a typo on the command line, refused here;
+    # run_pipeline itself (the Python API) records such a method as "unavailable".
+    for m in args.methods or ():
+        if m not in METHODS:
+            raise ConfigError("<command line>", "--method", f"unknown method {m!r}; expected one of "
+                                                            f"{', '.join(METHODS)}")
+    if args.output is not None:
+        problem = output_problem(args.output, directory=True)
+        if problem:
+            raise ConfigError("<command line>", "-o", f"{problem}; expected a run directory to create or "
+                                                      "write into")
     truth = read_flight_data(args.truth, kind="truth") if args.truth is not None else None
     run_dir = run_pipeline(args.maneuver, args.output, seed=args.seed,
                            methods=tuple(args.methods or DEFAULT_METHODS), progress=True,
                            examples=tuple(args.examples or EXAMPLES), truth=truth,
                            max_iterations=args.max_iterations, cache_dir=args.cache_dir,
-                           report=not args.no_report, command_line=_command_line(args))
+                           report=not args.no_report, command_line=_command_line(args),
+                           attitude=args.attitude)
     man = read_manifest(run_dir)
     for key, e in man["estimates"].items():
         print(f"{key}: {e['status']}" + (f" ({e['iterations']} iterations, {e['wall_time_s']:.1f} s)"

@@ -273,7 +273,7 @@ def test_not_converged_is_reported_with_history_and_exit_code(meas1, tmp_path):
     p = write_flight_data(meas1, tmp_path / "m.nc")
     toml = tmp_path / "e.toml"
     toml.write_text(config_to_toml(cfg))
-    assert api.main([str(p), "--config", str(toml), "-o", str(tmp_path / "e.nc")]) == 2
+    assert api.main([str(p), "--config", str(toml), "-o", str(tmp_path / "e.nc")]) == 1
     assert api.main([str(p), "--example", "1", "-o", str(tmp_path / "e.nc")]) == 0
     out = xr.open_dataset(tmp_path / "e.nc")
     assert out.attrs["converged"] == 1 and "phi_sigma" in out

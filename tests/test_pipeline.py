@@ -56,12 +56,14 @@ def test_nonconverged_run_exit_code_is_1(truth_file, tmp_path):
     assert (tmp_path / "r" / "estimates" / "example3_smack.nc").is_file()
 
 
-def test_unavailable_method_does_not_fail_the_run(truth_file, tmp_path):
+def test_unknown_method_on_the_command_line_is_bad_input(truth_file, tmp_path, capsys):
+    """A method name the registry does not have is refused before anything runs (exit 2, no
+    run directory); from Python, run_pipeline still records it as unavailable (the report's
+    tests rely on that)."""
     rc = pipeline.main(["--truth", str(truth_file), "-o", str(tmp_path / "r"), "--example", "3", "--method",
                         "smack", "--method", "no-such-method", "--no-report"])
-    assert rc == 0
-    e = pipeline.read_manifest(tmp_path / "r")["estimates"]["example3_no-such-method"]
-    assert e["status"] == "unavailable" and "not registered" in e["message"]
+    assert rc == 2 and "no-such-method" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
 
 
 def test_bad_maneuver_is_exit_2_naming_the_input(tmp_path, capsys):
@@ -151,3 +153,41 @@ def test_verbs_attach_to_a_parser():
     assert pipeline._command_line(a) == "testbed run f16_loop -o out --seed 0 --method smack"
     b = parser.parse_args(["report", "reports/x"])
     assert b.run is report.run and str(b.run_dir) == "reports/x"
+
+
+def test_exit_code_follows_the_testbeds_own_method(tmp_path):
+    """A comparison method's estimate that fails (EKF-RTS) is a finding shown in the report,
+    not a failure of the run; a SMACK estimate that fails, or an estimator that raises, is."""
+    def status(estimates):
+        d = tmp_path / f"r{len(list(tmp_path.iterdir()))}"
+        d.mkdir()
+        (d / "run.json").write_text(json.dumps({"estimates": {
+            f"example{i}_{m}": {"method": m, "status": s} for i, (m, s) in enumerate(estimates)}}))
+        return pipeline.run_status(d)
+
+    assert status([("smack", "converged"), ("ekf-rts", "not converged")]) == 0
+    assert status([("smack", "not converged"), ("ekf-rts", "converged")]) == 1
+    assert status([("smack", "converged"), ("ekf-rts", "error")]) == 1
+    assert status([("ekf-rts", "not converged")]) == 1           # no SMACK in the run: any failure counts
+    assert status([("smack", "converged"), ("iekf-rts", "unavailable")]) == 0
+
+
+@pytest.mark.slow
+def test_a_maneuvers_estimation_table_is_applied(tmp_path):
+    """`testbed run f16_loop`: the maneuver asks for the quaternion model and its own forcing
+    weights, so every estimate gets them (the Euler model is refused through the vertical,
+    and the default weights fit the 4 g loop with 2J'/m of about 150). The truth file carries
+    its maneuver's text, so a run from --truth does the same."""
+    from testbed.estimation.quaternion import LOOP_FORCING
+    from testbed.sim.fly import fly_cached
+
+    truth = fly_cached("f16_loop")
+    out = pipeline.run_pipeline(truth=truth, out_dir=tmp_path / "r", examples=(3,), methods=("smack",),
+                                progress=False, report=False)
+    man = pipeline.read_manifest(out)
+    assert man["attitude"] == "quaternion" and man["forcing_overrides"] == LOOP_FORCING
+    e = man["estimates"]["example3_smack"]
+    assert e["status"] == "converged", e["message"]
+    ds = read_flight_data(out / e["file"], kind="estimate")
+    assert ds.attrs["attitude"] == "quaternion" and ds.attrs["reduced_chi2"] < api.MAX_REDUCED_CHI2
+

@@ -34,6 +34,20 @@ def test_default_maneuver_parses_to_si():
     assert len(m.digest) == 64
 
 
+def test_the_loop_says_how_its_flights_are_estimated():
+    """f16_loop's [estimation] table: the quaternion model, and the Q rule's weights on that
+    loop (quaternion.LOOP_FORCING): groups then heads, as in an estimation file's [forcing]."""
+    from testbed.estimation.quaternion import LOOP_FORCING
+
+    m = load_maneuver("f16_loop")
+    assert m.estimation_attitude == "quaternion" and m.estimation_forcing == LOOP_FORCING
+    d = default_table()
+    d["estimation"] = {"forcing": {"attitude": 1e-4, "psi": 2e-6}}
+    f = parse_maneuver(d).estimation_forcing
+    assert f == {"phi": 1e-4, "theta": 1e-4, "psi": 2e-6}
+    assert load_maneuver().estimation_attitude is None and load_maneuver().estimation_forcing == {}
+
+
 def test_shipped_names_resolve():
     for path in MANEUVER_DIR.glob("*.toml"):
         m = load_maneuver(path.stem)
@@ -52,6 +66,10 @@ def test_shipped_names_resolve():
     (lambda d: d["phase"][1].update(duration_s=-1.0), "phase[1].duration_s", "positive"),
     (lambda d: d.update(output_rate_hz=7.0), "output_rate_hz", "whole fraction"),
     (lambda d: d.update(phase=[]), "phase", "at least one"),
+    (lambda d: d.update(estimation={"attitude": "matrix"}), "estimation.attitude", "one of"),
+    (lambda d: d.update(estimation={"forcing": {"phi": -1.0}}), "estimation.forcing.phi", "positive"),
+    (lambda d: d.update(estimation={"forcing": {"yaw": 1.0}}), "estimation.forcing.yaw", "unknown key"),
+    (lambda d: d.update(estimation={"Q": 1.0}), "estimation.Q", "unknown key"),
 ])
 def test_bad_maneuver_names_file_and_key(edit, key, words):
     d = default_table()

@@ -384,9 +384,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    """Run the ``estimate`` verb. Exit codes: 0 converged (or --check), 2 not converged."""
+    """Run the ``estimate`` verb. Exit codes: 0 converged (or --check); 1 the estimate ran but
+    did not converge or failed its verdict (the file is still written, ``converged = 0``),
+    so that a script tells it from bad input, which raises (exit 2 in the CLI)."""
     from testbed.io import read_flight_data, write_flight_data
 
+    if args.output is not None and not args.check:
+        from testbed.cli import check_output
+
+        check_output(args.output)          # before the estimate is computed
     meas = read_flight_data(args.measurements)
     res = estimate(meas, args.config, example=args.example, method=args.method, attitude=args.attitude,
                    check_only=args.check, source=str(args.measurements))
@@ -402,7 +408,7 @@ def run(args) -> int:
         print(f"wrote {path}")
     elif args.output is None:
         print("no output file given (-o); nothing written")
-    return 0 if res.success else 2
+    return 0 if res.success else 1
 
 
 def main(argv=None) -> int:

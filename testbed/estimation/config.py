@@ -187,6 +187,24 @@ def _float_map(t: Table, allowed, positive=True):
     return out
 
 
+def forcing_overrides(fo: Table) -> dict:
+    """The forcing weights a ``[forcing]`` table sets: groups (``attitude``, ``position``,
+    ``wind``) first, then single chain heads (``phi`` ... ``wind_d``), which override them;
+    positive, finite numbers; any other key is refused. Also the ``[estimation.forcing]``
+    table of a maneuver file."""
+    forcing = {}
+    groups = {"attitude": ATTITUDE_AXES, "position": POSITION_AXES, "wind": WIND_STATES}
+    for gname, heads in groups.items():
+        if fo.has(gname):
+            v = fo.get(gname, float, positive=True)
+            forcing.update({h: v for h in heads})
+    for h in DEFAULT_FORCING:
+        if fo.has(h):
+            forcing[h] = fo.get(h, float, positive=True)
+    fo.done()
+    return forcing
+
+
 def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
     """Validate a parsed TOML table into an :class:`EstimationConfig`."""
     try:
@@ -214,17 +232,7 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
         scale = _names(par, "scale_factor", fit)
         delay = _names(par, "delay", fit)
         par.done()
-        fo = top.table("forcing", {})
-        forcing = dict(DEFAULT_FORCING)
-        groups = {"attitude": ATTITUDE_AXES, "position": POSITION_AXES, "wind": WIND_STATES}
-        for gname, heads in groups.items():
-            if fo.has(gname):
-                v = fo.get(gname, float, positive=True)
-                forcing.update({h: v for h in heads})
-        for h in DEFAULT_FORCING:
-            if fo.has(h):
-                forcing[h] = fo.get(h, float, positive=True)
-        fo.done()
+        forcing = {**DEFAULT_FORCING, **forcing_overrides(top.table("forcing", {}))}
         pr = top.table("prior", {})
         allowed_prior = set(ATTITUDE_AXES) | {f"{a}_dot" for a in ATTITUDE_AXES + POSITION_AXES} \
             | {f"{a}_ddot" for a in ATTITUDE_AXES + POSITION_AXES} | set(POSITION_AXES) | set(WIND_STATES) \

@@ -1,7 +1,9 @@
 """Atomic file replacement: a reader sees the old file or the complete new one, never half.
 
 Every writer of a result (NetCDF files, the run manifest, HTML and PDF reports) goes through
-:func:`atomic_path`, so an interrupted run leaves nothing half-written as if complete.
+:func:`atomic_path`, so an interrupted run leaves nothing half-written as if complete. The
+commands check where they will write with :func:`output_problem` before they compute
+anything, so that a bad output path costs nothing and writes nothing.
 """
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_path", "public_mode"]
+__all__ = ["atomic_path", "public_mode", "output_problem"]
 
 
 def public_mode() -> int:
@@ -34,8 +36,15 @@ def atomic_path(path):
     ------
     Path
         Where the caller writes the complete file (already created, mode of an ordinary file).
+
+    Notes
+    -----
+    Missing parent directories are created (every command creates the directories of its
+    outputs, as ``testbed run -o a/b`` does), here rather than when the command starts, so
+    that a command refused for bad input leaves no empty directory behind.
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
@@ -46,3 +55,49 @@ def atomic_path(path):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def output_problem(path, *, directory: bool = False) -> str | None:
+    """Why ``path`` cannot be written, or None: checked before any work is done.
+
+    Parameters
+    ----------
+    path : str or Path
+        A file to write, or with ``directory=True`` a directory to create or write into.
+        Missing parent directories are fine (they are created when the file is written).
+    directory : bool
+        ``path`` is a directory.
+
+    Returns
+    -------
+    str or None
+        What is wrong (``"afile is a file, not a directory"``), to go into the caller's
+        error message after the option's name; None when ``path`` can be written.
+
+    Notes
+    -----
+    Permission bits do not tell (root may write anywhere but a read-only or virtual file
+    system such as ``/proc``), so a temporary file is created in the nearest existing
+    directory on the way and removed at once.
+    """
+    path = Path(path)
+    if directory:
+        if path.exists() and not path.is_dir():
+            return f"{path} exists and is not a directory"
+        target = path
+    else:
+        if path.is_dir():
+            return f"{path} is a directory; expected a file name"
+        target = path.parent
+    existing = target
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is a file, not a directory, so {path} cannot be made"
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".testbed-probe.", suffix=".tmp", dir=existing)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot write in {existing} ({exc.strerror or exc})"
+    return None

@@ -33,10 +33,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     """Run the ``report`` verb: 0 when both files were written."""
+    from testbed.errors import FlightDataError
     from testbed.study.report import build_sweep_report, is_sweep
 
-    if is_sweep(args.run_dir):
-        html_path, pdf_path = build_sweep_report(args.run_dir)
+    d = args.run_dir
+    if is_sweep(d):
+        html_path, pdf_path = build_sweep_report(d)
+    elif d.is_dir() and not (d / "truth.nc").exists() and ((d / "study.toml").is_file() or (d / "chunks").is_dir()):
+        # a sweep directory (study.toml, chunks/) whose result was never combined: a sweep
+        # killed outright (SIGKILL, a lost node) before it wrote result.nc
+        n = len(list((d / "chunks").glob("*.nc"))) if (d / "chunks").is_dir() else 0
+        raise FlightDataError(f"{d / 'result.nc'}: missing: {d} is a sweep directory ({n} finished chunk"
+                              f"{'s' if n != 1 else ''} in {d / 'chunks'}) whose result was never written -- the "
+                              "sweep was stopped before it could combine them; run the same `testbed sweep` "
+                              "command again: it resumes from the chunks and writes result.nc")
     else:
         html_path, pdf_path = build_report(args.run_dir)
     print(f"wrote {html_path} and {pdf_path}")

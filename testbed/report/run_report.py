@@ -73,9 +73,6 @@ def load_run(run_dir) -> RunFiles:
     """Read every file of a run directory (see ``docs/report.md`` for the layout)."""
     run_dir = Path(run_dir)
     truth_path = run_dir / "truth.nc"
-    if not truth_path.is_file():
-        raise FlightDataError(f"{truth_path}: missing: expected the truth file of a run directory "
-                              "(made by `testbed run`)")
     man_path = run_dir / MANIFEST
     if man_path.is_file():
         try:
@@ -84,14 +81,29 @@ def load_run(run_dir) -> RunFiles:
             raise FlightDataError(f"{man_path}: not valid JSON ({exc}); expected the run manifest") from exc
     else:
         manifest = {}
+    if "truth" in manifest and manifest["truth"] is None:
+        # a truth.nc there is an earlier run's: the report follows the manifest
+        err = manifest.get("error") or {}
+        how = (f"failed at stage {err.get('stage')!r}: {err.get('message')}" if manifest.get("status") == "failed"
+               else f"stopped ({manifest.get('status')!r}) before its truth file was written")
+        raise FlightDataError(f"{man_path}: the run `{manifest.get('command_line', '?')}` {how}; it finished "
+                              "no stage to report (run the command again)")
+    if not truth_path.is_file():
+        raise FlightDataError(f"{truth_path}: missing: expected the truth file of a run directory "
+                              "(made by `testbed run`)")
     truth = read_flight_data(truth_path, kind="truth")
     measurements = {}
     for p in sorted((run_dir / "measurements").glob("example*.nc")):
         m = re.fullmatch(r"example(\d+)\.nc", p.name)
-        if m and (not manifest.get("examples") or int(m.group(1)) in manifest["examples"]):
+        if not m:
+            continue
+        # with a manifest, only the sets this run wrote (an earlier run's files are ignored)
+        if manifest and "measurements" in manifest and m.group(1) not in manifest["measurements"]:
+            continue
+        if not manifest.get("examples") or int(m.group(1)) in manifest["examples"]:
             measurements[int(m.group(1))] = read_flight_data(p, kind="measurements")
     estimates = {}
-    if manifest.get("estimates"):
+    if manifest and "estimates" in manifest:
         for e in manifest["estimates"].values():
             ds = None
             status = e["status"]
@@ -335,7 +347,11 @@ def _status_rows(rf: RunFiles):
 def _banners(rf: RunFiles) -> list:
     out = []
     status = rf.manifest.get("status")
-    if rf.manifest and status != "complete":
+    if rf.manifest and status == "failed":
+        err = rf.manifest.get("error") or {}
+        out.append(Banner(f"FAILED RUN: the run stopped at stage '{err.get('stage')}' with an error: "
+                          f"{err.get('message')}; this report shows the stages that finished.", "error"))
+    elif rf.manifest and status != "complete":
         out.append(Banner(f"INCOMPLETE RUN: the manifest says '{status}' -- the run was interrupted; this report "
                           "shows the stages that finished.", "error"))
     bad = [e for e in rf.estimates.values() if e.status in FAILED_STATUSES + ("missing",)]

@@ -379,7 +379,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``testbed sense`` with parsed arguments; 0 on success, 2 on bad input."""
+    from testbed.cli import check_output
+
     try:
+        check_output(args.output)          # before any work
         suite = load_suite(args.sensors)
         truth = read_flight_data(args.truth, kind="truth")
         meas = sense(truth, suite, seed=args.seed, runs=args.runs, truth_source=str(args.truth))

@@ -29,6 +29,8 @@ import xarray as xr
 
 import testbed
 from testbed import frames
+from testbed.config import ConfigError
+from testbed.io.atomic import output_problem
 from testbed.io import read_flight_data, write_flight_data
 from testbed.sim import jsbsim_adapter as jsb
 from testbed.sim.maneuver import AIRCRAFT_DIR, DEG, Maneuver, load_maneuver, phase_at
@@ -38,6 +40,10 @@ from testbed.sim.wind import wind_at
 
 class FlightError(RuntimeError):
     """The flight could not be completed (trim failed, stall, departure, ground)."""
+
+
+class CacheError(ConfigError):
+    """The truth cache directory cannot be written (``--cache-dir`` or ``$TESTBED_CACHE``)."""
 
 
 _IDX = {name: i for i, name in enumerate(jsb.STATE_NAMES)}
@@ -311,12 +317,26 @@ def default_cache_dir() -> Path:
 
 def fly_cached(maneuver: Maneuver | str | Path | None = None, cache_dir: Path | None = None,
                progress: bool = False) -> xr.Dataset:
-    """:func:`fly`, but each maneuver content is flown once per cache directory."""
+    """:func:`fly`, but each maneuver content is flown once per cache directory.
+
+    Raises
+    ------
+    CacheError
+        On a cache miss, before flying, when the cache directory cannot be written (a
+        read-only cache that holds the maneuver is fine).
+    """
     m = maneuver if isinstance(maneuver, Maneuver) else load_maneuver(maneuver)
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    given = cache_dir is not None
+    cache_dir = Path(cache_dir) if given else default_cache_dir()
     path = cache_dir / f"{m.name}-{cache_key(m)[:24]}.nc"
     if path.is_file():
         return read_flight_data(path, kind="truth")
+    problem = output_problem(cache_dir, directory=True)
+    if problem:  # found now, not after a flight of a minute
+        what = "--cache-dir" if given else ("$TESTBED_CACHE" if os.environ.get("TESTBED_CACHE") else
+                                            "the default truth cache")
+        raise CacheError(str(cache_dir), "", f"cannot hold the truth cache ({what}): {problem}; expected a "
+                                             "directory this process can write")
     ds = fly(m, progress=progress)
     cache_dir.mkdir(parents=True, exist_ok=True)
     write_flight_data(ds, path)

@@ -131,6 +131,11 @@ class Maneuver:
     limits: Limits
     text: str = field(repr=False, default="")
     source: str = ""
+    #: How ``testbed run`` estimates this maneuver's examples (the ``[estimation]`` table):
+    #: the attitude model (None: the examples' Euler angles) and forcing weights that
+    #: override the examples' (an aggressive maneuver needs its own Q).
+    estimation_attitude: str | None = None
+    estimation_forcing: dict = field(default_factory=dict)
 
     @property
     def digest(self) -> str:
@@ -268,12 +273,25 @@ def parse_maneuver(data: dict, *, text: str = "", source: str = "<maneuver>") ->
     phases = tuple(_phase(p, i) for i, p in enumerate(t.tables("phase")))
     if not phases:
         raise ConfigError(source, "phase", "missing; expected at least one [[phase]] table")
+    est_attitude, est_forcing = _estimation(t.table("estimation", {}))
     t.done()
     name = Path(source).stem if source and not source.startswith("<") else "maneuver"
     return Maneuver(name=name, title=title, aircraft=aircraft, duration=duration, output_rate=output_rate,
                     integration_rate=integration_rate, pilot_rate=pilot_rate,
                     origin_lat=origin[0], origin_lon=origin[1], origin_alt=origin[2],
-                    wind=wind, phases=phases, limits=limits, text=text, source=source, **initial)
+                    wind=wind, phases=phases, limits=limits, text=text, source=source,
+                    estimation_attitude=est_attitude, estimation_forcing=est_forcing, **initial)
+
+
+def _estimation(e: Table) -> tuple:
+    """The ``[estimation]`` table: ``attitude`` and ``[estimation.forcing]`` (the keys of an
+    estimation file's ``[forcing]``, :func:`testbed.estimation.config.forcing_overrides`)."""
+    from testbed.estimation.config import ATTITUDE_MODELS, forcing_overrides
+
+    attitude = e.get("attitude", str, None, choices=ATTITUDE_MODELS)
+    forcing = forcing_overrides(e.table("forcing", {}))
+    e.done()
+    return attitude, forcing
 
 
 def phase_at(maneuver: Maneuver, t: float) -> int:

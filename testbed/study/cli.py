@@ -2,16 +2,43 @@
 
 Wire it with ``add_parser(subparsers)``; the parser sets ``run`` (returns the exit code):
 0 when every estimate of the study is in the result, 1 when tasks failed or methods are
-missing (run the same command again to complete it), 2 on a bad study (from the caller's
-ConfigError handler), 130 when interrupted (finished chunks kept; rerun to resume).
+missing (run the same command again to complete it), 2 on a bad study or option (from the
+caller's ConfigError handler; nothing is written), 130 when interrupted by Ctrl-C and 143
+by SIGTERM (finished chunks kept, a partial result written; rerun to resume).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
+import threading
 from pathlib import Path
 
-__all__ = ["add_parser", "run", "main"]
+__all__ = ["add_parser", "run", "main", "Terminated"]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where a Ctrl-C would be, so that the sweep stops the same way."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (SLURM's and Kubernetes' way to stop a job) raises :class:`Terminated` in the
+    main thread, like Ctrl-C's KeyboardInterrupt: the finished chunks stay, a partial
+    result is written. Chunk writes hold it until they are done (``store.interrupts_held``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_term(signum, frame):
+        raise Terminated()
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -43,6 +70,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     """Run the ``sweep`` verb."""
     from testbed.config import ConfigError
+    from testbed.io.atomic import output_problem
 
     from .engine import run_sweep
     from .spec import load_study
@@ -53,14 +81,22 @@ def run(args) -> int:
         if value is not None and value < 1:
             raise ConfigError("<command line>", flag, f"expected a positive integer, got {value}")
     out = args.output if args.output is not None else Path("sweeps") / study.name
+    problem = output_problem(out, directory=True)
+    if problem:
+        raise ConfigError("<command line>", "-o", f"{problem}; expected a sweep directory to create or resume")
     try:
-        outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,
-                            seeds_per_task=args.seeds_per_task, cache_dir=args.cache_dir,
-                            progress=False if args.no_progress else None)
-    except KeyboardInterrupt:
-        print(f"testbed sweep: interrupted; finished chunks are kept in {out}/chunks and a partial "
-              f"{out}/result.nc written; run the same command again to resume", file=sys.stderr)
-        return 130
+        with _sigterm_as_interrupt():
+            outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,
+                                seeds_per_task=args.seeds_per_task, cache_dir=args.cache_dir,
+                                progress=False if args.no_progress else None)
+    except KeyboardInterrupt as exc:
+        how, rc = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+        if (out / "result.nc").is_file():
+            print(f"testbed sweep: {how}; finished chunks are kept in {out}/chunks and a partial "
+                  f"{out}/result.nc written; run the same command again to resume", file=sys.stderr)
+        else:  # stopped before anything was planned
+            print(f"testbed sweep: {how} before the sweep started; nothing written", file=sys.stderr)
+        return rc
     rate = (f", {outcome.estimates_per_s:.1f} estimates/s on {outcome.workers} workers"
             if outcome.estimates_computed else "")
     print(f"wrote {outcome.result_path}: {outcome.estimates_done} of {outcome.estimates_total} estimates "

@@ -8,6 +8,7 @@ as futures complete, so the sweep directory always holds complete chunks only.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -100,6 +101,8 @@ def available_methods() -> tuple[str, ...]:
 
 def plan(study: Study, cache_dir: Path | None = None):
     """(points, truth refs by label): fly or validate every maneuver once, expand the grid."""
+    from testbed.sim.fly import CacheError
+
     truths = {}
     for spec in study.maneuvers:
         label = maneuver_label(spec)
@@ -108,6 +111,8 @@ def plan(study: Study, cache_dir: Path | None = None):
             path = str(study.base_dir / spec)
         try:
             truths[label] = resolve_truth(path, label, cache_dir)
+        except CacheError:
+            raise  # the cache's fault (--cache-dir), not the study's
         except ConfigError as exc:
             raise ConfigError(study.source, "maneuvers", str(exc)) from None
     points = expand(study, {k: t.key for k, t in truths.items()})
@@ -221,7 +226,12 @@ def open_client(scheduler=None, n_workers=None):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler, timeout="30s"), None
+        try:
+            return Client(scheduler, timeout="30s"), None
+        except (ValueError, OSError) as exc:  # not an address; nobody answered (after the 30 s)
+            raise ConfigError("<command line>", "--scheduler",
+                              f"cannot connect to a dask scheduler at {scheduler!r}: {exc}; expected the "
+                              "address of a running scheduler, tcp://HOST:PORT") from None
     import dask
 
     n = n_workers or max(1, min(os.cpu_count() or 1, 64))
@@ -244,7 +254,8 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     ----------
     study : Study
     out_dir : path
-        Sweep directory (created): ``chunks/``, ``study.toml``, ``result.nc``.
+        Sweep directory (created once the study is known good): ``chunks/``, ``study.toml``,
+        ``result.nc``.
     scheduler : str, optional
         Address of a running dask scheduler (``tcp://HOST:PORT``); default: an embedded
         local cluster of ``n_workers`` single-threaded worker processes.
@@ -276,17 +287,18 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     Raises
     ------
     ConfigError
-        A bad study (names the file and key).
+        A bad study (names the file and key), a truth cache that cannot be written or a
+        scheduler that cannot be reached: found before ``out_dir`` is written.
     KeyboardInterrupt
-        After the finished chunks are kept and a partial ``result.nc`` written.
+        After the finished chunks are kept and a partial ``result.nc`` written (also a
+        subclass of it, as ``testbed sweep`` raises for SIGTERM).
     """
     log = log or sys.stderr
     if seeds is not None:
         study = study.with_seeds(seeds)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if study.text:
-        (out_dir / "study.toml").write_text(study.text, encoding="utf-8")
+    # Everything that can be refused (the maneuvers, the sensors, every point's settings, the
+    # scheduler) is refused before the sweep directory is written: a bad study leaves nothing.
     points, truths = plan(study, Path(cache_dir) if cache_dir is not None else None)
     have = available_methods()
     missing_methods = tuple(m for m in study.methods if m not in have)
@@ -297,39 +309,64 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     methods = [m for m in study.methods if m in have]
     outcome = SweepOutcome(out_dir=out_dir, result_path=out_dir / store.RESULT_NAME,
                            missing_methods=missing_methods)
-    done = store.scan_done(out_dir)
+    done = store.scan_done(out_dir)  # reads only: no directory yet is no chunk yet
 
     own_client = cluster = None
+    # A Ctrl-C (or SIGTERM) while the embedded cluster starts or warms up is held until the
+    # cluster is up and idle (a few seconds): a cluster interrupted half-way through its start
+    # cannot be closed (dask's exit hook then fails with "AssertionError: Status.init"), and a
+    # worker closed inside the warm-up misses its heartbeats and logs errors. Not with a
+    # scheduler of the caller's, whose connection may take its whole timeout.
+    embedded = client is None and not scheduler
+    finished = interrupted = False
     try:
-        if client is None and methods:
-            if tasks_needed(study, points, truths, done, methods):
-                own_client, cluster = open_client(scheduler, n_workers)
-                client = own_client
-        if client is not None:
-            outcome.workers = len(client.scheduler_info().get("workers", {}))
-        fixed = seeds_per_task or study.seeds_per_task  # a size asked for is kept for every task
-        batch = fixed or _auto_batch(study, len(points), max(1, outcome.workers))
-        tasks = (pending_tasks(study, points, truths, done, methods, batch,
-                               taper=0 if fixed else max(1, outcome.workers)) if methods else [])
-        if client is not None and tasks:
-            # imports, truth reads and one throwaway estimate on every worker at once,
-            # outside the compute phase
-            client.run(warm_up, list(truths.values()), _probe(tasks[0]))
+        with store.interrupts_held() if embedded else contextlib.nullcontext():
+            if client is None and methods:
+                if tasks_needed(study, points, truths, done, methods):
+                    own_client, cluster = open_client(scheduler, n_workers)
+                    client = own_client
+            _prepare(study, out_dir)
+            if client is not None:
+                outcome.workers = len(client.scheduler_info().get("workers", {}))
+            fixed = seeds_per_task or study.seeds_per_task  # a size asked for is kept for every task
+            batch = fixed or _auto_batch(study, len(points), max(1, outcome.workers))
+            tasks = (pending_tasks(study, points, truths, done, methods, batch,
+                                   taper=0 if fixed else max(1, outcome.workers)) if methods else [])
+            if client is not None and tasks:
+                # imports, truth reads and one throwaway estimate on every worker at once,
+                # outside the compute phase
+                client.run(warm_up, list(truths.values()), _probe(tasks[0]))
         _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk, log, timeout)
-    except KeyboardInterrupt:
-        _finish(study, points, out_dir, outcome, missing_methods)
+        finished = True
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (the CLI raises it as a subclass)
+        interrupted = True
         raise
     finally:
-        # bounded: after a Ctrl-C the event loop may be half-way through a call, and an
-        # unbounded close can wait forever on workers that are being torn down
-        for closable in (own_client, cluster):
-            if closable is not None:
-                try:
-                    closable.close(timeout=CLOSE_TIMEOUT_S)
-                except Exception:  # closing is best effort: the chunks are already on disk
-                    pass
-    _finish(study, points, out_dir, outcome, missing_methods)
+        # A (further) interrupt while the cluster closes and the result is written is held to
+        # the end: it would leave a half-closed cluster and, after the last chunk, no result.
+        with store.interrupts_held():
+            # bounded: after a Ctrl-C the event loop may be half-way through a call, and an
+            # unbounded close can wait forever on workers that are being torn down
+            for closable in (own_client, cluster):
+                if closable is not None:
+                    try:
+                        closable.close(timeout=CLOSE_TIMEOUT_S)
+                    except Exception:  # closing is best effort: the chunks are already on disk
+                        pass
+            if finished or interrupted:  # the complete result, or the partial one
+                _prepare(study, out_dir)
+                _finish(study, points, out_dir, outcome, missing_methods)
     return outcome
+
+
+def _prepare(study, out_dir):
+    """The sweep directory and its ``study.toml`` (atomically), once the study is known good."""
+    from testbed.io.atomic import atomic_path
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if study.text:
+        with atomic_path(out_dir / "study.toml") as tmp:
+            tmp.write_text(study.text, encoding="utf-8")
 
 
 def _finish(study, points, out_dir, outcome, missing_methods):

@@ -8,7 +8,7 @@ optional unless noted)::
     description = "what this study asks"
     maneuvers = ["rising_turn_180"]     # shipped names, maneuver .toml files or truth .nc files
     examples = [1]                      # paper examples (Table 1), 1..5
-    methods = ["smack", "ekf-rts"]      # estimation methods (testbed.estimation.api.METHODS)
+    methods = ["smack", "ekf-rts"]      # estimation methods (names in testbed.estimation.api.METHODS)
     sensors = "example1"                # base sensor suite (preset or file) for every example;
                                         #   default: the preset "example{N}" of each example
     seeds = 10                          # noise realizations per point (required)
@@ -291,7 +291,7 @@ def _parse_axis(t: Table, used: set) -> Axis:
 
 def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir: Path | None = None) -> Study:
     """A :class:`Study` from a parsed TOML table; every problem is a ConfigError."""
-    from testbed.estimation.config import METHOD_NAMES
+    from testbed.estimation.api import METHODS  # the registry, not a fixed list of names
 
     t = Table(data, source)
     base = Path(base_dir) if base_dir is not None else (Path(source).parent if source.endswith(".toml")
@@ -311,8 +311,9 @@ def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir
             raise ConfigError(source, f"examples[{i}]", f"expected a paper example 1..5, got {ex!r}")
     methods = _str_list(t, "methods", ["smack"])
     for i, m in enumerate(methods):
-        if m not in METHOD_NAMES:
-            raise ConfigError(source, f"methods[{i}]", f"expected one of {list(METHOD_NAMES)}, got {m!r}")
+        if m not in METHODS:
+            raise ConfigError(source, f"methods[{i}]", f"unknown method {m!r}; expected one of "
+                                                       f"{list(METHODS)} (testbed.estimation.api.METHODS)")
     sensors = t.get("sensors", str, None)
     seeds = t.get("seeds", int, positive=True)
     first_seed = t.get("first_seed", int, 0, minimum=0)

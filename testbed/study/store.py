@@ -31,7 +31,7 @@ import xarray as xr
 from testbed.io import write_netcdf_atomic
 
 __all__ = ["chunk_name", "parse_chunk_name", "write_chunk", "chunk_dataset", "scan_done",
-           "combine", "write_result", "RESULT_NAME", "CHUNK_DIR", "STATUS_NOT_RUN"]
+           "combine", "write_result", "interrupts_held", "RESULT_NAME", "CHUNK_DIR", "STATUS_NOT_RUN"]
 
 RESULT_NAME = "result.nc"
 CHUNK_DIR = "chunks"
@@ -75,29 +75,32 @@ def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Datas
 
 
 @contextlib.contextmanager
-def _ctrl_c_held():
-    """Hold a Ctrl-C (SIGINT) that arrives in the block until the block is done.
+def interrupts_held():
+    """Hold a Ctrl-C (SIGINT) or a SIGTERM that arrives in the block until the block is done.
 
     A KeyboardInterrupt raised inside xarray's NetCDF writer can leave one of its file locks
     taken, and the writer's own clean-up then waits for that lock forever (seen: a sweep
     interrupted mid-chunk hung after Ctrl-C). Deferred to the end of the write, the
-    interrupt arrives between chunks, where the engine handles it. Main thread only (the
-    only one Python delivers signals to); elsewhere the block just runs.
+    interrupt arrives between chunks, where the engine handles it. SIGTERM (how SLURM and
+    Kubernetes stop a job) is held the same way: ``testbed sweep`` handles it like a Ctrl-C.
+    Main thread only (the only one Python delivers signals to); elsewhere the block just runs.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     got = []
-    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    held = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in held}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
-        if got:  # deliver it now, the way the handler in place would have
-            if callable(old):
-                old(signal.SIGINT, None)
-            elif old == signal.SIG_DFL:
-                os.kill(os.getpid(), signal.SIGINT)
+        for s in held:
+            signal.signal(s, old[s])
+        for s in dict.fromkeys(got):  # deliver it now, the way the handler in place would have
+            if callable(old[s]):
+                old[s](s, None)
+            elif old[s] == signal.SIG_DFL:
+                os.kill(os.getpid(), s)
 
 
 def _write(ds: xr.Dataset, path: Path) -> Path:
@@ -111,7 +114,7 @@ def _write(ds: xr.Dataset, path: Path) -> Path:
     """
     import dask
 
-    with _ctrl_c_held(), dask.config.set(scheduler="synchronous"):
+    with interrupts_held(), dask.config.set(scheduler="synchronous"):
         return write_netcdf_atomic(ds, path)
 
 
