@@ -205,6 +205,10 @@ def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[floa
                   "wrong local minimum") if attitude == "euler" else (
                   "mis-stated sigmas, forcing weights (Q) too stiff for the maneuver, an unmodelled instrument "
                   "error, or a wrong local minimum")
+        if getattr(problem.config, "method", None) == "ekf-rts":
+            # one pass linearized about its own predictions: the paper's case against it
+            causes = ("the one EKF pass, linearized about its own predictions, did not reach the minimum (SMACK "
+                      "or iekf-rts iterate to it); else " + causes)
         return chi2, (f"not converged: the fit does not describe the data -- 2J'/m = {chi2:.3g} over {m} "
                       f"fitted samples (a consistent fit gives about 1; limit {MAX_REDUCED_CHI2:g}): {causes}")
     return chi2, None

@@ -310,7 +310,7 @@ def write_flight_data(ds: xr.Dataset, path) -> Path:
     ds : xarray.Dataset
         Flight data (any units the contract accepts; normally SI).
     path : str or os.PathLike
-        Destination; its directory must exist.
+        Destination; missing parent directories are created (:func:`~testbed.io.atomic.atomic_path`).
 
     Returns
     -------
