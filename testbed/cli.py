@@ -19,6 +19,25 @@ from testbed.config import ConfigError
 from testbed.errors import FlightDataError
 
 
+def nonnegative_int(text: str) -> int:
+    """argparse type of a count or seed: an integer >= 0, else a usage error (exit 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type of an integer >= 1."""
+    value = nonnegative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
 def _add_fly(sub) -> None:
     p = sub.add_parser("fly", help="fly a maneuver in JSBSim and write its truth file",
                        description="Fly MANEUVER (a maneuver file, or the name of a shipped one; default "

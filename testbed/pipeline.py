@@ -423,6 +423,8 @@ def run_status(run_dir: Path) -> int:
 # -- CLI ----------------------------------------------------------------------------------
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``run`` verb to an argparse subparsers object (sets ``run``)."""
+    from testbed.cli import nonnegative_int, positive_int
+
     p = subparsers.add_parser(
         "run", help="fly a maneuver, make the five measurement sets, estimate with both methods, report",
         description="Fly MANEUVER (default: the paper's rising 180-deg turn), make the paper's five measurement "
@@ -435,7 +437,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="run directory (default reports/<maneuver name>)")
     p.add_argument("--truth", type=Path, default=None, metavar="TRUTH.nc",
                    help="use this truth file instead of flying")
-    p.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the sensor noise (default 0)")
     p.add_argument("--method", action="append", dest="methods", default=None, metavar="METHOD",
                    help="estimation method, one of testbed.estimation.api.METHODS (repeatable; default: smack "
                         "and ekf-rts)")
@@ -444,28 +446,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--attitude", choices=["euler", "quaternion"], default=None,
                    help="attitude model of every estimate (default: Euler angles, the paper's; quaternion "
                         "for flight through the vertical, e.g. f16_loop)")
-    p.add_argument("--max-iterations", type=_positive_int, default=None, help="override the iteration limit")
+    p.add_argument("--max-iterations", type=positive_int, default=None, help="override the iteration limit")
     p.add_argument("--cache-dir", type=Path, default=None, help="flight cache directory")
     p.add_argument("--no-report", action="store_true", help="write the datasets only")
     p.set_defaults(run=run)
     return p
-
-
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = _nonnegative_int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def _command_line(args) -> str:

@@ -338,30 +338,15 @@ def _global_attrs(truth: xr.Dataset, tr: _Truth, suite: SensorSuite, seed: int, 
 # --------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = _nonnegative_int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def _add_arguments(p: argparse.ArgumentParser) -> None:
+    from testbed.cli import nonnegative_int, positive_int
+
     p.add_argument("truth", help="truth file (NetCDF, kind=truth)")
     p.add_argument("--sensors", required=True, metavar="SENSORS",
                    help=f"preset ({', '.join(PRESETS)}) or path of a sensors TOML file")
     p.add_argument("-o", "--output", required=True, metavar="MEAS", help="measurement file to write (NetCDF)")
-    p.add_argument("--seed", type=_nonnegative_int, default=0, help="master random seed (default 0)")
-    p.add_argument("--runs", type=_positive_int, default=None, metavar="K",
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="master random seed (default 0)")
+    p.add_argument("--runs", type=positive_int, default=None, metavar="K",
                    help="draw K independent realizations on a 'run' dimension (default: one record)")
 
 
