@@ -128,7 +128,8 @@ def test_a_file_that_does_not_say_where_it_is_gets_a_note(tmp_path, flat_truth):
     with netCDF4.Dataset(path, "a") as nc:
         nc.earth_model = "flat"
     res = estimate(read_flight_data(path), example=4)
-    assert res.success and "note" not in res.message and "notes" not in res.dataset.attrs
+    # (this record's roll-out, 30 deg in 4 s, does get a local-misfit note: phi 5-6 sigmas off there)
+    assert res.success and "flat Earth" not in res.message and "flat Earth" not in res.dataset.attrs.get("notes", "")
 
 
 def test_an_absolute_time_axis_keeps_its_epoch(tmp_path, flat_truth):
@@ -159,3 +160,25 @@ def test_the_site_vertical_without_position_is_noted():
     for ex, noted in ((2, True), (5, False)):
         res = estimate(sense(tr, load_suite(f"example{ex}"), seed=1), example=ex)
         assert ("the accelerometers' local vertical is the site's" in res.message) is noted, (ex, res.message)
+
+
+def test_a_local_misfit_is_noted_where_the_global_check_passes():
+    """A 10-s stretch where theta reads 1 deg high (the sensor slipped, or a transient the
+    stiff forcing will not follow): 2J'/m over the record stays near 1, but over that
+    stretch the mean squared residual of theta is many times its variance, and the
+    estimate says where. The clean record has no such note."""
+    tr = kinematic_truth(duration=180.0, rate=20.0)
+    meas = sense(tr, load_suite("example4"), seed=2)
+    clean = estimate(meas, example=4)
+    assert clean.success and "local misfit" not in clean.message and "local_misfit" not in clean.dataset.attrs
+    bad = meas.copy(deep=True)
+    t = bad.time.values
+    stretch = (t >= 60.0) & (t < 70.0)
+    bad["theta"] = bad["theta"] + np.where(stretch, np.radians(1.0), 0.0)
+    bad["theta"].attrs.update(meas["theta"].attrs)
+    res = estimate(bad, example=4)
+    assert res.dataset.attrs["reduced_chi2"] < api.MAX_REDUCED_CHI2      # the global check passes
+    note = res.dataset.attrs["local_misfit"]
+    assert "theta at" in note and "local misfit" in res.message
+    start = float(note.split("theta at ")[1].split("-")[0])
+    assert 50.0 <= start <= 65.0                                        # a window holding the stretch

@@ -214,6 +214,22 @@ def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[floa
     return chi2, None
 
 
+def _local_misfit_note(problem, sol, attitude: str, top: int = 3) -> str | None:
+    """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, or None."""
+    if getattr(sol, "X", None) is None:
+        return None
+    r = (problem.linearize(sol.Q, sol.X, jacobian=False)[0] if attitude == "quaternion"
+         else problem.residuals(sol.X))
+    bad = problem.local_misfit(r)
+    if not bad:
+        return None
+    where = ", ".join(f"{c} at {a:.0f}-{b:.0f} s ({v:.1f} over {n} samples)" for v, c, a, b, n in bad[:top])
+    more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
+    return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
+            "consistent fit gives about 1): the estimates there are biased beyond their sigmas -- forcing "
+            "weights (Q) too stiff for that part of the maneuver, or an event the model lacks")
+
+
 def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     """(success, message) of a solution: its convergence, then :func:`goodness_of_fit`, then
     whether the data determine every state asked for. The estimate dataset ``ds`` gets
@@ -235,6 +251,10 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
+    local = _local_misfit_note(problem, sol, attitude)
+    if local:
+        notes.append(local)
+        ds.attrs["local_misfit"] = local
     if notes:
         ds.attrs["notes"] = "; ".join(notes)
         message = f"{message}; note: {'; '.join(notes)}"

@@ -144,6 +144,11 @@ class Linearization:
     H: np.ndarray
 
 
+#: Window of :meth:`RecordProblem.local_misfit` [s] and the mean squared whitened residual
+#: over it above which the fit does not follow a channel there.
+LOCAL_WINDOW_S = 10.0
+LOCAL_MISFIT_LIMIT = 4.0
+
 #: Times a delayed channel may enter one whole-sample shift within a solve
 #: (:meth:`RecordProblem.update_delay_shifts`): a return is allowed, a ping-pong is not.
 MAX_SHIFT_VISITS = 2
@@ -312,6 +317,46 @@ class RecordProblem:
         """Forget the shifts entered so far (a solve starts here): only the current ones
         count, once, for :meth:`update_delay_shifts`."""
         self._visits = {c: {m: 1} for c, m in self._shift.items()}
+
+    def local_misfit(self, r, *, window_s=LOCAL_WINDOW_S, limit=LOCAL_MISFIT_LIMIT, min_samples=10) -> list:
+        """Stretches of the record where the fit does not follow a channel.
+
+        The global fit check (2 J' per sample) averages over the record; a model too stiff
+        for one part of the maneuver (the default flight's climb onset at 10-20 s: pitch rate
+        at 14-18 times its variance there, with the global 1.2) hides in it, and the
+        estimates there are biased beyond their sigmas. Over windows of ``window_s``
+        (overlapping by half), the mean squared whitened residual of each channel; above
+        ``limit`` with at least ``min_samples`` samples the window is a misfit (for a
+        consistent fit the mean of 10 squared unit normals exceeds 4 with probability 1e-5).
+
+        Parameters
+        ----------
+        r : ndarray, shape (N, m)
+            Whitened residuals, 0 where no sample.
+
+        Returns
+        -------
+        list of (float, str, float, float, int)
+            ``(mean r^2, channel, t_start, t_end, samples)``, the worst window of each
+            channel that has one, worst first.
+        """
+        t = self.t
+        if t[-1] - t[0] <= window_s:
+            return []
+        starts = np.arange(t[0], t[-1] - 0.5 * window_s, 0.5 * window_s)
+        i0 = np.searchsorted(t, starts, side="left")
+        i1 = np.searchsorted(t, starts + window_s, side="left")
+        out = []
+        for j, c in enumerate(self.channels):
+            m = self.mask[:, j]
+            cs_n = np.concatenate([[0], np.cumsum(m)])
+            cs_r = np.concatenate([[0.0], np.cumsum(np.where(m, r[:, j] ** 2, 0.0))])
+            n = cs_n[i1] - cs_n[i0]
+            mean = np.where(n >= min_samples, (cs_r[i1] - cs_r[i0]) / np.maximum(n, 1), 0.0)
+            k = int(np.argmax(mean))
+            if mean[k] > limit:
+                out.append((float(mean[k]), c, float(starts[k]), float(min(starts[k] + window_s, t[-1])), int(n[k])))
+        return sorted(out, reverse=True)
 
     def delay_shift(self, channel) -> int:
         """Samples by which a delayed channel is re-indexed (:meth:`update_delay_shifts`)."""
