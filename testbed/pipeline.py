@@ -215,9 +215,11 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
         Bad input (a maneuver, settings, an output directory that cannot be written) or a
         flight that cannot be completed: raised before the run directory is touched, so a
         refused rerun leaves the earlier run as it was.
-    Exception
+    RunFailed
         A later stage that cannot finish: the manifest is left with ``status: failed`` and
-        ``error: {stage, message}`` (the report says so), and the exception propagates.
+        ``error: {stage, message}`` (the report says so); the stage's exception is the cause.
+        The files of the stages before it are kept (``testbed run`` exits 1, not 2: it is
+        not refused input, something was written).
     """
     from testbed.config import ConfigError
     from testbed.estimation.config import ATTITUDE_MODELS
@@ -361,7 +363,8 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
                              "message": traceback.format_exception_only(type(exc), exc)[-1].strip()}
         with contextlib.suppress(OSError):  # the disk that refused the stage may refuse this too
             write_json_atomic(manifest, mpath)
-        raise
+        raise RunFailed(f"{run_dir}: the run failed at stage {current!r} ({manifest['error']['message']}); the "
+                        f"files of the stages before it are kept and {MANIFEST} says so") from exc
 
     manifest["status"] = "complete"
     manifest["finished"] = _now()
@@ -377,6 +380,10 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
         manifest["wall_time_s"] = time.perf_counter() - t_run
         write_json_atomic(manifest, mpath)
     return run_dir
+
+
+class RunFailed(RuntimeError):
+    """A stage of :func:`run_pipeline` failed after the run directory was written."""
 
 
 def _maneuver_of_truth(truth: xr.Dataset):
@@ -494,12 +501,16 @@ def run(args) -> int:
             raise ConfigError("<command line>", "-o", f"{problem}; expected a run directory to create or "
                                                       "write into")
     truth = read_flight_data(args.truth, kind="truth") if args.truth is not None else None
-    run_dir = run_pipeline(args.maneuver, args.output, seed=args.seed,
-                           methods=tuple(args.methods or DEFAULT_METHODS), progress=True,
-                           examples=tuple(args.examples or EXAMPLES), truth=truth,
-                           max_iterations=args.max_iterations, cache_dir=args.cache_dir,
-                           report=not args.no_report, command_line=_command_line(args),
-                           attitude=args.attitude)
+    try:
+        run_dir = run_pipeline(args.maneuver, args.output, seed=args.seed,
+                               methods=tuple(args.methods or DEFAULT_METHODS), progress=True,
+                               examples=tuple(args.examples or EXAMPLES), truth=truth,
+                               max_iterations=args.max_iterations, cache_dir=args.cache_dir,
+                               report=not args.no_report, command_line=_command_line(args),
+                               attitude=args.attitude)
+    except RunFailed as exc:
+        print(f"testbed run: error: {exc}", file=sys.stderr)
+        return 1
     man = read_manifest(run_dir)
     for key, e in man["estimates"].items():
         print(f"{key}: {e['status']}" + (f" ({e['iterations']} iterations, {e['wall_time_s']:.1f} s)"

@@ -449,3 +449,24 @@ def test_missing_inputs_are_exit_2_naming_the_file(tmp_path, capsys):
         assert cli.main(argv) == 2, argv
         assert "none.nc" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_a_stage_that_fails_after_writing_is_exit_1_not_2(truth_file, tmp_path, monkeypatch, capsys):
+    """Exit 2 means refused input with nothing written; a run that failed half way (here the
+    sensor models on example 4, after example 3's files were written) exits 1, and its
+    manifest says failed."""
+    import testbed.sensors
+
+    real = testbed.sensors.sense
+
+    def broken_on_4(truth, suite, **kw):
+        if suite.name == "example4":
+            raise OSError(28, "No space left on device")
+        return real(truth, suite, **kw)
+
+    monkeypatch.setattr(testbed.sensors, "sense", broken_on_4)
+    out = tmp_path / "r"
+    assert cli.main(_run_args(truth_file, out, "--example", "3", "--example", "4")) == 1
+    assert "failed at stage 'sense example4'" in capsys.readouterr().err
+    assert pipeline.read_manifest(out)["status"] == "failed"
+    assert (out / "measurements").is_dir() and any((out / "measurements").iterdir())

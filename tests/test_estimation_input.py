@@ -182,3 +182,57 @@ def test_a_local_misfit_is_noted_where_the_global_check_passes():
     assert "theta at" in note and "local misfit" in res.message
     start = float(note.split("theta at ")[1].split("-")[0])
     assert 50.0 <= start <= 65.0                                        # a window holding the stretch
+
+
+@pytest.mark.parametrize("method", ["ekf-rts", "iekf-rts"])
+def test_undetermined_directions_also_fail_the_ekf_methods(tmp_path, flat_truth, method):
+    """The EKF-RTS methods start from a diffuse prior whose finite variance hid the single
+    radar plot's undetermined track (north sigma 500 m, airspeed 160 kt off, 'converged')."""
+    rows = np.arange(120)
+    path = tmp_path / "one.nc"
+    _radar(path, flat_truth, rows == 50, rows == 50)
+    res = estimate(read_flight_data(path), example=4, method=method)
+    assert not res.success and res.message.startswith("not determined") and "north" in res.message
+
+
+def test_a_parameter_of_a_channel_not_fitted_is_refused():
+    from testbed.estimation import example_config
+    from testbed.estimation.config import EstimationConfigError
+
+    meas = sense(kinematic_truth(), load_suite("example5"), seed=1)
+    with pytest.raises(EstimationConfigError, match=r"parameters\.bias: \['alpha'\] not fitted"):
+        estimate(meas, example_config(5).with_(bias=("alpha",)))
+
+
+def test_a_dataset_in_degrees_is_weighted_by_its_sigma_in_si():
+    """estimate() on a dataset not read through read_flight_data: the values and the sigma
+    are converted alike (the raw attribute used to overwrite the converted sigma, so a
+    0.1 deg sigma weighed as 0.1 rad)."""
+    meas = sense(kinematic_truth(), load_suite("example4"), seed=1)
+    deg = meas.copy(deep=True)
+    for c in ("phi", "theta", "psi"):
+        deg[c] = np.degrees(meas[c])
+        deg[c].attrs.update(meas[c].attrs, units="degree", sigma=float(np.degrees(meas[c].attrs["sigma"])))
+    a, b = estimate(meas, example=4), estimate(deg, example=4)
+    assert b.problem.sigma[b.problem.channels.index("theta")] == pytest.approx(meas["theta"].attrs["sigma"])
+    assert b.cost_history[-1] == pytest.approx(a.cost_history[-1], rel=1e-9)
+
+
+def test_a_non_finite_sensor_position_is_refused(tmp_path):
+    p = tmp_path / "e.toml"
+    p.write_text('[channels]\nfit = ["ax", "ay", "az", "phi", "theta", "psi"]\n'
+                 '[geometry]\naccelerometer_position = [nan, 0.0, 0.0]\n')
+    with pytest.raises(ConfigError, match=r"geometry\.accelerometer_position: expected 3 finite numbers"):
+        load_config(p)
+
+
+def test_a_multi_run_file_reports_each_runs_fit_and_notes():
+    tr = kinematic_truth(duration=180.0, rate=20.0)
+    tr.attrs.pop("earth_model", None)          # no origin either: each run gets the flat-Earth note
+    tr.attrs.pop("origin_lat", None)
+    meas = sense(tr, load_suite("example4"), seed=1, runs=2)
+    res = estimate(meas, example=4)
+    chi = res.dataset.attrs["reduced_chi2"].split()
+    assert len(chi) == 2 and chi[0] != chi[1]
+    assert res.success and "notes: run 0:" in res.message and "run 1:" in res.message
+    assert res.dataset.attrs["notes"].startswith("run 0: ")

@@ -188,7 +188,8 @@ def euler_singularity(problem):
 #: A converged fit whose residuals are this many times their stated variance (2 J' per
 #: fitted sample) does not describe the data: wrong model (e.g. Euler angles through the
 #: vertical), wrong sigmas, or a wrong local minimum.  A good fit gives about 1 (1.15-1.25
-#: for SMACK on the JSBSim flight, whose flat-Earth model error adds the rest); at 4 the
+#: for SMACK on the JSBSim flight, whose flat-Earth model error adds the rest; 2.1-3.4 on the
+#: MD-11 turbulence and C172x turns, whose turbulence the forcing does not follow); at 4 the
 #: residuals are twice their stated sigmas and the estimate's sigmas understated about as
 #: much. (The limit was 25 until a one-pass EKF-RTS estimate of example 5 at 10.2 -- heading
 #: 18 deg off, 32 sigmas -- and a hand-written record at 24.7 passed as converged.)
@@ -212,6 +213,25 @@ def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[floa
         return chi2, (f"not converged: the fit does not describe the data -- 2J'/m = {chi2:.3g} over {m} "
                       f"fitted samples (a consistent fit gives about 1; limit {MAX_REDUCED_CHI2:g}): {causes}")
     return chi2, None
+
+
+def _undetermined_directions(problem, sol, attitude: str) -> list:
+    """Named directions of the initial-state information the data do not determine.
+
+    SMACK reports them (``sol.unresolved``, at its first nominal). The EKF-RTS methods start
+    from a diffuse prior, whose finite variance hides them (a single radar plot gave a
+    north sigma of 500 m and an airspeed 160 kt off, "converged"), so for them the
+    information is computed at the solution, as ``--check`` does."""
+    unresolved = list(getattr(sol, "unresolved", None) or [])
+    if unresolved or getattr(problem.config, "method", "smack") == "smack" or getattr(sol, "d", None) is None:
+        return unresolved
+    if attitude == "quaternion":
+        from .quaternion import check_quaternion_observability
+
+        rep = check_quaternion_observability(problem, sol.q0, sol.x0, sol.d)
+    else:
+        rep = check_observability(problem, sol.X, sol.d)
+    return [desc for lam, desc in rep.weak if lam < rep.rel_tol]
 
 
 def _local_misfit_note(problem, sol, attitude: str, top: int = 3) -> str | None:
@@ -239,10 +259,11 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     chi2, misfit = goodness_of_fit(problem, float(sol.cost_history[-1]), attitude=attitude)
     ds.attrs["reduced_chi2"] = chi2
     undetermined = None
-    if getattr(sol, "unresolved", None):
+    unresolved = _undetermined_directions(problem, sol, attitude)
+    if unresolved:
         # e.g. one radar plot and no air data: the track's offset and velocity trade freely
-        undetermined = (f"not determined: the data do not determine {len(sol.unresolved)} direction(s) of the "
-                        f"initial state ({'; '.join(sol.unresolved)}); along them the estimate is the initial "
+        undetermined = (f"not determined: the data do not determine {len(unresolved)} direction(s) of the "
+                        f"initial state ({'; '.join(unresolved)}); along them the estimate is the initial "
                         "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
                         "information (P0) in an estimation file")
     for bad in (misfit, undetermined):
@@ -376,8 +397,19 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             ds.attrs["converged"] = int(ok)
             ds.attrs["iterations"] = " ".join(str(r.iterations) for r in results)
             ds.attrs["message"] = " | ".join(r.message for r in results)
-        msg = "all runs converged" if ok else "; ".join(f"run {i}: {r.message}" for i, r in enumerate(results)
-                                                        if not r.success)
+            # per-run verdict attributes, not run 0's (the concat keeps the first run's attrs)
+            ds.attrs["reduced_chi2"] = " ".join(f"{d.attrs.get('reduced_chi2', float('nan')):.6g}" for d in dsets)
+            for key in ("notes", "local_misfit"):
+                per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
+                ds.attrs.pop(key, None)
+                if per_run:
+                    ds.attrs[key] = " | ".join(per_run)
+        if ok:
+            noted = [f"run {i}: {r.message.split('; note: ', 1)[1]}" for i, r in enumerate(results)
+                     if "; note: " in r.message]
+            msg = "all runs converged" + (f"; notes: {' | '.join(noted)}" if noted else "")
+        else:
+            msg = "; ".join(f"run {i}: {r.message}" for i, r in enumerate(results) if not r.success)
         return EstimateResult(ds, ok, msg, [r.iterations for r in results],
                               [r.cost_history for r in results], cfg, None, None,
                               sum(r.wall_time_s for r in results), {"results": results})

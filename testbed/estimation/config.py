@@ -40,6 +40,7 @@ All values SI. Errors are :class:`EstimationConfigError` naming the file and the
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -172,8 +173,9 @@ def _names(t: Table, key: str, allowed, default=()):
 
 def _vec3(t: Table, key: str):
     raw = t.get(key, list, [0.0, 0.0, 0.0])
-    if len(raw) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in raw):
-        raise EstimationConfigError(t.source, t.key(key), f"expected 3 numbers [x, y, z] in m, got {raw!r}")
+    if len(raw) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                for v in raw):
+        raise EstimationConfigError(t.source, t.key(key), f"expected 3 finite numbers [x, y, z] in m, got {raw!r}")
     return tuple(float(v) for v in raw)
 
 

@@ -51,8 +51,9 @@ def example_config(n: int, *, attitude: str = "euler", method: str = "smack",
     extra = {}
     if n == 2:
         # heading is seen only through the wind's variation: the iteration follows a long,
-        # flat valley (curvilinear line search, smack.solve) and needs more iterations
-        extra = dict(bias=("alpha", "beta"), scale_factor=("tas",), max_iterations=150)
+        # flat valley (curvilinear line search, smack.solve) and needs more iterations:
+        # 55-130 on the default flight, 150-433 on the C172x turn (seeds 0-2; 2.5 s at most)
+        extra = dict(bias=("alpha", "beta"), scale_factor=("tas",), max_iterations=500)
     return EstimationConfig(fit=fit, known_inputs=known, forcing=dict(forcing or DEFAULT_FORCING),
                             attitude=attitude, method=method, example=n, estimated=estimated,
                             source=f"--example {n}", **extra)

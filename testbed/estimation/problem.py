@@ -129,7 +129,7 @@ def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict
         # a 1-sigma is a difference: convert with the unit's factor only (no offset)
         sig = float(to_si(float(arr.reshape(())), unit, dimension=dim, name=f"{name}.sigma", source=source)
                     - to_si(0.0, unit, dimension=dim, name=name, source=source))
-    return vals, {"sigma": sig, **var.attrs}
+    return vals, {**var.attrs, "sigma": sig}       # the SI sigma, not the raw attribute
 
 
 @dataclass
@@ -740,6 +740,14 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                     "winds are estimated but no air-data channel (tas, alpha, beta) or wind "
                                     "channel is fitted: winds would be unobservable; list the measured winds "
                                     "as known_inputs or fit air data")
+    # A constant parameter of a channel that is not fitted has nothing to determine it (the
+    # estimation file's parser refuses it; a config built in Python is checked here)
+    for kind in ("bias", "scale_factor", "delay"):
+        orphans = [c for c in getattr(cfg, kind) if c not in fit]
+        if orphans:
+            raise EstimationConfigError(cfg.source, f"parameters.{kind}",
+                                        f"{orphans} not fitted: a {kind.replace('_', ' ')} is estimated only for a "
+                                        f"fitted channel (fitted: {list(fit)})")
     # Which states does the fit see? (full model names, then closure along the chains)
     full = [s for ch in euler_chains(winds_est) for s in ch]
     needed = set()
