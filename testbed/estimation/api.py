@@ -272,8 +272,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
-    # (not for a sweep's lean estimate: it scores errors, and the windows cost 0.5 ms of ~30)
-    local = None if ds.attrs.get("lean") else _local_misfit_note(problem, sol, attitude)
+    local = _local_misfit_note(problem, sol, attitude)       # 0.5 ms of a ~30 ms estimate
     if local:
         notes.append(local)
         ds.attrs["local_misfit"] = local
