@@ -28,7 +28,6 @@ touched; a stage that fails later leaves the manifest ``failed`` with its messag
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime as _dt
 import json
 import platform
@@ -352,19 +351,7 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
                 bar.done(t0, status)
                 stage(current, t0)
     except Exception as exc:
-        # A stage that cannot finish (a file that cannot be written, a sensor model that
-        # refuses the truth) ends the run; the manifest says where and why, so that the
-        # report of what finished is marked failed rather than passed off as complete.
-        if bar.enabled:
-            print(file=sys.stderr)
-        manifest["status"] = "failed"
-        manifest["finished"] = _now()
-        manifest["error"] = {"stage": current,
-                             "message": traceback.format_exception_only(type(exc), exc)[-1].strip()}
-        with contextlib.suppress(OSError):  # the disk that refused the stage may refuse this too
-            write_json_atomic(manifest, mpath)
-        raise RunFailed(f"{run_dir}: the run failed at stage {current!r} ({manifest['error']['message']}); the "
-                        f"files of the stages before it are kept and {MANIFEST} says so") from exc
+        raise _failed(manifest, mpath, run_dir, current, exc, bar) from exc
 
     manifest["status"] = "complete"
     manifest["finished"] = _now()
@@ -374,12 +361,36 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
         from testbed.report import build_report
 
         t0 = bar.start("report")
-        build_report(run_dir)
+        try:
+            build_report(run_dir)
+        except Exception as exc:
+            raise _failed(manifest, mpath, run_dir, "report", exc, bar) from exc
         bar.done(t0)
         manifest["stages"].append({"stage": "report", "wall_time_s": time.perf_counter() - t0})
         manifest["wall_time_s"] = time.perf_counter() - t_run
         write_json_atomic(manifest, mpath)
     return run_dir
+
+
+def _failed(manifest, mpath, run_dir, stage_name, exc, bar) -> "RunFailed":
+    """Mark the manifest failed at ``stage_name`` (if the disk still lets it be written) and
+    return the :class:`RunFailed` that says what happened."""
+    # A stage that cannot finish (a file that cannot be written, a sensor model that refuses
+    # the truth, a report that cannot be built) ends the run; the manifest says where and
+    # why, so that what finished is marked failed rather than passed off as complete.
+    if bar.enabled:
+        print(file=sys.stderr)
+    manifest["status"] = "failed"
+    manifest["finished"] = _now()
+    manifest["error"] = {"stage": stage_name,
+                         "message": traceback.format_exception_only(type(exc), exc)[-1].strip()}
+    try:
+        write_json_atomic(manifest, mpath)
+        recorded = f"{MANIFEST} says so"
+    except OSError as werr:       # the disk that refused the stage may refuse this too
+        recorded = f"{MANIFEST} could not be updated ({werr.strerror or werr}) and may still say 'running'"
+    return RunFailed(f"{run_dir}: the run failed at stage {stage_name!r} ({manifest['error']['message']}); the "
+                     f"files of the stages before it are kept and {recorded}")
 
 
 class RunFailed(RuntimeError):

@@ -470,3 +470,20 @@ def test_a_stage_that_fails_after_writing_is_exit_1_not_2(truth_file, tmp_path, 
     assert "failed at stage 'sense example4'" in capsys.readouterr().err
     assert pipeline.read_manifest(out)["status"] == "failed"
     assert (out / "measurements").is_dir() and any((out / "measurements").iterdir())
+
+
+def test_a_report_that_cannot_be_built_is_exit_1(truth_file, tmp_path, monkeypatch, capsys):
+    """The report stage runs after everything else is written: its failure is a failed run
+    (exit 1, manifest failed at 'report'), not refused input (2)."""
+    import testbed.report
+
+    def full_disk(run_dir, *a, **kw):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(testbed.report, "build_report", full_disk)
+    out = tmp_path / "r"
+    args = [a for a in _run_args(truth_file, out, "--example", "3") if a != "--no-report"]
+    assert cli.main(args) == 1
+    assert "failed at stage 'report'" in capsys.readouterr().err
+    man = pipeline.read_manifest(out)
+    assert man["status"] == "failed" and man["error"]["stage"] == "report"

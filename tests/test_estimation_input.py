@@ -166,11 +166,12 @@ def test_a_local_misfit_is_noted_where_the_global_check_passes():
     """A 10-s stretch where theta reads 1 deg high (the sensor slipped, or a transient the
     stiff forcing will not follow): 2J'/m over the record stays near 1, but over that
     stretch the mean squared residual of theta is many times its variance, and the
-    estimate says where. The clean record has no such note."""
+    estimate says where. On the clean record theta is not named (its roll-out at 150-160 s,
+    which the roll forcing does not follow, can get phi named on some seeds: a true misfit)."""
     tr = kinematic_truth(duration=180.0, rate=20.0)
     meas = sense(tr, load_suite("example4"), seed=2)
     clean = estimate(meas, example=4)
-    assert clean.success and "local misfit" not in clean.message and "local_misfit" not in clean.dataset.attrs
+    assert clean.success and "theta at" not in clean.dataset.attrs.get("local_misfit", "")
     bad = meas.copy(deep=True)
     t = bad.time.values
     stretch = (t >= 60.0) & (t < 70.0)
@@ -236,3 +237,33 @@ def test_a_multi_run_file_reports_each_runs_fit_and_notes():
     assert len(chi) == 2 and chi[0] != chi[1]
     assert res.success and "notes: run 0:" in res.message and "run 1:" in res.message
     assert res.dataset.attrs["notes"].startswith("run 0: ")
+
+
+def test_the_local_misfit_windows_fit_each_channels_rate():
+    """A channel sampled every 10 s (an ATC radar) is judged over 10 of its samples, not
+    over 10 s, where it never has 10; the last sample is in a window."""
+    from types import SimpleNamespace
+
+    from testbed.estimation.problem import RecordProblem
+
+    t = np.arange(0.0, 2000.0, 1.0)
+    mask = np.zeros((len(t), 2), bool)
+    mask[:, 0] = True                      # 1 Hz
+    mask[::10, 1] = True                   # every 10 s
+    r = np.where(mask, np.random.default_rng(0).normal(size=mask.shape), 0.0)
+    r[(t >= 500) & (t < 700) & mask[:, 1], 1] = 30.0     # 20 radar plots 30 sigmas off
+    r[-1, 0] = 12.0                                       # the last 1 Hz sample
+    pb = SimpleNamespace(t=t, mask=mask, channels=["ax", "range"])
+    found = {c: (a, b) for _, c, a, b, _ in RecordProblem.local_misfit(pb, r)}
+    assert set(found) == {"ax", "range"}
+    assert found["range"][1] - found["range"][0] == pytest.approx(100.0) and 400 <= found["range"][0] <= 700
+    assert found["ax"][1] == pytest.approx(t[-1])
+
+
+def test_the_ekf_rts_file_names_its_undetermined_directions(tmp_path, flat_truth):
+    rows = np.arange(120)
+    path = tmp_path / "one.nc"
+    _radar(path, flat_truth, rows == 50, rows == 50)
+    res = estimate(read_flight_data(path), example=4, method="ekf-rts")
+    assert "north" in res.dataset.attrs["weakly_determined"]
+

@@ -260,6 +260,8 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     ds.attrs["reduced_chi2"] = chi2
     undetermined = None
     unresolved = _undetermined_directions(problem, sol, attitude)
+    if unresolved and not ds.attrs.get("weakly_determined"):
+        ds.attrs["weakly_determined"] = "; ".join(unresolved)      # found here for the EKF-RTS methods
     if unresolved:
         # e.g. one radar plot and no air data: the track's offset and velocity trade freely
         undetermined = (f"not determined: the data do not determine {len(unresolved)} direction(s) of the "
@@ -399,7 +401,7 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             ds.attrs["message"] = " | ".join(r.message for r in results)
             # per-run verdict attributes, not run 0's (the concat keeps the first run's attrs)
             ds.attrs["reduced_chi2"] = " ".join(f"{d.attrs.get('reduced_chi2', float('nan')):.6g}" for d in dsets)
-            for key in ("notes", "local_misfit"):
+            for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined"):
                 per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
                 ds.attrs.pop(key, None)
                 if per_run:

@@ -324,10 +324,13 @@ class RecordProblem:
         The global fit check (2 J' per sample) averages over the record; a model too stiff
         for one part of the maneuver (the default flight's climb onset at 10-20 s: pitch rate
         at 14-18 times its variance there, with the global 1.2) hides in it, and the
-        estimates there are biased beyond their sigmas. Over windows of ``window_s``
-        (overlapping by half), the mean squared whitened residual of each channel; above
-        ``limit`` with at least ``min_samples`` samples the window is a misfit (for a
-        consistent fit the mean of 10 squared unit normals exceeds 4 with probability 1e-5).
+        estimates there are biased beyond their sigmas. Over windows of ``window_s``, or of
+        ``min_samples`` sample intervals of a channel sampled more sparsely (a radar every
+        10 s: 100 s), overlapping by half and covering the record to its last sample, the
+        mean squared whitened residual of each channel; above ``limit`` with at least
+        ``min_samples`` samples the window is a misfit (for a consistent fit the mean of 10
+        squared unit normals exceeds 4 with probability 1e-5; maneuver transients the
+        forcing does not follow, a roll-in or a pitch-up, are what it finds).
 
         Parameters
         ----------
@@ -341,21 +344,27 @@ class RecordProblem:
             channel that has one, worst first.
         """
         t = self.t
-        if t[-1] - t[0] <= window_s:
-            return []
-        starts = np.arange(t[0], t[-1] - 0.5 * window_s, 0.5 * window_s)
-        i0 = np.searchsorted(t, starts, side="left")
-        i1 = np.searchsorted(t, starts + window_s, side="left")
         out = []
         for j, c in enumerate(self.channels):
             m = self.mask[:, j]
+            ts = t[m]
+            if len(ts) < min_samples:
+                continue
+            width = max(window_s, min_samples * float(np.median(np.diff(ts))))
+            if ts[-1] - ts[0] <= width:
+                starts = np.array([ts[0]])
+            else:
+                starts = np.arange(ts[0], ts[-1] - width, 0.5 * width)
+                starts = np.append(starts, ts[-1] - width)       # the last window ends at the last sample
+            i0 = np.searchsorted(t, starts, side="left")
+            i1 = np.searchsorted(t, starts + width, side="right")
             cs_n = np.concatenate([[0], np.cumsum(m)])
             cs_r = np.concatenate([[0.0], np.cumsum(np.where(m, r[:, j] ** 2, 0.0))])
             n = cs_n[i1] - cs_n[i0]
             mean = np.where(n >= min_samples, (cs_r[i1] - cs_r[i0]) / np.maximum(n, 1), 0.0)
             k = int(np.argmax(mean))
             if mean[k] > limit:
-                out.append((float(mean[k]), c, float(starts[k]), float(min(starts[k] + window_s, t[-1])), int(n[k])))
+                out.append((float(mean[k]), c, float(starts[k]), float(min(starts[k] + width, t[-1])), int(n[k])))
         return sorted(out, reverse=True)
 
     def delay_shift(self, channel) -> int:
