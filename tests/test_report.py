@@ -359,3 +359,18 @@ def test_differs_rule():
     assert not differs((0.0, 0.5), ref) and not differs((0.0, 2.0), ref)  # factor-2 band, inclusive
     assert differs((0.0, 0.49), ref) and differs((0.0, 2.01), ref)
     assert differs((np.nan, 1.0), ref)
+
+
+def test_an_estimates_notes_are_shown_in_its_example_section(run_dir):
+    """What the verdict noted without failing the estimate (a local misfit, a flat Earth
+    taken) is shown beside that example's plots, not only in the file's attributes."""
+    from testbed.report import load_run, run_document
+    from testbed.report.document import render_html
+
+    rf = load_run(run_dir)
+    e = rf.estimates[(3, "smack")]
+    assert e.status == "converged"
+    e.dataset.attrs["notes"] = "local misfit: the fit does not follow theta at 10-20 s (test)"
+    html = render_html(run_document(rf))
+    section = html.split('id="example3"')[1].split("<section")[0]
+    assert 'class="banner note"' in section and "SMACK: note: local misfit: the fit does not follow theta" in section

@@ -417,6 +417,9 @@ def _example_section(rf: RunFiles, n: int) -> Section:
         if e is not None and e.status != "converged":
             sec.blocks.append(Banner(f"{F.method_label(m)}: {e.status}: {_why(e)}",
                                      "note" if e.status == "unavailable" else "error"))
+        elif e is not None and e.dataset is not None and e.dataset.attrs.get("notes"):
+            # what the verdict noted without failing it (a local misfit, a flat Earth taken)
+            sec.blocks.append(Banner(f"{F.method_label(m)}: note: {e.dataset.attrs['notes']}", "note"))
     if not ests:
         sec.blocks.append(Paragraph("No estimate of this example to show."))
         return sec
