@@ -50,15 +50,18 @@ def _add_fly(sub) -> None:
     p.set_defaults(run=_run_fly)
 
 
-def check_output(path, option: str = "-o", *, directory: bool = False) -> None:
-    """ConfigError naming ``option`` when ``path`` cannot be written: checked before any work."""
+def check_output(path, option: str = "-o", *, directory: bool = False, expected: str | None = None,
+                 source: str = "<command line>") -> None:
+    """ConfigError naming ``option`` when ``path`` cannot be written: checked before any work.
+    ``expected`` says what the path should be (default: a file or directory this process can
+    write)."""
     from testbed.io.atomic import output_problem
 
     problem = output_problem(path, directory=directory)
     if problem:
-        raise ConfigError("<command line>", option,
-                          f"{problem}; expected {'a directory' if directory else 'a file'} this process can write "
-                          "(missing parent directories are created)")
+        expected = expected or (f"{'a directory' if directory else 'a file'} this process can write "
+                                "(missing parent directories are created)")
+        raise ConfigError(source, option, f"{problem}; expected {expected}")
 
 
 def _run_fly(args) -> int:
@@ -111,18 +114,16 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.run(args) or 0)
-    except (ConfigError, FlightDataError, FlightError) as exc:
+    except BrokenPipeError:  # e.g. `testbed estimate ... --check | head`: the reader left
+        sys.stdout = open(os.devnull, "w")
+        return 0
+    # bad input, and a file that cannot be read or written (an OSError names itself)
+    except (ConfigError, FlightDataError, FlightError, OSError) as exc:
         print(f"testbed {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"testbed {args.command}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. `testbed estimate ... --check | head`: the reader left
-        sys.stdout = open(os.devnull, "w")
-        return 0
-    except OSError as exc:  # a file that cannot be read or written (it names itself); never half-written
-        print(f"testbed {args.command}: error: {exc}", file=sys.stderr)
-        return 2
 
 
 if __name__ == "__main__":

@@ -50,6 +50,12 @@ QUANTITIES = {
 }
 
 
+def sigma_name(quantity: str) -> str:
+    """The estimate variable holding the 1-sigma of a Table-2 quantity (``wind_up`` is
+    ``-wind_d``: the same sigma)."""
+    return "wind_d_sigma" if quantity == "wind_up" else f"{quantity}_sigma"
+
+
 def quantity_si(ds: xr.Dataset, name: str) -> np.ndarray:
     """A Table-2 quantity of a truth or estimate Dataset in SI (derived from the winds)."""
     if name in ("wind_speed", "wind_from"):

@@ -223,7 +223,7 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
     from testbed.config import ConfigError
     from testbed.estimation.config import ATTITUDE_MODELS
     from testbed.io import read_flight_data, write_flight_data
-    from testbed.io.atomic import output_problem
+    from testbed.cli import check_output
     from testbed.sensors import load_suite, sense
 
     # Everything that can be checked is checked before the run directory is touched: a
@@ -258,10 +258,8 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
     if attitude is None and est is not None:
         attitude = est.estimation_attitude
     run_dir = Path(out_dir) if out_dir is not None else default_out_dir(name)
-    problem = output_problem(run_dir, directory=True)
-    if problem:
-        raise ConfigError("<run_pipeline>", "out_dir (-o)", f"{problem}; expected a run directory to create or "
-                                                            "write into")
+    check_output(run_dir, "out_dir (-o)", directory=True, expected="a run directory to create or write into",
+                 source="<run_pipeline>")
     bar = _Progress(1 + len(examples) * (1 + len(methods)) + int(report), progress)
 
     # 1. truth: flown before the directory is touched (a trim that fails, a stall or the
@@ -442,6 +440,7 @@ def run_status(run_dir: Path) -> int:
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``run`` verb to an argparse subparsers object (sets ``run``)."""
     from testbed.cli import nonnegative_int, positive_int
+    from testbed.estimation.config import ATTITUDE_MODELS
 
     p = subparsers.add_parser(
         "run", help="fly a maneuver, make the five measurement sets, estimate with both methods, report",
@@ -461,7 +460,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "and ekf-rts)")
     p.add_argument("--example", action="append", type=int, dest="examples", default=None, metavar="N",
                    choices=EXAMPLES, help="paper example to run (repeatable; default all five)")
-    p.add_argument("--attitude", choices=["euler", "quaternion"], default=None,
+    p.add_argument("--attitude", choices=ATTITUDE_MODELS, default=None,
                    help="attitude model of every estimate (default: Euler angles, the paper's; quaternion "
                         "for flight through the vertical, e.g. f16_loop)")
     p.add_argument("--max-iterations", type=positive_int, default=None, help="override the iteration limit")
@@ -496,7 +495,6 @@ def run(args) -> int:
     from testbed.io import read_flight_data
 
     from testbed.estimation.api import METHODS
-    from testbed.io.atomic import output_problem
 
     if args.truth is not None and args.maneuver is not None:
         raise ConfigError("<command line>", "--truth", f"give a maneuver ({args.maneuver}) or --truth, not both")
@@ -506,11 +504,6 @@ def run(args) -> int:
         if m not in METHODS:
             raise ConfigError("<command line>", "--method", f"unknown method {m!r}; expected one of "
                                                             f"{', '.join(METHODS)}")
-    if args.output is not None:
-        problem = output_problem(args.output, directory=True)
-        if problem:
-            raise ConfigError("<command line>", "-o", f"{problem}; expected a run directory to create or "
-                                                      "write into")
     truth = read_flight_data(args.truth, kind="truth") if args.truth is not None else None
     try:
         run_dir = run_pipeline(args.maneuver, args.output, seed=args.seed,

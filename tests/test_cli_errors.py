@@ -296,7 +296,10 @@ def test_sweep_paths_that_are_files(truth_file, tmp_path, option, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert str(afile) in err and "not a directory" in err
-    assert not (tmp_path / "out").exists()
+    if option == "-o":
+        assert afile.is_file() and afile.read_text() == ""     # left as it was
+    else:
+        assert not (tmp_path / "out").exists()
 
 
 # -- D4: 1 = ran but did not succeed, 2 = bad input --------------------------------------------

@@ -194,6 +194,7 @@ def test_undetermined_directions_also_fail_the_ekf_methods(tmp_path, flat_truth,
     _radar(path, flat_truth, rows == 50, rows == 50)
     res = estimate(read_flight_data(path), example=4, method=method)
     assert not res.success and res.message.startswith("not determined") and "north" in res.message
+    assert "north" in res.dataset.attrs["weakly_determined"]      # the file names them too
 
 
 def test_a_parameter_of_a_channel_not_fitted_is_refused():
@@ -258,12 +259,3 @@ def test_the_local_misfit_windows_fit_each_channels_rate():
     assert set(found) == {"ax", "range"}
     assert found["range"][1] - found["range"][0] == pytest.approx(100.0) and 400 <= found["range"][0] <= 700
     assert found["ax"][1] == pytest.approx(t[-1])
-
-
-def test_the_ekf_rts_file_names_its_undetermined_directions(tmp_path, flat_truth):
-    rows = np.arange(120)
-    path = tmp_path / "one.nc"
-    _radar(path, flat_truth, rows == 50, rows == 50)
-    res = estimate(read_flight_data(path), example=4, method="ekf-rts")
-    assert "north" in res.dataset.attrs["weakly_determined"]
-

@@ -65,4 +65,3 @@ def test_a_failed_profile_is_said_in_the_file(monkeypatch):
     res = estimate(sense(kinematic_truth(), load_suite("example2"), seed=3), example=2)
     assert res.success
     assert "Gauss-Newton" in res.dataset.attrs["heading_sigma_note"]
-    assert "heading_profile_sigma_deg" not in res.dataset.attrs

@@ -226,21 +226,19 @@ def _undetermined_directions(problem, sol, attitude: str) -> list:
     if unresolved or getattr(problem.config, "method", "smack") == "smack" or getattr(sol, "d", None) is None:
         return unresolved
     if attitude == "quaternion":
-        from .quaternion import check_quaternion_observability
+        from .quaternion import initial_information
 
-        rep = check_quaternion_observability(problem, sol.q0, sol.x0, sol.d)
+        A = initial_information(problem, sol.q0, sol.x0, sol.d)
     else:
-        rep = check_observability(problem, sol.X, sol.d)
-    return [desc for lam, desc in rep.weak if lam < rep.rel_tol]
+        A = problem.P0_inv + smack.backward_pass(problem, sol.X, sol.d)[0]
+    return [desc for _, desc in smack.weak_directions(A, problem.names)]     # as SMACK names them
 
 
-def _local_misfit_note(problem, sol, attitude: str, top: int = 3) -> str | None:
+def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
     """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, or None."""
     if getattr(sol, "X", None) is None:
         return None
-    r = (problem.linearize(sol.Q, sol.X, jacobian=False)[0] if attitude == "quaternion"
-         else problem.residuals(sol.X))
-    bad = problem.local_misfit(r)
+    bad = problem.local_misfit(problem.whitened_residuals(sol))
     if not bad:
         return None
     where = ", ".join(f"{c} at {a:.0f}-{b:.0f} s ({v:.1f} over {n} samples)" for v, c, a, b, n in bad[:top])
@@ -274,7 +272,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
-    local = _local_misfit_note(problem, sol, attitude)       # 0.5 ms of a ~30 ms estimate
+    local = _local_misfit_note(problem, sol)       # 0.5 ms of a ~30 ms estimate
     if local:
         notes.append(local)
         ds.attrs["local_misfit"] = local
@@ -319,8 +317,7 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
     if cfg.method == "smack" and cfg.delay:
         # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
-        sol = smack.refine_delay_shifts(pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check),
-                                        lambda s: pb.residuals(s.X))
+        sol = smack.refine_delay_shifts(pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check))
     if cfg.method == "smack" and sol.converged and needs_heading_profile(pb):
         # the heading's honest sigma where only the wind's variation determines it
         sol.heading_profile = heading_profile(pb, sol)
@@ -406,10 +403,8 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
                 ds.attrs.pop(key, None)
                 if per_run:
                     ds.attrs[key] = " | ".join(per_run)
-        if ok:
-            noted = [f"run {i}: {r.message.split('; note: ', 1)[1]}" for i, r in enumerate(results)
-                     if "; note: " in r.message]
-            msg = "all runs converged" + (f"; notes: {' | '.join(noted)}" if noted else "")
+        if ok:     # every run has its dataset, and ds's notes are theirs, per run
+            msg = "all runs converged" + (f"; notes: {ds.attrs['notes']}" if ds is not None and ds.attrs.get("notes") else "")
         else:
             msg = "; ".join(f"run {i}: {r.message}" for i, r in enumerate(results) if not r.success)
         return EstimateResult(ds, ok, msg, [r.iterations for r in results],

@@ -124,23 +124,18 @@ def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
     return out
 
 
-def _series(problem, name):
+def _series(problem, name, min_samples=2):
+    """Channel ``name``'s column (NaN where no sample), or None if it is not fitted or has
+    fewer than ``min_samples`` samples."""
     if name not in problem.channels:
         return None
     z = problem.z[:, problem.channels.index(name)]
-    return z if np.isfinite(z).sum() >= 2 else None
+    return z if np.isfinite(z).sum() >= min_samples else None
 
 
 #: Samples of a position axis below which it is not smoothed into a track (its velocity would
 #: be meaningless) but only anchors the integrated velocity (:func:`anchor_positions`).
 MIN_TRACK_SAMPLES = 4
-
-
-def _raw(problem, name):
-    if name not in problem.channels:
-        return None
-    z = problem.z[:, problem.channels.index(name)]
-    return z if np.isfinite(z).any() else None
 
 
 def _interp_finite(t, y, unwrap=False):
@@ -165,18 +160,16 @@ def raw_positions(problem):
     gaps (0 without one)."""
     t = problem.t
     pos = {}
-    h = _raw(problem, "h")
-    north, east = _raw(problem, "north"), _raw(problem, "east")
-    R, B = _raw(problem, "range"), _raw(problem, "bearing")
+    h = _series(problem, "h", 1)
+    north, east = _series(problem, "north", 1), _series(problem, "east", 1)
+    R, B = _series(problem, "range", 1), _series(problem, "bearing", 1)
     if north is not None and east is not None:
         pos["north"], pos["east"] = north, east
     elif R is not None and B is not None:
         either = np.isfinite(R) | np.isfinite(B)
         Ri, Bi = _interp_finite(t, R), _interp_finite(t, B, unwrap=True)
-        hh = _interp_finite(t, h) if h is not None else np.zeros(len(t))
-        if h is not None:     # hold the end altitudes outside the altitude's span
-            ok = np.isfinite(h)
-            hh = np.where(np.isfinite(hh), hh, np.where(t < t[ok][0], h[ok][0], h[ok][-1]))
+        # the altitude over its gaps, its end values held outside its span (0 without one)
+        hh = np.interp(t, t[np.isfinite(h)], h[np.isfinite(h)]) if h is not None else np.zeros(len(t))
         rh = np.sqrt(np.maximum(Ri ** 2 - hh ** 2, 0.0))
         keep = either & np.isfinite(rh) & np.isfinite(Bi)
         pos["north"] = np.where(keep, rh * np.cos(Bi), np.nan)
@@ -186,17 +179,17 @@ def raw_positions(problem):
     return {k: v for k, v in pos.items() if np.isfinite(v).any()}
 
 
-def measured_position(problem):
-    """The position axes with enough samples to smooth into a track
-    (:data:`MIN_TRACK_SAMPLES`), from :func:`raw_positions`; NaN where no sample. [m]"""
-    return {k: v for k, v in raw_positions(problem).items() if np.count_nonzero(np.isfinite(v)) >= MIN_TRACK_SAMPLES}
+def measured_position(raw):
+    """The position axes of :func:`raw_positions` with enough samples to smooth into a
+    track (:data:`MIN_TRACK_SAMPLES`); NaN where no sample. [m]"""
+    return {k: v for k, v in raw.items() if np.count_nonzero(np.isfinite(v)) >= MIN_TRACK_SAMPLES}
 
 
-def anchor_positions(problem, t, name, integrated):
+def anchor_positions(raw, name, integrated):
     """A position axis integrated from the velocity, shifted to pass through the few
-    position samples the record has of it (one radar plot is enough to place the track),
-    else unchanged. [m]"""
-    raw = raw_positions(problem).get(name)
+    position samples :func:`raw_positions` has of it (one radar plot is enough to place the
+    track), else unchanged. [m]"""
+    raw = raw.get(name)
     if raw is None:
         return integrated
     ok = np.isfinite(raw)
@@ -304,7 +297,8 @@ def initial_guess(problem):
         val[name] = series
 
     # --- position ---------------------------------------------------------------------
-    pos = measured_position(problem)
+    raw_pos = raw_positions(problem)
+    pos = measured_position(raw_pos)
     vel = {}
     acc = {}
     for ax_name, sign in (("north", 1.0), ("east", 1.0), ("h", 1.0)):
@@ -387,7 +381,7 @@ def initial_guess(problem):
         setv(f"{ax_name}_dot", v_series)
         setv(f"{ax_name}_ddot", a_series)
         if ax_name not in pos and ax_name in names:
-            setv(ax_name, anchor_positions(problem, t, ax_name, _cumtrapz(t, v_series[:, None])[:, 0]))
+            setv(ax_name, anchor_positions(raw_pos, ax_name, _cumtrapz(t, v_series[:, None])[:, 0]))
 
     # --- winds ------------------------------------------------------------------------
     if "wind_n" in names:

@@ -146,18 +146,31 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         data[f"{q}_sigma"] = (("time",), sig[q], {"units": unit, "long_name": f"1-sigma of {q}" + (
             " (known input, not estimated)" if known else " from the smoothed covariance")})
     data.update(_constants(problem, X, P0.get("P")))
-    y, _ = problem.predict(X)
+    data.update(residual_variables(problem, problem.predict(X)[0]))
+    return _with_cost(data, coords, problem, sol, method, attitude, extra_attrs)
+
+
+def residual_variables(problem, y) -> dict:
+    """``residual_{channel}`` of every fitted channel (measured minus the model ``y`` (N, m),
+    SI, angles wrapped, NaN where no sample), on the times of its samples."""
+    out = {}
     for j, c in enumerate(problem.channels):
         e = problem.z[:, j] - y[:, j]
         if CHANNELS[c] == "angle":
             e = frames.wrap_angle(e)
-        e = np.where(problem.mask[:, j], e, np.nan)
-        if hasattr(problem, "on_sample_times"):
-            e = problem.on_sample_times(j, e)       # a re-indexed delayed channel: back on its times
-        data[f"residual_{c}"] = (("time",), e,
-                                 {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
-                                  "sigma": float(problem.sigma[j])})
-    return _with_cost(data, coords, problem, sol, method, attitude, extra_attrs)
+        e = problem.on_sample_times(j, np.where(problem.mask[:, j], e, np.nan))   # a re-indexed delayed channel
+        out[f"residual_{c}"] = (("time",), e,
+                                {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
+                                 "sigma": float(problem.sigma[j])})
+    return out
+
+
+def cost_variable(sol) -> tuple:
+    """The ``cost`` variable: J' per iteration of a solution."""
+    return (("iteration",), np.asarray(sol.cost_history, float), {
+        "units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
+        "and after each re-indexing of a delayed channel (after a whole-sample delay search: the first solve's, "
+        "then each kept re-solve's)"})
 
 
 def _values(problem, X, quantities):
@@ -200,11 +213,8 @@ def _constants(problem, X, P0):
 
 def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
     """The Dataset of ``data`` with ``cost`` per iteration and the file's attributes."""
-    hist = np.asarray(sol.cost_history, float)
-    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
-                                               "and after each re-indexing of a delayed channel (after a whole-sample "
-                                               "delay search: the first solve's, then each kept re-solve's)"})
-    coords["iteration"] = ("iteration", np.arange(len(hist)))
+    data["cost"] = cost_variable(sol)
+    coords["iteration"] = ("iteration", np.arange(len(sol.cost_history)))
     cfg = problem.config
     attrs = {
         "Conventions": "CF-1.8", "featureType": "trajectory",

@@ -534,6 +534,10 @@ class Problem(RecordProblem):
         y, _ = self.predict(X, sl)
         return self._weight(y, sl)
 
+    def whitened_residuals(self, sol) -> np.ndarray:
+        """Whitened residuals (N, m) of a solution (its state history ``X``)."""
+        return self.residuals(sol.X)
+
     def _weight(self, y, sl):
         e = self.z[sl] - y
         if self._angle.any():

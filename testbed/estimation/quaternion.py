@@ -395,6 +395,10 @@ class QuaternionProblem(RecordProblem):
             ddelta = ddelta + wind_rate_term(qv.jac, wdot)
         return qv, T, -ddelta
 
+    def whitened_residuals(self, sol) -> np.ndarray:
+        """Whitened residuals (N, m) of a solution (``Q``, ``X``), as :meth:`linearize` gives them."""
+        return self.linearize(sol.Q, sol.X, jacobian=False)[0]
+
     def linearize(self, Q, X, jacobian=True, sl=slice(None)):
         """Whitened residuals ``r`` (Nb, m) and Jacobian ``H`` (Nb, m, n): data cost
         ``1/2 |r - H dx|^2``, over the samples ``sl``.
@@ -821,12 +825,19 @@ def check_quaternion_observability(problem: QuaternionProblem, q0, x0, d, **kw):
     """
     from .observability import observability_report
 
+    return observability_report(problem, *initial_information(problem, q0, x0, d, deterministic=True), **kw)
+
+
+def initial_information(problem: QuaternionProblem, q0, x0, d, *, deterministic=False):
+    """``P0^-1 + M_0``, the initial-state information at the nominal ``(q0, x0, d)`` (n, n);
+    with ``deterministic``, also that of the deterministic trajectory (``E_k = 0``)."""
     Q, X, rho = problem.propagate(q0, x0, d)
     Y, yv = _info(problem, Q, X)
     Phi, E = transitions(problem, rho)
-    M0 = backward_pass(problem, Y, yv, Phi, E, d)[0]
-    Md = backward_pass(problem, Y, yv, Phi, np.zeros_like(E), d)[0]
-    return observability_report(problem, problem.P0_inv + M0, problem.P0_inv + Md, **kw)
+    A = problem.P0_inv + backward_pass(problem, Y, yv, Phi, E, d)[0]
+    if not deterministic:
+        return A
+    return A, problem.P0_inv + backward_pass(problem, Y, yv, Phi, np.zeros_like(E), d)[0]
 
 
 # -- front door -----------------------------------------------------------------------------------
@@ -873,8 +884,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         sol = solve(qp, q0, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol)
         if cfg.delay:
             sol = refine_delay_shifts(qp, sol, lambda s, x0_: solve(
-                qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol),
-                lambda s: qp.linearize(s.Q, s.X, jacobian=False)[0])
+                qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol))
         sol.covariance = smoothed_covariance(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)

@@ -82,8 +82,8 @@ def solve_single_pass(problem, q0, x0, d, *, prior_scale=PRIOR_SCALE):
     """
     t_start = time.perf_counter()
     N, n, rot = problem.N, problem.n, problem.rot
-    J_guess = problem.cost(q0, x0, d)
     Qg, Xg, _ = problem.propagate(q0, x0, d)
+    J_guess = problem.cost_at(Qg, Xg, x0, d)
     scales = _state_scales(problem, Xg)
     scales[rot] = ROTATION_SCALE
     xc = np.asarray(x0, float).copy()
@@ -96,7 +96,6 @@ def solve_single_pass(problem, q0, x0, d, *, prior_scale=PRIOR_SCALE):
     Qp, Xp = np.empty((N, 4)), np.empty((N, n))          # predicted
     Pf, Pp = np.empty((N, n, n)), np.empty((N, n, n))
     Phis = np.empty((max(N - 1, 0), n, n))
-    Qrow, Xrow = np.zeros((N, 4)), np.zeros((N, n))      # one filled row for linearize(sl=k)
     eye = np.eye(n)
     for k in range(N):
         if k > 0:
@@ -110,8 +109,7 @@ def solve_single_pass(problem, q0, x0, d, *, prior_scale=PRIOR_SCALE):
             P = 0.5 * (P + P.T)
             Phis[k - 1] = Phi
         Qp[k], Xp[k], Pp[k] = q, x, P
-        Qrow[k], Xrow[k] = q, x
-        r, H = problem.linearize(Qrow, Xrow, sl=slice(k, k + 1))
+        r, H = problem.linearize(Qp, Xp, sl=slice(k, k + 1))       # row k only
         r, H = r[0], H[0]
         used = np.any(H != 0.0, axis=1)
         if used.any():

@@ -22,7 +22,7 @@ import numpy as np
 
 from testbed import frames
 
-from .init import _cumtrapz, _series, anchor_positions, measured_position, smooth_series
+from .init import _cumtrapz, _series, anchor_positions, measured_position, raw_positions, smooth_series
 from .quaternion import RATES, RATE_DOTS, QuaternionProblem, _qexp, _qmul
 
 __all__ = ["initial_guess", "wahba", "integrate_rates", "sign_continuous"]
@@ -108,7 +108,8 @@ def initial_guess(problem: QuaternionProblem):
         val[name] = series
 
     # --- position -------------------------------------------------------------------------
-    pos = measured_position(problem)
+    raw_pos = raw_positions(problem)
+    pos = measured_position(raw_pos)
     vel, acc = {}, {}
     for ax in ("north", "east", "h"):
         if ax in pos:
@@ -203,7 +204,7 @@ def initial_guess(problem: QuaternionProblem):
         setv(f"{ax}_dot", v_series)
         setv(f"{ax}_ddot", a_series)
         if ax not in pos and ax in names:
-            setv(ax, anchor_positions(problem, t, ax, _cumtrapz(t, v_series[:, None])[:, 0]))
+            setv(ax, anchor_positions(raw_pos, ax, _cumtrapz(t, v_series[:, None])[:, 0]))
 
     # --- winds (states) -----------------------------------------------------------------------
     if "wind_n" in names and uvw is not None:

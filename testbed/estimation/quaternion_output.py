@@ -87,22 +87,10 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
                                     {"units": "rad", "long_name": "1-sigma of the attitude error about "
                                      "its worst axis (body rotation vector)"})
     data.update(_euler_output._constants(problem, sol.X, P[0]))      # the same constants block
-    y, _ = problem.predict(sol.Q, sol.X)
-    for j, c in enumerate(problem.channels):
-        e = problem.z[:, j] - y[:, j]
-        if CHANNELS[c] == "angle":
-            e = frames.wrap_angle(e)
-        # a re-indexed delayed channel: its residuals back on the times of its samples
-        e = problem.on_sample_times(j, np.where(problem.mask[:, j], e, np.nan))
-        data[f"residual_{c}"] = (("time",), e,
-                                 {"units": _SI[CHANNELS[c]], "long_name": f"residual of {c}, measured minus model",
-                                  "sigma": float(problem.sigma[j])})
-    hist = np.asarray(sol.cost_history, float)
-    data["cost"] = (("iteration",), hist, {"units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
-                                               "and after each re-indexing of a delayed channel (after a whole-sample "
-                                               "delay search: the first solve's, then each kept re-solve's)"})
+    data.update(_euler_output.residual_variables(problem, problem.predict(sol.Q, sol.X)[0]))
+    data["cost"] = _euler_output.cost_variable(sol)
     coords = {"time": time_coordinate(problem),
-              "iteration": ("iteration", np.arange(len(hist)))}
+              "iteration": ("iteration", np.arange(len(sol.cost_history)))}
     cfg = problem.config
     attrs = {
         "Conventions": "CF-1.8", "featureType": "trajectory",

@@ -474,7 +474,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
 KEEP_SHIFT = 0.5
 
 
-def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
+def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
     """Whole-sample search over the delayed channels' re-indexing, after convergence.
 
     The iteration moves a delay continuously and re-indexes its channel only past half a
@@ -496,13 +496,12 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
     Parameters
     ----------
     problem : RecordProblem
-        Its re-indexing is left as the returned solution's.
+        Its re-indexing is left as the returned solution's (``whitened_residuals`` under the
+        current indexing).
     sol : solution
         A converged solution (``x0``, ``cost_history``, ``iterations``, ``converged``).
     resolve : callable(sol, x0) -> solution
         The solver, warm from ``sol`` with the initial state ``x0``.
-    residuals : callable(sol) -> ndarray, shape (N, m)
-        Whitened residuals of a solution under the problem's current indexing.
 
     Returns
     -------
@@ -526,7 +525,7 @@ def refine_delay_shifts(problem, sol, resolve, residuals, *, max_moves=4):
 
     def shares(s):
         """Each channel's mean ``r^2 / 2`` at solution ``s``, and its fitted samples."""
-        res, n = residuals(s), counts()
+        res, n = problem.whitened_residuals(s), counts()
         return 0.5 * np.sum(np.where(problem.mask, res * res, 0.0), axis=0) / np.maximum(n, 1), n
 
     def settled(s):

@@ -15,13 +15,13 @@ import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
 
 from testbed import frames  # noqa: E402
-from testbed.metrics import QUANTITIES, error_series, quantity_si  # noqa: E402
+from testbed.metrics import QUANTITIES, error_series, quantity_si, sigma_name  # noqa: E402
 from testbed.units import KNOT  # noqa: E402
 
 from .document import TEXT_WIDTH_IN  # noqa: E402
 
 __all__ = ["METHOD_STYLE", "method_label", "display_unit", "fig_ground_track", "fig_flight_histories",
-           "fig_wind", "fig_example_histories", "fig_residuals", "fig_cost", "text_overlaps", "sigma_name"]
+           "fig_wind", "fig_example_histories", "fig_residuals", "fig_cost", "text_overlaps"]
 
 DEG = np.pi / 180.0
 
@@ -45,11 +45,6 @@ def display_unit(si_unit: str) -> tuple[str, float]:
     """(report unit, factor from SI) for a contract SI unit string."""
     return {"rad": ("deg", 1 / DEG), "rad s-1": ("deg/s", 1 / DEG), "m s-2": ("m/s²", 1.0),
             "m s-1": ("m/s", 1.0), "m": ("m", 1.0), "1": ("1", 1.0), "s": ("s", 1.0)}.get(si_unit, (si_unit, 1.0))
-
-
-def sigma_name(quantity: str) -> str:
-    """The estimate variable holding the 1-sigma of a Table-2 quantity."""
-    return "wind_d_sigma" if quantity == "wind_up" else f"{quantity}_sigma"
 
 
 def _figure(height_in: float, nrows: int, ncols: int, **kw):

@@ -338,6 +338,5 @@ def fly_cached(maneuver: Maneuver | str | Path | None = None, cache_dir: Path | 
         raise CacheError(str(cache_dir), "", f"cannot hold the truth cache ({what}): {problem}; expected a "
                                              "directory this process can write")
     ds = fly(m, progress=progress)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    write_flight_data(ds, path)
+    write_flight_data(ds, path)           # creates the cache directory (atomic_path)
     return ds

@@ -43,6 +43,8 @@ def _sigterm_as_interrupt():
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``sweep`` verb to an argparse subparsers object (sets ``run``)."""
+    from testbed.cli import positive_int
+
     p = subparsers.add_parser(
         "sweep", help="run a sensor-error study (grid of settings x seeds x examples x methods) on dask",
         description="Run STUDY.toml: every point of its grid of sensor-error settings, maneuvers and "
@@ -55,10 +57,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="a running dask scheduler, tcp://HOST:PORT (default: a local cluster on this "
                         "machine's cores)")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=positive_int, default=None, metavar="N",
                    help="workers of the local cluster (default: the number of cores)")
-    p.add_argument("--seeds", type=int, default=None, metavar="N", help="override the study's seed count")
-    p.add_argument("--seeds-per-task", type=int, default=None, metavar="N",
+    p.add_argument("--seeds", type=positive_int, default=None, metavar="N", help="override the study's seed count")
+    p.add_argument("--seeds-per-task", type=positive_int, default=None, metavar="N",
                    help="seeds per dask task (default: the study's, else automatic)")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="truth cache (default $TESTBED_CACHE or ~/.cache/testbed/truth)")
@@ -69,21 +71,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     """Run the ``sweep`` verb."""
-    from testbed.config import ConfigError
-    from testbed.io.atomic import output_problem
+    from testbed.cli import check_output
 
     from .engine import run_sweep
     from .spec import load_study
 
     study = load_study(args.study)
-    for flag, value in (("--seeds", args.seeds), ("--workers", args.workers),
-                        ("--seeds-per-task", args.seeds_per_task)):
-        if value is not None and value < 1:
-            raise ConfigError("<command line>", flag, f"expected a positive integer, got {value}")
     out = args.output if args.output is not None else Path("sweeps") / study.name
-    problem = output_problem(out, directory=True)
-    if problem:
-        raise ConfigError("<command line>", "-o", f"{problem}; expected a sweep directory to create or resume")
+    check_output(out, directory=True, expected="a sweep directory to create or resume")
     try:
         with _sigterm_as_interrupt():
             outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,

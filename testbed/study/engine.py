@@ -318,7 +318,7 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     # worker closed inside the warm-up misses its heartbeats and logs errors. Not with a
     # scheduler of the caller's, whose connection may take its whole timeout.
     embedded = client is None and not scheduler
-    finished = interrupted = False
+    finished = interrupted = prepared = False
     try:
         with store.interrupts_held() if embedded else contextlib.nullcontext():
             if client is None and methods:
@@ -326,6 +326,7 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
                     own_client, cluster = open_client(scheduler, n_workers)
                     client = own_client
             _prepare(study, out_dir)
+            prepared = True
             if client is not None:
                 outcome.workers = len(client.scheduler_info().get("workers", {}))
             fixed = seeds_per_task or study.seeds_per_task  # a size asked for is kept for every task
@@ -354,7 +355,8 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
                     except Exception:  # closing is best effort: the chunks are already on disk
                         pass
             if finished or interrupted:  # the complete result, or the partial one
-                _prepare(study, out_dir)
+                if not prepared:         # interrupted before the directory was made
+                    _prepare(study, out_dir)
                 _finish(study, points, out_dir, outcome, missing_methods)
     return outcome
 

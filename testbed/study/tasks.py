@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from testbed.metrics import QUANTITIES, error_series
+from testbed.metrics import QUANTITIES, error_series, sigma_name
 
 __all__ = ["TruthRef", "TaskSpec", "resolve_truth", "load_truth", "run_task", "score_estimate",
            "warm_up", "tune_process", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
@@ -233,8 +233,8 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
         for suffix, v in zip(("mean", "dev", "max"), stats):
             values[f"{q}_error_{suffix}"] = float(v)
             units[f"{q}_error_{suffix}"] = unit
-        if _sigma_name(q) in est:
-            values[f"{q}_nees"] = _nees(err, est[_sigma_name(q)].values)
+        if sigma_name(q) in est:
+            values[f"{q}_nees"] = _nees(err, est[sigma_name(q)].values)
             units[f"{q}_nees"] = "1"
     for name in est.data_vars:
         name = str(name)
@@ -251,11 +251,6 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
                 for s in ("error", "sigma", "true"):
                     units[f"{name}_{s}"] = unit
     return values, units
-
-
-def _sigma_name(q: str) -> str:
-    """The estimate variable holding the 1-sigma of Table-2 quantity ``q``."""
-    return ("wind_d" if q == "wind_up" else q) + "_sigma"   # wind_up = -wind_d: the same sigma
 
 
 def _nees(d, sigma) -> float:
