@@ -11,6 +11,8 @@
    slows the many small allocations of the per-sample steps 2-5x, unevenly across sizes,
    which once made the scaling look non-linear), and the memory is the child's peak
    resident set during it (VmHWM, reset before the call) less its resident set before it.
+   ``--attitude quaternion`` runs the scaling part with the quaternion attitude model (its
+   passes are chunked like the Euler model's: memory O(CHUNK n^2) plus O(n) per sample).
 
 BLAS threads: the estimator's linear algebra is on 20-30 state matrices, where a threaded
 BLAS only adds synchronization (on a loaded 2-core machine a 6x6 expm took 12 ms threaded
@@ -20,6 +22,7 @@ for its duration, so the result no longer depends on the environment; --blas-thr
 the code outside ``estimate()`` (run with --blas-threads 2 to see that the limit holds).
 
     python bench/bench_estimate.py [--repeats 7] [--sizes 180 1800 18000 180000] [--blas-threads 1]
+                                   [--examples 1 2 3 4 5] [--attitude euler|quaternion]
 """
 from __future__ import annotations
 
@@ -80,11 +83,11 @@ def _reset_peak_rss() -> None:
         f.write("5")
 
 
-def _child(n_samples: int) -> int:
+def _child(n_samples: int, attitude: str) -> int:
     """One scaling point in this (fresh) process: prints a JSON line."""
-    estimate(_record(180), example_config(1))            # imports, discretization cache
+    cfg = example_config(1, attitude=attitude)
+    estimate(_record(180), cfg)                          # imports, discretization cache
     meas = _record(n_samples)
-    cfg = example_config(1)
     _reset_peak_rss()          # so building the record does not count as the estimate's peak
     before = _status_bytes("VmRSS")
     t0, c0 = time.perf_counter(), time.process_time()
@@ -102,10 +105,12 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="*", default=[180, 1800, 18000, 180000])
     ap.add_argument("--blas-threads", default="1", help="BLAS threads (set before numpy is imported)")
     ap.add_argument("--examples", type=int, nargs="*", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--attitude", choices=["euler", "quaternion"], default="euler",
+                    help="attitude model of the scaling part (the examples always use the Euler model)")
     ap.add_argument("--child-size", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_size is not None:
-        return _child(args.child_size)
+        return _child(args.child_size, args.attitude)
     from threadpoolctl import threadpool_info
     outside = sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
     print(f"BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')} (outside estimate: "
@@ -127,11 +132,13 @@ def main(argv=None) -> int:
         print(f"{ex:7d}  {res.iterations:10d}  {1e3 * np.median(walls):10.1f}  ({1e3 * np.median(solves):.1f})"
               f"  {1e3 * np.median(cpus):10.1f}"
               f"{'' if res.success else '  NOT CONVERGED: ' + res.message}")
-    print("\nsamples  iterations  wall [s]  CPU [s]  us/sample (CPU)  peak RSS added [MB]  bytes/sample  "
+    print(f"\n{args.attitude} attitude model, example-1 channels of the analytic turn")
+    print("samples  iterations  wall [s]  CPU [s]  us/sample (CPU)  peak RSS added [MB]  bytes/sample  "
           "(each size in a child process; no tracing)")
     per_sample = []
     for n in args.sizes:
-        out = subprocess.run([sys.executable, __file__, "--child-size", str(n), "--blas-threads", args.blas_threads],
+        out = subprocess.run([sys.executable, __file__, "--child-size", str(n), "--blas-threads", args.blas_threads,
+                              "--attitude", args.attitude],
                              capture_output=True, text=True, check=False)
         if out.returncode != 0:
             print(f"{n:7d}  child failed: {out.stderr.strip().splitlines()[-1:] or out.returncode}")

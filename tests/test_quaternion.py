@@ -202,6 +202,35 @@ def test_smack_step_equals_dense_gauss_newton_step(small_problem):
     np.testing.assert_allclose(ref, z, atol=1e-6 * np.abs(z).max())
 
 
+def test_chunked_passes_equal_the_single_block(small_problem, monkeypatch):
+    """The solver, the smoothed covariance, the likelihood and the initial information
+    processed in chunks (memory O(CHUNK n^2), re-linearizing a chunk when a pass reaches it)
+    give what one block gives: the same arithmetic, regrouped."""
+    from testbed.estimation import quaternion as qmod, smack
+
+    qp, q0, x0, d = small_problem                  # 41 samples
+    one = qmod.solve(qp, q0, x0, d)
+    P1 = qmod.smoothed_covariance(qp, one)
+    nll1 = qmod.negative_log_likelihood(qp, one)
+    A1, Ad1 = qmod.initial_information(qp, q0, x0, d, deterministic=True)
+    monkeypatch.setattr(smack, "CHUNK", 6)         # 7 chunks, a short first one
+    many = qmod.solve(qp, q0, x0, d)
+    chunks = []
+    Pm = np.empty_like(P1)
+    qmod.smoothed_covariance(qp, one, consumer=lambda k0, k1, P: (chunks.append(k1 - k0), Pm.__setitem__(
+        slice(k0, k1), P)))
+    assert len(chunks) == 7 and max(chunks) == 6
+    assert one.iterations == many.iterations
+    np.testing.assert_allclose(many.cost_history, one.cost_history, rtol=1e-10)
+    np.testing.assert_allclose(many.Q, one.Q, rtol=0, atol=1e-10)
+    sd1, sdm = np.sqrt(np.einsum("kii->ki", P1)), np.sqrt(np.einsum("kii->ki", Pm))
+    np.testing.assert_allclose(sdm, sd1, rtol=1e-8)
+    assert qmod.negative_log_likelihood(qp, one) == pytest.approx(nll1, rel=1e-12)
+    A, Ad = qmod.initial_information(qp, q0, x0, d, deterministic=True)
+    np.testing.assert_allclose(A, A1, rtol=1e-10, atol=1e-10 * np.abs(A1).max())
+    np.testing.assert_allclose(Ad, Ad1, rtol=1e-10, atol=1e-10 * np.abs(Ad1).max())
+
+
 # -- noiseless data give back the truth ----------------------------------------------------------------
 @pytest.mark.parametrize("fit", [EX5, EX4, EX4 + ("tas", "alpha", "beta")], ids=["ex5", "ex4", "ex4+air"])
 def test_noiseless_analytic_loop_gives_back_the_truth(fit):

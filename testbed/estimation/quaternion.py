@@ -484,8 +484,9 @@ class QuaternionProblem(RecordProblem):
         return 0.5 * float(np.sum(r * r) + pw @ pw + np.sum(fw * fw))
 
 
-def transitions(problem: QuaternionProblem, rho):
-    """Time-varying ``Phi_k`` (N-1, n, n) and ``E_k`` (N-1, n, nd) of the error state.
+def transitions(problem: QuaternionProblem, rho, k0: int = 0):
+    """Time-varying ``Phi_k`` (m, n, n) and ``E_k`` (m, n, nd) of the error state over the
+    intervals ``k0 ... k0 + m - 1`` (``rho`` their rotation increments, shape (m, 3)).
 
     ``dtheta_{k+1} = R(rho_k)' dtheta_k + J_r(rho_k) (Phi_rho dx_lin,k + dd_rho,k)``; every
     other row is the linear model's.
@@ -493,9 +494,9 @@ def transitions(problem: QuaternionProblem, rho):
     n, nd, rot = problem.n, problem.nd, problem.rot
     R_T = frames.dcm_from_quat(_qexp(rho))          # R(rho)' (dcm = transpose of the rotation)
     Jr = right_jacobian(rho)
-    Phi_lin = np.stack([problem._disc[i][0] for i in problem._inv])
-    Phi = Phi_lin.copy()
-    Phi[:, rot, :] = np.einsum("kij,kjl->kil", Jr, Phi_lin[:, rot, :])
+    inv = problem._inv[k0:k0 + len(rho)]
+    Phi = np.stack([dc[0] for dc in problem._disc])[inv]
+    Phi[:, rot, :] = np.einsum("kij,kjl->kil", Jr, Phi[:, rot, :])
     Phi[:, rot[:, None], rot[None, :]] = R_T
     E = np.zeros((len(rho), n, nd))
     E[:, np.arange(nd), np.arange(nd)] = 1.0
@@ -504,18 +505,67 @@ def transitions(problem: QuaternionProblem, rho):
 
 
 # -- SMACK with time-varying Phi_k, E_k -------------------------------------------------------------
-def _info(problem, Q, X):
-    r, H = problem.linearize(Q, X)
-    return np.einsum("kmi,kmj->kij", H, H), np.einsum("kmi,km->ki", H, r)
+# Memory: like the Euler path (smack.CHUNK), the record is processed in chunks of samples. The
+# backward filter keeps its information only at chunk starts; the forward pass and the
+# covariance re-linearize a chunk when they reach it. Nothing of size (N, n, n) is held.
+def _info(problem, Q, X, sl=slice(None)):
+    """Sample information ``Y_k = H'H`` (Nb, n, n) and ``y_k = H'r`` (Nb, n) over ``sl``."""
+    r, H = problem.linearize(Q, X, sl=sl)
+    Ht = np.swapaxes(H, 1, 2)
+    return Ht @ H, (Ht @ r[:, :, None])[:, :, 0]
+
+
+def _chunk_terms(problem, Q, X, rho, k0, k1):
+    """``(Y, y, Phi, E)`` of chunk ``[k0, k1)``: the samples' information and the
+    transitions of the intervals ``k0 ... min(k1, N - 1) - 1``."""
+    Y, yv = _info(problem, Q, X, slice(k0, k1))
+    Phi, E = transitions(problem, rho[k0:min(k1, problem.N - 1)], k0)
+    return Y, yv, Phi, E
+
+
+def _sweep(problem, terms, d, k0, k1, M, a, *, K=None, kappa=None, logdet=False):
+    """Backward information filter over the samples ``k1-1 ... k0`` of one chunk.
+
+    ``(M, a)``: the information of the samples from ``k1`` on (None when ``k1 == N``).
+    ``K``, ``kappa`` (intervals of the chunk, nd, n) / (.., nd), when given, receive the gains.
+    Returns ``(M, a, sum log det S)`` at sample ``k0``.
+    """
+    Y, yv, Phi, E = terms
+    lds = 0.0
+    if M is None:
+        M, a = Y[-1].copy(), -yv[-1]
+        start = k1 - 2
+    else:
+        start = k1 - 1
+    for k in range(start, k0 - 1, -1):
+        j = k - k0
+        Ek = E[j]
+        ME = M @ Ek
+        S = problem._disc[problem._inv[k]][2] + Ek.T @ ME
+        Sinv = np.linalg.inv(S)
+        Kj = Sinv @ ME.T
+        kj = Sinv @ (Ek.T @ a)
+        if K is not None:
+            K[j], kappa[j] = Kj, kj
+        Mt = M - ME @ Kj
+        at = a - ME @ kj - Mt @ (Ek @ d[k])
+        if logdet:
+            lds += np.linalg.slogdet(S)[1]
+        M = Y[j] + Phi[j].T @ Mt @ Phi[j]
+        M = 0.5 * (M + M.T)
+        a = -yv[j] + Phi[j].T @ at
+    return M, a, lds
 
 
 def backward_pass(problem, Y, yv, Phi, E, d, logdet=False):
-    """Backward information filter (discrete Eq. 10) with time-varying ``Phi_k``, ``E_k``.
+    """Backward information filter (discrete Eq. 10) with time-varying ``Phi_k``, ``E_k``,
+    on whole-record arrays (``Y`` (N, n, n), ``yv`` (N, n), ``Phi`` / ``E`` (N-1, ...)).
 
     ``S = Qd^-1 + E' M E``, ``K = S^-1 E' M``, ``kappa = S^-1 E' alpha``,
     ``M~ = M - M E K``, ``alpha~ = alpha - M E kappa``, ``M_k = Y_k + Phi' M~ Phi``,
     ``alpha_k = -y_k + Phi' (alpha~ - M~ E d_k)``. With ``E = [I; 0]`` this is
-    :func:`testbed.estimation.smack.backward_pass`.
+    :func:`testbed.estimation.smack.backward_pass`. The solver runs the same recursion chunk
+    by chunk (:func:`_backward_checkpoints`).
 
     Returns
     -------
@@ -524,38 +574,85 @@ def backward_pass(problem, Y, yv, Phi, E, d, logdet=False):
     N, n, nd = problem.N, problem.n, problem.nd
     K = np.zeros((N - 1, nd, n))
     kappa = np.zeros((N - 1, nd))
-    M, a = Y[-1].copy(), -yv[-1]
-    lds = 0.0
-    for k in range(N - 2, -1, -1):
-        Ek = E[k]
-        ME = M @ Ek
-        S = problem._disc[problem._inv[k]][2] + Ek.T @ ME
-        Sinv = np.linalg.inv(S)
-        K[k] = Sinv @ ME.T
-        kappa[k] = Sinv @ (Ek.T @ a)
-        Mt = M - ME @ K[k]
-        at = a - ME @ kappa[k] - Mt @ (Ek @ d[k])
-        if logdet:
-            lds += np.linalg.slogdet(S)[1]
-        M = Y[k] + Phi[k].T @ Mt @ Phi[k]
-        M = 0.5 * (M + M.T)
-        a = -yv[k] + Phi[k].T @ at
+    M, a, lds = _sweep(problem, (Y, yv, Phi, E), d, 0, N, None, None, K=K, kappa=kappa, logdet=logdet)
     return M, a, K, kappa, lds
 
 
-def forward_pass(problem, dx0, d, K, kappa, Phi, E):
-    """Forward pass (Eqs. 11-12): error states ``dX`` (N, n) and forcing change ``dd`` (N-1, nd)."""
+def _backward_checkpoints(problem, Q, X, rho, d, *, gains=True, logdet=False, deterministic=False):
+    """Backward filter over the record chunk by chunk, keeping the information at chunk
+    starts (``ck[k1] = (M, a)`` from ``k1`` on) and, with ``gains``, the first chunk's terms
+    and gains (the forward pass needs them first). ``deterministic``: ``E_k = 0`` (the
+    trajectory without forcing, for ``--check``).
+
+    Returns ``(M0, alpha0, ck, first, sum log det S)``.
+    """
+    from . import smack as _smack
+
+    N, n, nd = problem.N, problem.n, problem.nd
+    ck, first, lds = {}, None, 0.0
+    M = a = None
+    for k0, k1 in _smack._chunks_backward(N):
+        ck[k1] = (M, a)
+        terms = _chunk_terms(problem, Q, X, rho, k0, k1)
+        if deterministic:
+            terms = terms[:3] + (np.zeros_like(terms[3]),)
+        K = kap = None
+        if gains and k0 == 0:
+            m = min(k1, N - 1) - k0
+            K, kap = np.zeros((m, nd, n)), np.zeros((m, nd))
+            first = (k1, terms, K, kap)
+        M, a, l_ = _sweep(problem, terms, d, k0, k1, M, a, K=K, kappa=kap, logdet=logdet)
+        lds += l_
+    return M, a, ck, first, lds
+
+
+def _forward_chunked(problem, Q, X, rho, d, dx0, ck, first):
+    """Forward pass (Eqs. 11-12) over the chunks, each later chunk's gains recomputed from
+    its checkpoint: error states ``dX`` (N, n) and forcing change ``dd`` (N-1, nd)."""
+    from . import smack as _smack
+
     N, n, nd = problem.N, problem.n, problem.nd
     dX = np.empty((N, n))
     dd = np.empty((N - 1, nd))
     dx = np.asarray(dx0, float).copy()
     dX[0] = dx
-    for k in range(N - 1):
-        xi = Phi[k] @ dx - E[k] @ d[k]
-        u = -(K[k] @ xi + kappa[k])
+    k0 = 0
+    while k0 < N - 1:
+        if k0 == 0:
+            k1, terms, K, kap = first
+        else:
+            k1 = min(N, k0 + _smack.CHUNK)
+            terms = _chunk_terms(problem, Q, X, rho, k0, k1)
+            m = min(k1, N - 1) - k0
+            K, kap = np.zeros((m, nd, n)), np.zeros((m, nd))
+            M, a = ck[k1]
+            _sweep(problem, terms, d, k0, k1, M, a, K=K, kappa=kap)
+        Phi, E = terms[2], terms[3]
+        dx = _forward_steps(Phi, E, K, kap, d, k0, dx, dX, dd)
+        k0 = k1
+    return dX, dd
+
+
+def _forward_steps(Phi, E, K, kappa, d, k0, dx, dX, dd):
+    for j in range(len(Phi)):
+        k = k0 + j
+        xi = Phi[j] @ dx - E[j] @ d[k]
+        u = -(K[j] @ xi + kappa[j])
         dd[k] = u - d[k]
-        dx = xi + E[k] @ u
+        dx = xi + E[j] @ u
         dX[k + 1] = dx
+    return dx
+
+
+def forward_pass(problem, dx0, d, K, kappa, Phi, E):
+    """Forward pass (Eqs. 11-12) on whole-record arrays: error states ``dX`` (N, n) and
+    forcing change ``dd`` (N-1, nd)."""
+    N, n, nd = problem.N, problem.n, problem.nd
+    dX = np.empty((N, n))
+    dd = np.empty((N - 1, nd))
+    dx = np.asarray(dx0, float).copy()
+    dX[0] = dx
+    _forward_steps(Phi, E, K, kappa, d, 0, dx, dX, dd)
     return dX, dd
 
 
@@ -571,7 +668,8 @@ class QuaternionSolution(SmackSolution):
     Q : ndarray, shape (N, 4)
         Attitude history.
     covariance : ndarray, shape (N, n, n) or None
-        Smoothed error-state covariances.
+        Smoothed error-state covariances, where the method carries them (EKF-RTS); SMACK's
+        are computed chunk by chunk when the dataset is written (:func:`smoothed_covariance`).
     """
 
     q0: np.ndarray | None = None
@@ -627,15 +725,13 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
             # the same (q0, x0, d) under the new indexing
             J = problem.cost_at(Q, X, x0, d)
             hist.append(J)
-        Phi, E = transitions(problem, rho)
-        Y, yv = _info(problem, Q, X)
-        M0, a0, K, kappa, _ = backward_pass(problem, Y, yv, Phi, E, d)
+        M0, a0, ck, first, _ = _backward_checkpoints(problem, Q, X, rho, d)
         A = problem.P0_inv + M0
         b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
         dx0 = solve_initial_step(A, b)
         if it == 1:
             unresolved = [desc for _, desc in weak_directions(A, problem.names)]
-        _, dd = forward_pass(problem, dx0, d, K, kappa, Phi, E)
+        _, dd = _forward_chunked(problem, Q, X, rho, d, dx0, ck, first)
         lam, accepted = 1.0, False
         while lam >= 2.0 ** -20:
             q0n, x0n = _retract(problem, q0, x0, dx0, lam)
@@ -671,55 +767,89 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
                               wall_time_s=time.perf_counter() - t_start)
 
 
-def _robust_inv(A):
-    from .smack import _robust_inv as inv  # the same guarded inverse as the Euler path
-    return inv(A)
-
-
-def smoothed_covariance(problem: QuaternionProblem, sol: QuaternionSolution) -> np.ndarray:
-    """Error-state covariance of the smoothed solution, ``P_k = (Lambda_k + M_k)^-1`` (N, n, n).
+def smoothed_covariance(problem: QuaternionProblem, sol: QuaternionSolution, consumer=None):
+    """Error-state covariance of the smoothed solution, ``P_k = (Lambda_k + M_k)^-1``.
 
     ``Lambda_k``: forward information filter from ``P0^-1`` and the samples before ``k``
     (prediction through ``x_{k+1} = Phi_k x_k + E_k w``, ``w ~ N(0, Qd_k)``); ``M_k``: backward
     filter (samples from ``k`` on). The rotation block is the covariance of ``dtheta`` (body
     axes, rad^2).
+
+    Memory is O(CHUNK n^2) whatever N when a ``consumer`` is given (as
+    :func:`.smack.smoothed_covariance`): the forward filter keeps its information at chunk
+    starts and is re-run over each chunk, re-linearized, as the backward filter reaches it.
+
+    Parameters
+    ----------
+    consumer : callable(k0, k1, P), optional
+        Called with each block of covariances ``P`` (k1-k0, n, n), last block first.
+
+    Returns
+    -------
+    ndarray, shape (N, n, n), or None when a consumer is given
     """
+    from . import smack as _smack
+
     N, n = problem.N, problem.n
-    _, rho = sol.Q, np.diff(sol.X[:, problem.rot], axis=0)
-    Phi, E = transitions(problem, rho)
-    Y, _ = _info(problem, sol.Q, sol.X)
-    Lam = np.empty((N, n, n))
+    Q, X = sol.Q, sol.X
+    rho = np.diff(X[:, problem.rot], axis=0)
+    chunks = [(k0, min(N, k0 + _smack.CHUNK)) for k0 in range(0, N, _smack.CHUNK)]
+
+    def forward(k0, k1, Lm, terms, Lam=None):
+        """Forward information filter (prior and samples before k) over [k0, k1)."""
+        Y, _, Phi, E = terms
+        for k in range(k0, k1):
+            if Lam is not None:
+                Lam[k - k0] = Lm
+            if k == N - 1:
+                break
+            j = k - k0
+            A = np.linalg.inv(Phi[j])
+            G = A.T @ (Lm + Y[j]) @ A
+            GE = G @ E[j]
+            S = problem._disc[problem._inv[k]][2] + E[j].T @ GE
+            G = G - GE @ np.linalg.solve(S, GE.T)
+            Lm = 0.5 * (G + G.T)
+        return Lm
+
+    starts, last = {}, None
     Lm = problem.P0_inv.copy()
-    for k in range(N):
-        Lam[k] = Lm
-        if k == N - 1:
-            break
-        A = np.linalg.inv(Phi[k])
-        G = A.T @ (Lm + Y[k]) @ A
-        GE = G @ E[k]
-        S = problem._disc[problem._inv[k]][2] + E[k].T @ GE
-        G = G - GE @ np.linalg.solve(S, GE.T)
-        Lm = 0.5 * (G + G.T)
-    P = np.empty((N, n, n))
-    M = Y[-1].copy()
-    for k in range(N - 1, -1, -1):
-        if k < N - 1:
-            ME = M @ E[k]
-            S = problem._disc[problem._inv[k]][2] + E[k].T @ ME
-            Mt = M - ME @ np.linalg.solve(S, ME.T)
-            M = Y[k] + Phi[k].T @ Mt @ Phi[k]
-            M = 0.5 * (M + M.T)
-        Pk = _robust_inv(Lam[k] + M)
-        P[k] = 0.5 * (Pk + Pk.T)
-    return P
+    for k0, k1 in chunks:
+        starts[k0] = Lm
+        if k1 < N:
+            Lm = forward(k0, k1, Lm, _chunk_terms(problem, Q, X, rho, k0, k1))
+        else:
+            last = _chunk_terms(problem, Q, X, rho, k0, k1)    # the backward sweep starts with it
+    out = np.empty((N, n, n)) if consumer is None else None
+    M = None
+    for k0, k1 in reversed(chunks):
+        terms = last if k1 == N else _chunk_terms(problem, Q, X, rho, k0, k1)
+        Y, _, Phi, E = terms
+        Lam = np.empty((k1 - k0, n, n))
+        forward(k0, k1, starts[k0], terms, Lam)
+        for k in range(k1 - 1, k0 - 1, -1):
+            j = k - k0
+            if M is None:
+                M = Y[j].copy()
+            else:
+                ME = M @ E[j]
+                S = problem._disc[problem._inv[k]][2] + E[j].T @ ME
+                Mt = M - ME @ np.linalg.solve(S, ME.T)
+                M = Y[j] + Phi[j].T @ Mt @ Phi[j]
+                M = 0.5 * (M + M.T)
+            Lam[j] += M
+        P = _smack._robust_inv_batch(Lam)
+        if consumer is None:
+            out[k0:k1] = P
+        else:
+            consumer(k0, k1, P)
+    return out
 
 
 def negative_log_likelihood(problem: QuaternionProblem, sol: QuaternionSolution) -> float:
     """Laplace ``-log p(z | Q)`` at a solution, as :func:`.smack.negative_log_likelihood`."""
     rho = np.diff(sol.X[:, problem.rot], axis=0)
-    Phi, E = transitions(problem, rho)
-    Y, yv = _info(problem, sol.Q, sol.X)
-    M0, _, _, _, lds = backward_pass(problem, Y, yv, Phi, E, sol.d, logdet=True)
+    M0, _, _, _, lds = _backward_checkpoints(problem, sol.Q, sol.X, rho, sol.d, gains=False, logdet=True)
     from .smack import _scaled_eig
     lam, _, D = _scaled_eig(problem.P0_inv + M0)
     ld_A = float(np.sum(np.log(np.maximum(lam, 1e-300))) + 2.0 * np.sum(np.log(D)))
@@ -832,12 +962,10 @@ def initial_information(problem: QuaternionProblem, q0, x0, d, *, deterministic=
     """``P0^-1 + M_0``, the initial-state information at the nominal ``(q0, x0, d)`` (n, n);
     with ``deterministic``, also that of the deterministic trajectory (``E_k = 0``)."""
     Q, X, rho = problem.propagate(q0, x0, d)
-    Y, yv = _info(problem, Q, X)
-    Phi, E = transitions(problem, rho)
-    A = problem.P0_inv + backward_pass(problem, Y, yv, Phi, E, d)[0]
+    A = problem.P0_inv + _backward_checkpoints(problem, Q, X, rho, d, gains=False)[0]
     if not deterministic:
         return A
-    return A, problem.P0_inv + backward_pass(problem, Y, yv, Phi, np.zeros_like(E), d)[0]
+    return A, problem.P0_inv + _backward_checkpoints(problem, Q, X, rho, d, gains=False, deterministic=True)[0]
 
 
 # -- front door -----------------------------------------------------------------------------------
@@ -860,7 +988,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     testbed.estimation.api.EstimateResult
         ``dataset`` per the contract (``attitude = "quaternion"``; phi, theta, psi and
         qw..qz with sigmas), ``problem`` a :class:`QuaternionProblem`, ``solution`` a
-        :class:`QuaternionSolution` (with ``covariance``).
+        :class:`QuaternionSolution`.
     """
     from .api import EstimateResult, verdict
     from .quaternion_init import initial_guess
@@ -885,7 +1013,6 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         if cfg.delay:
             sol = refine_delay_shifts(qp, sol, lambda s, x0_: solve(
                 qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol))
-        sol.covariance = smoothed_covariance(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)
     ds.attrs["wall_time_s"] = time.perf_counter() - t0

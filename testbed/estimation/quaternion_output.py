@@ -19,7 +19,10 @@ from .config import config_to_toml
 from .measurement import CHANNELS, channel_value
 from .output import OUTPUT_QUANTITIES, time_coordinate
 from . import output as _euler_output
-from .quaternion import QuaternionKinematics, QuaternionProblem, QuaternionSolution, _quantity_states
+from .quaternion import (EULER_TO_BODY, QuaternionKinematics, QuaternionProblem, QuaternionSolution, _quantity_states,
+                         smoothed_covariance)
+from .smack import CHUNK
+from .state_models import euler_chains
 
 __all__ = ["estimate_dataset", "quat_jacobian"]
 
@@ -41,52 +44,69 @@ def _determined(problem, name, full):
 
 
 def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.Dataset:
-    """Estimate dataset of a quaternion-model solution (module docstring)."""
-    from .quaternion import EULER_TO_BODY
-    from .state_models import euler_chains
+    """Estimate dataset of a quaternion-model solution (module docstring).
 
+    The covariance is consumed chunk by chunk (:func:`~.quaternion.smoothed_covariance`), or
+    taken from ``sol.covariance`` where the method carries its own (EKF-RTS).
+    """
     N, n = problem.N, problem.n
     winds_state = problem.model.has("wind_n")
     full = [EULER_TO_BODY.get(s, s) for ch in euler_chains(winds_state) for s in ch]
-    P = sol.covariance
-    k = QuaternionKinematics(sol.Q, sol.X, problem.names, wind_input=problem.wind_input)
+    names = [q for q in OUTPUT_QUANTITIES if _determined(problem, q, full)]
     idx = {s: i for i, s in enumerate(problem.names)}
+    # quaternion, canonical sign qw >= 0
+    Qc = sol.Q * np.where(sol.Q[:, :1] < 0, -1.0, 1.0)
+    sig = {q: np.full(N, np.nan) for q in names}
+    qsig = np.empty((N, 4))
+    att_sig = np.empty(N)
+    P0 = {}
+
+    def consume(k0, k1, P):
+        """The sigmas of samples [k0, k1) from their covariances (the record's P is never held)."""
+        sl = slice(k0, k1)
+        wi = None if problem.wind_input is None else problem.wind_input[sl]
+        kin = QuaternionKinematics(sol.Q[sl], sol.X[sl], problem.names, wind_input=wi)
+        for q in names:
+            qv = channel_value(q, kin, problem.geometry)
+            if qv.jac:
+                J = np.zeros((k1 - k0, n))
+                for s, dd in qv.jac.items():
+                    J[:, idx[s]] = dd
+                with np.errstate(invalid="ignore"):
+                    sig[q][sl] = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", J, P, J), 0.0))
+        Prot = P[:, problem.rot[:, None], problem.rot[None, :]]
+        Jq = quat_jacobian(Qc[sl])
+        qsig[sl] = np.sqrt(np.maximum(np.einsum("kij,kjl,kil->ki", Jq, Prot, Jq), 0.0))
+        att_sig[sl] = np.sqrt(np.linalg.eigvalsh(Prot)[:, -1])
+        if k0 == 0:
+            P0["P"] = P[0].copy()
+
+    if sol.covariance is not None:          # a method that carries its own (EKF-RTS)
+        for k0 in range(0, N, CHUNK):
+            consume(k0, min(N, k0 + CHUNK), sol.covariance[k0:k0 + CHUNK])
+    else:
+        smoothed_covariance(problem, sol, consumer=consume)
+    k = QuaternionKinematics(sol.Q, sol.X, problem.names, wind_input=problem.wind_input)
     long = getattr(_euler_output, "_LONG", {})
     data = {}
-    for q in OUTPUT_QUANTITIES:
-        if not _determined(problem, q, full):
-            continue
-        qv = channel_value(q, k, problem.geometry)
-        sig = np.full(N, np.nan)
-        if qv.jac:
-            J = np.zeros((N, n))
-            for s, dd in qv.jac.items():
-                J[:, idx[s]] = dd
-            with np.errstate(invalid="ignore"):
-                sig = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", J, P, J), 0.0))
-        v = qv.val
+    for q in names:
+        v = channel_value(q, k, problem.geometry).val
         if q in ("psi", "bearing", "wind_from", "phi"):
             v = frames.wrap_angle(v)
         unit = _SI[CHANNELS[q]]
         known = q.startswith("wind") and not winds_state
         data[q] = (("time",), v, {"units": unit, "long_name": ("estimated " if not known else "known input: ")
                                   + long.get(q, q)})
-        data[f"{q}_sigma"] = (("time",), sig, {"units": unit, "long_name": f"1-sigma of {q}" + (
+        data[f"{q}_sigma"] = (("time",), sig[q], {"units": unit, "long_name": f"1-sigma of {q}" + (
             " (known input, not estimated)" if known else " from the smoothed covariance")})
-    # quaternion, canonical sign qw >= 0
-    sgn = np.where(sol.Q[:, :1] < 0, -1.0, 1.0)
-    Qc = sol.Q * sgn
-    Jq = quat_jacobian(Qc)
-    Prot = P[:, problem.rot[:, None], problem.rot[None, :]]
-    qsig = np.sqrt(np.maximum(np.einsum("kij,kjl,kil->ki", Jq, Prot, Jq), 0.0))
     for i, nm in enumerate(("qw", "qx", "qy", "qz")):
         data[nm] = (("time",), Qc[:, i], {"units": "1", "long_name": f"estimated attitude quaternion "
                                           f"NED to body, {'scalar part' if i == 0 else nm[1]}"})
         data[f"{nm}_sigma"] = (("time",), qsig[:, i], {"units": "1", "long_name": f"1-sigma of {nm}"})
-    data["attitude_error_sigma"] = (("time",), np.sqrt(np.linalg.eigvalsh(Prot)[:, -1]),
+    data["attitude_error_sigma"] = (("time",), att_sig,
                                     {"units": "rad", "long_name": "1-sigma of the attitude error about "
                                      "its worst axis (body rotation vector)"})
-    data.update(_euler_output._constants(problem, sol.X, P[0]))      # the same constants block
+    data.update(_euler_output._constants(problem, sol.X, P0["P"]))      # the same constants block
     data.update(_euler_output.residual_variables(problem, problem.predict(sol.Q, sol.X)[0]))
     data["cost"] = _euler_output.cost_variable(sol)
     coords = {"time": time_coordinate(problem),
