@@ -270,18 +270,36 @@ def test_sweep_bad_scheduler_writes_nothing(truth_file, tmp_path, capsys):
 
 
 def test_unreachable_scheduler_names_the_address(monkeypatch):
-    """What a scheduler that does not answer gives (the real one waits the 30 s timeout)."""
+    """What a port that accepts the connection but never answers as a scheduler gives (the
+    real client waits its 30 s timeout)."""
     import distributed
 
-    from testbed.study.engine import open_client
+    from testbed.study import engine
 
     def unreachable(address, timeout=None):
         raise OSError(f"Timed out trying to connect to {address} after 30 s")
 
+    monkeypatch.setattr(engine, "_probe_scheduler", lambda address: None)    # something listens
     monkeypatch.setattr(distributed, "Client", unreachable)
     with pytest.raises(ConfigError) as e:
-        open_client("tcp://127.0.0.1:1")
+        engine.open_client("tcp://127.0.0.1:1")
     assert e.value.key == "--scheduler" and "tcp://127.0.0.1:1" in e.value.problem
+
+
+@pytest.mark.parametrize("form", ["tcp://127.0.0.1:{port}", "127.0.0.1:{port}"])
+def test_scheduler_address_where_nothing_listens_is_refused_before_dask_retries(form):
+    """A refused connection is an error at once (dask's client would retry it for 30 s)."""
+    import socket
+
+    from testbed.study.engine import open_client
+
+    with socket.socket() as s:           # a port that was free a moment ago: nothing listens
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = form.format(port=port)
+    with pytest.raises(ConfigError) as e:
+        open_client(address)
+    assert e.value.key == "--scheduler" and address in e.value.problem and "refused" in e.value.problem.lower()
 
 
 @pytest.mark.parametrize("option", ["-o", "--cache-dir"])

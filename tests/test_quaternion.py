@@ -588,3 +588,24 @@ def test_ekf_rts_on_the_quaternion_model_through_the_vertical():
     assert ek.dataset.attrs["method"] == "ekf-rts" and ek.solution.covariance.shape[0] == len(ek.dataset.time)
     with pytest.raises(EstimationConfigError, match="ekf-rts"):
         estimate_quaternion(meas, config(fit).with_(method="iekf-rts"))
+
+
+def test_iteration_that_runs_out_on_a_heading_seen_by_the_wind_only_says_why():
+    """Example-2 channels on a steady wind (the F-16 loop's case): nothing determines the
+    heading, J' is nearly flat along it and the iteration runs out. The message names that
+    cause; a record that fits the heading does not get it."""
+    ex2 = ("ax", "ay", "az", "p", "q", "r", "tas", "alpha", "beta")
+    meas, _ = loop_measurements(ex2, rate=2.0, duration=20.0)
+    rng = np.random.default_rng(3)
+    for c in ex2:
+        meas[c] = meas[c] + rng.normal(0.0, meas[c].attrs["sigma"], meas.sizes["time"])
+        meas[c].attrs.update(units=UNITS[c], sigma=SIGMA[c])
+    cfg = config(ex2).with_(known_inputs=("wind_n", "wind_e", "wind_d"), max_iterations=2, attitude="quaternion")
+    res = estimate(meas, cfg)
+    assert not res.success and res.iterations == 2
+    assert "only the wind's variation along the flight determines the heading" in res.message
+    assert res.dataset.attrs["message"].startswith(res.message.split("; note:")[0])
+    meas_psi, _ = loop_measurements(ex2 + ("psi",), rate=2.0, duration=20.0)
+    res = estimate(meas_psi, config(ex2 + ("psi",)).with_(known_inputs=("wind_n", "wind_e", "wind_d"),
+                                                          max_iterations=1, attitude="quaternion"))
+    assert not res.success and res.iterations == 1 and "wind's variation" not in res.message

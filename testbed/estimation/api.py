@@ -254,6 +254,14 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     ``reduced_chi2`` (and ``converged = 0`` with the message when the fit does not describe
     the data or leaves states undetermined)."""
     success, message = bool(sol.converged), sol.message
+    if (not success and getattr(problem, "heading_seen_by_wind_only", False)
+            and sol.iterations >= problem.config.max_iterations):
+        # the usual cause of an iteration that runs out on such a record (example 2 on a steady wind)
+        message = (f"{message} -- likely cause: only the wind's variation along the flight determines the "
+                   "heading here (no heading, position or radar channel is fitted), so J' is nearly flat "
+                   "along it and is not determined at all on a steady wind; fit psi or a position or radar "
+                   "channel (see --check)")
+        ds.attrs["message"] = message
     chi2, misfit = goodness_of_fit(problem, float(sol.cost_history[-1]), attitude=attitude)
     ds.attrs["reduced_chi2"] = chi2
     undetermined = None

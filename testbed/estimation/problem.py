@@ -216,6 +216,14 @@ class RecordProblem:
     #: Earth taken because the file does not say where it is); set by :func:`build_problem`.
     notes: list = field(default_factory=list)
 
+    def __post_init__(self):
+        """What both attitude models derive from the data: intervals, sample mask, angle
+        channels, the delayed channels' re-indexing state."""
+        self.dts = np.diff(self.t)
+        self.mask = np.isfinite(self.z)
+        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
+        self._init_delays()
+
     @property
     def N(self) -> int:
         return len(self.t)
@@ -248,6 +256,15 @@ class RecordProblem:
         dts = np.diff(self.t)
         self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
                             else None)
+
+    @property
+    def heading_seen_by_wind_only(self) -> bool:
+        """Whether only the wind's variation along the flight determines the heading: the
+        horizontal velocity is a state, and neither a position state nor a heading channel
+        pins it (the inertial velocity is then seen only as the air data rotated by the
+        attitude, plus the wind; docs/estimation.md, "Example 2: what determines the heading")."""
+        names = set(self.names)
+        return {"north_dot", "east_dot"} <= names and "north" not in names and "psi" not in self.channels
 
     @property
     def delayed(self) -> list:
@@ -442,14 +459,9 @@ class Problem(RecordProblem):
     docstring for the cost, :class:`RecordProblem` for the data."""
 
     def __post_init__(self):
-        self.dts = np.diff(self.t)
-        self.mask = np.isfinite(self.z)
-        self._par = {}
-        for c in self.channels:
-            self._par[c] = tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
-                                 for kind in ("bias", "scale_factor", "delay"))
-        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
-        self._init_delays()
+        super().__post_init__()
+        self._par = {c: tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
+                              for kind in ("bias", "scale_factor", "delay")) for c in self.channels}
 
     # -- model ----------------------------------------------------------------------------
     def kinematics(self, X, sl=slice(None), partials=True):
@@ -554,12 +566,9 @@ class Problem(RecordProblem):
     # -- curvilinear update --------------------------------------------------------------
     @property
     def has_heading_retraction(self) -> bool:
-        """Whether :meth:`retract` acts: heading and horizontal velocity are states, and no
-        position or heading channel pins them (the inertial velocity is then seen only as
-        the air data rotated by the attitude, plus the wind)."""
-        names = set(self.names)
-        return ({"psi", "north_dot", "east_dot", "north_ddot", "east_ddot"} <= names and "north" not in names
-                and "psi" not in self.channels)
+        """Whether :meth:`retract` acts: the Euler model's heading and horizontal
+        acceleration are states and :attr:`heading_seen_by_wind_only`."""
+        return self.heading_seen_by_wind_only and {"psi", "north_ddot", "east_ddot"} <= set(self.names)
 
     def retract(self, X, Xc) -> np.ndarray:
         """A candidate state history ``Xc`` near the nominal ``X``, bent along the heading.

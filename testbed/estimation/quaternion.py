@@ -66,7 +66,7 @@ import xarray as xr
 from testbed import frames
 
 from .config import EstimationConfig, EstimationConfigError
-from .measurement import ANGLE_CHANNELS, EulerKinematics, Geometry, Quantity, _skew, channel_value
+from .measurement import EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem, wind_rate_term
 from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, refine_delay_shifts, solve_initial_step,
                     weak_directions)
@@ -234,16 +234,13 @@ class QuaternionProblem(RecordProblem):
     """
 
     def __post_init__(self):
-        self.dts = np.diff(self.t)
-        self.mask = np.isfinite(self.z)
+        super().__post_init__()
         self.rot = np.array([self.model.index(s) for s in ROT])
         self._index = {s: i for i, s in enumerate(self.names)}
         self._par = {c: tuple(self.model.index(f"{c}_{kind}") if self.model.has(f"{c}_{kind}") else None
                               for kind in ("bias", "scale_factor")) for c in self.channels}
         self._eul = [self.channels.index(a) for a in ("phi", "theta", "psi")] \
             if all(a in self.channels for a in ("phi", "theta", "psi")) else None
-        self._angle = np.array([c in ANGLE_CHANNELS for c in self.channels])
-        self._init_delays()
         # A scale factor multiplies the continuous angle (the contract's measured = (1 + s)
         # true + b, with true continuous in time, as the sensor models apply it); the model's
         # angles from the quaternion are wrapped. For a scaled angle channel the measurement

@@ -12,7 +12,6 @@ import argparse
 import contextlib
 import signal
 import sys
-import threading
 from pathlib import Path
 
 __all__ = ["add_parser", "run", "main", "Terminated"]
@@ -27,18 +26,13 @@ def _sigterm_as_interrupt():
     """SIGTERM (SLURM's and Kubernetes' way to stop a job) raises :class:`Terminated` in the
     main thread, like Ctrl-C's KeyboardInterrupt: the finished chunks stay, a partial
     result is written. Chunk writes hold it until they are done (``store.interrupts_held``)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+    from .store import signal_handlers
 
     def on_term(signum, frame):
         raise Terminated()
 
-    old = signal.signal(signal.SIGTERM, on_term)
-    try:
+    with signal_handlers({signal.SIGTERM: on_term}):
         yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -219,6 +219,26 @@ LOCAL_CLUSTER_CONFIG = {
 CLOSE_TIMEOUT_S = 10
 
 
+def _probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast where nothing listens at a ``tcp://HOST:PORT`` address: dask's client would
+    retry a refused connection for its whole 30 s timeout. Raises OSError (connection
+    refused, unknown host, no answer within ``timeout_s``); other protocols are left to dask."""
+    import socket
+    from urllib.parse import urlsplit
+
+    if "://" in address and not address.startswith("tcp://"):
+        return
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:           # a port that is not a number: dask's own message
+        return
+    if not host or port is None:
+        return
+    with socket.create_connection((host, port), timeout=timeout_s):
+        pass
+
+
 def open_client(scheduler=None, n_workers=None):
     """(client, cluster or None): a client of the scheduler at ``scheduler``, else of a new
     embedded local cluster of ``n_workers`` single-threaded worker processes (default: one
@@ -227,6 +247,7 @@ def open_client(scheduler=None, n_workers=None):
 
     if scheduler:
         try:
+            _probe_scheduler(scheduler)
             return Client(scheduler, timeout="30s"), None
         except (ValueError, OSError) as exc:  # not an address; nobody answered (after the 30 s)
             raise ConfigError("<command line>", "--scheduler",

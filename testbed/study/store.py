@@ -75,6 +75,22 @@ def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Datas
 
 
 @contextlib.contextmanager
+def signal_handlers(handlers: dict):
+    """Install ``{signal: handler}`` for the block and restore the handlers in place before.
+    Main thread only (the only one Python delivers signals to); elsewhere the block just
+    runs. Yields the handlers that were in place (None off the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield None
+        return
+    old = {s: signal.signal(s, h) for s, h in handlers.items()}
+    try:
+        yield old
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
 def interrupts_held():
     """Hold a Ctrl-C (SIGINT) or a SIGTERM that arrives in the block until the block is done.
 
@@ -83,19 +99,15 @@ def interrupts_held():
     interrupted mid-chunk hung after Ctrl-C). Deferred to the end of the write, the
     interrupt arrives between chunks, where the engine handles it. SIGTERM (how SLURM and
     Kubernetes stop a job) is held the same way: ``testbed sweep`` handles it like a Ctrl-C.
-    Main thread only (the only one Python delivers signals to); elsewhere the block just runs.
+    Main thread only (:func:`signal_handlers`); elsewhere the block just runs.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
     got = []
-    held = (signal.SIGINT, signal.SIGTERM)
-    old = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in held}
+    old = None
     try:
-        yield
+        with signal_handlers({s: lambda signum, frame: got.append(signum)
+                              for s in (signal.SIGINT, signal.SIGTERM)}) as old:
+            yield
     finally:
-        for s in held:
-            signal.signal(s, old[s])
         for s in dict.fromkeys(got):  # deliver it now, the way the handler in place would have
             if callable(old[s]):
                 old[s](s, None)
