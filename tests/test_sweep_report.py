@@ -31,6 +31,7 @@ from testbed import cli
 from testbed.errors import FlightDataError
 from testbed.estimation import api
 from testbed.io import write_flight_data
+from testbed.report import build_report
 from testbed.report import figures as F
 from testbed.report.document import TEXT_WIDTH_IN, render_html
 from testbed.study import store
@@ -91,7 +92,9 @@ def two_method_sweep(tmp_path_factory):
     root = tmp_path_factory.mktemp("handvalued")
     ds = _synthetic_result(root)
     store.write_result(ds, root)
-    build_sweep_report(root / "result.nc")  # the result file itself names the sweep as well
+    # the result file itself names the sweep as well; testbed.report.build_report takes it too
+    html, pdf = build_report(root / "result.nc")
+    assert html == root / "report.html" and pdf.is_file()
     return root
 
 

@@ -76,8 +76,8 @@ __all__ = [
     "ROT", "RATES", "RATE_DOTS", "EULER_TO_BODY",
     "QuaternionKinematics", "QuaternionProblem", "QuaternionSolution",
     "build_quaternion_problem", "right_jacobian", "left_jacobian_inverse",
-    "transitions", "backward_pass", "forward_pass", "solve", "smoothed_covariance",
-    "negative_log_likelihood", "estimate_quaternion", "LOOP_FORCING", "EULER_FLOOR", "attitude_error", "euler_errors",
+    "transitions", "error_transition", "forcing_transition", "backward_pass", "forward_pass", "solve",
+    "smoothed_covariance", "negative_log_likelihood", "estimate_quaternion", "LOOP_FORCING", "EULER_FLOOR", "attitude_error", "euler_errors",
 ]
 
 #: Error-state names of the rotation (body axes) and of the body rate chains.
@@ -355,8 +355,8 @@ class QuaternionProblem(RecordProblem):
         qv : Quantity
             Value (Nb,) and partials with respect to the error state at ``t_i + delta``.
         T : ndarray, shape (Nb, n, n) or None
-            Error transition from sample ``i`` to ``t_i + delta`` (as :func:`transitions`:
-            ``dtheta' = R(rho)' dtheta + J_r(rho) [Phi(delta) dx]_rot``).
+            Error transition from sample ``i`` to ``t_i + delta`` (:func:`error_transition`
+            of ``Phi(delta)``; the samples of one chunk, see :func:`_chunk_terms`).
         dtau : ndarray, shape (Nb,) or None
             ``dy / dtau = -dy / d delta``: the value's rate along the extrapolation, plus the
             known wind's rate.
@@ -377,11 +377,7 @@ class QuaternionProblem(RecordProblem):
         qv = channel_value(c, kd, self.geometry)
         if not jacobian:
             return qv, None, None
-        n = self.n
-        Jr = right_jacobian(rho)
-        T = np.broadcast_to(Pm, (len(X), n, n)).copy()
-        T[:, rot, :] = np.einsum("nij,jk->nik", Jr, Pm[rot, :])
-        T[:, rot[:, None], rot[None, :]] = frames.dcm_from_quat(_qexp(rho))      # R(rho)'
+        T, Jr = error_transition(Pm, rho, rot)
         rate = Xd @ self.model.F.T                         # d/d delta of the extrapolated states
         rate[:, rot] = np.einsum("nij,nj->ni", Jr, rate[:, rot])  # body rotation rate at t + delta
         ddelta = np.zeros(len(X))
@@ -481,24 +477,38 @@ class QuaternionProblem(RecordProblem):
         return 0.5 * float(np.sum(r * r) + pw @ pw + np.sum(fw * fw))
 
 
-def transitions(problem: QuaternionProblem, rho, k0: int = 0):
-    """Time-varying ``Phi_k`` (m, n, n) and ``E_k`` (m, n, nd) of the error state over the
-    intervals ``k0 ... k0 + m - 1`` (``rho`` their rotation increments, shape (m, 3)).
+def error_transition(Phi_lin, rho, rot):
+    """Error-state transition over rotation increments ``rho`` (B, 3): ``Phi_lin`` (the
+    linear model's transition, (n, n) or (B, n, n)) with the rotation rows
+    ``dtheta' = R(rho)' dtheta + J_r(rho) [Phi_lin dx]_rot``.
 
-    ``dtheta_{k+1} = R(rho_k)' dtheta_k + J_r(rho_k) (Phi_rho dx_lin,k + dd_rho,k)``; every
-    other row is the linear model's.
+    Returns ``(Phi, Jr)``: (B, n, n) and the right Jacobians (B, 3, 3). One definition for the
+    smoother's intervals, the EKF's and a delayed channel's extrapolation.
     """
-    n, nd, rot = problem.n, problem.nd, problem.rot
-    R_T = frames.dcm_from_quat(_qexp(rho))          # R(rho)' (dcm = transpose of the rotation)
     Jr = right_jacobian(rho)
-    inv = problem._inv[k0:k0 + len(rho)]
-    Phi = np.stack([dc[0] for dc in problem._disc])[inv]
-    Phi[:, rot, :] = np.einsum("kij,kjl->kil", Jr, Phi[:, rot, :])
-    Phi[:, rot[:, None], rot[None, :]] = R_T
-    E = np.zeros((len(rho), n, nd))
+    Phi = np.array(np.broadcast_to(Phi_lin, (len(rho),) + np.shape(Phi_lin)[-2:]))
+    Phi[:, rot, :] = Jr @ Phi[:, rot, :]
+    Phi[:, rot[:, None], rot[None, :]] = frames.dcm_from_quat(_qexp(rho))   # R(rho)' (dcm = transpose)
+    return Phi, Jr
+
+
+def forcing_transition(Jr, n, nd, rot):
+    """``E_k`` (B, n, nd): the forcing enters the chain heads, the rotation's through ``J_r``."""
+    E = np.zeros((len(Jr), n, nd))
     E[:, np.arange(nd), np.arange(nd)] = 1.0
     E[:, rot[:, None], rot[None, :]] = Jr
-    return Phi, E
+    return E
+
+
+def transitions(problem: QuaternionProblem, rho, k0: int = 0):
+    """Time-varying ``Phi_k`` (m, n, n) and ``E_k`` (m, n, nd) of the error state over the
+    intervals ``k0 ... k0 + m - 1`` (``rho`` their rotation increments, shape (m, 3)):
+    :func:`error_transition` and :func:`forcing_transition`; every other row is the linear
+    model's.
+    """
+    inv = problem._inv[k0:k0 + len(rho)]
+    Phi, Jr = error_transition(np.stack([dc[0] for dc in problem._disc])[inv], rho, problem.rot)
+    return Phi, forcing_transition(Jr, problem.n, problem.nd, problem.rot)
 
 
 # -- SMACK with time-varying Phi_k, E_k -------------------------------------------------------------

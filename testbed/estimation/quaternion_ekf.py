@@ -33,7 +33,7 @@ from testbed import frames
 
 from .ekf_rts import PRIOR_SCALE, _spd_solve, _state_scales, diffuse_prior
 from .measurement import _skew
-from .quaternion import QuaternionSolution, _qexp, _qmul, right_jacobian
+from .quaternion import QuaternionSolution, _qexp, _qmul, error_transition, forcing_transition
 
 __all__ = ["solve_single_pass"]
 
@@ -43,17 +43,9 @@ ROTATION_SCALE = 0.1
 
 def _interval(problem, k, rho):
     """``Phi_k`` (n, n), ``E_k`` (n, nd) and ``Qd_k`` of interval ``k`` with increment ``rho`` (3,)."""
-    n, nd, rot = problem.n, problem.nd, problem.rot
     Phi_lin, Qd = problem._disc[problem._inv[k]][0], problem._disc[problem._inv[k]][1]
-    R_T = frames.dcm_from_quat(_qexp(rho[None, :]))[0]
-    Jr = right_jacobian(rho[None, :])[0]
-    Phi = Phi_lin.copy()
-    Phi[rot, :] = Jr @ Phi_lin[rot, :]
-    Phi[np.ix_(rot, rot)] = R_T
-    E = np.zeros((n, nd))
-    E[np.arange(nd), np.arange(nd)] = 1.0
-    E[np.ix_(rot, rot)] = Jr
-    return Phi_lin, Phi, E, Qd
+    Phi, Jr = error_transition(Phi_lin, rho[None, :], problem.rot)
+    return Phi_lin, Phi[0], forcing_transition(Jr, problem.n, problem.nd, problem.rot)[0], Qd
 
 
 def _log_error(q_ref, q):

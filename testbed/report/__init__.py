@@ -1,7 +1,8 @@
 """Reports built from files: ``testbed report RUN_DIR`` (and ``testbed run``'s last stage).
 
-* :func:`build_report` -- ``RUN_DIR/report.html`` (self-contained) and ``RUN_DIR/report.pdf``
-  (A4) from the run's files alone (:mod:`testbed.report.run_report`).
+* :func:`build_report` -- ``DIR/report.html`` (self-contained) and ``DIR/report.pdf`` (A4)
+  from the files alone, of a run directory (:mod:`testbed.report.run_report`) or a sweep
+  directory (:mod:`testbed.study.report`).
 * :mod:`testbed.report.document` -- the document model and its HTML / PDF renderers.
 * :mod:`testbed.report.figures` -- the figures (matplotlib, Agg), A4 text width.
 
@@ -12,9 +13,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from testbed.report.run_report import build_report, load_run, run_document
+from testbed.report.run_report import build_run_report, load_run, run_document
 
-__all__ = ["build_report", "load_run", "run_document", "add_parser", "run", "main"]
+__all__ = ["build_report", "build_run_report", "load_run", "run_document", "add_parser", "run", "main"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -31,15 +32,26 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def run(args) -> int:
-    """Run the ``report`` verb: 0 when both files were written."""
+def build_report(path) -> tuple[Path, Path]:
+    """``report.html`` and ``report.pdf`` of a run directory (made by ``testbed run``) or of a
+    sweep directory or its ``result.nc`` (made by ``testbed sweep``), from the files alone.
+
+    Returns
+    -------
+    (html_path, pdf_path)
+
+    Raises
+    ------
+    FlightDataError
+        A file is missing or unreadable, or a sweep directory has no combined result.
+    """
     from testbed.errors import FlightDataError
     from testbed.study.report import build_sweep_report, is_sweep
 
-    d = args.run_dir
+    d = Path(path)
     if is_sweep(d):
-        html_path, pdf_path = build_sweep_report(d)
-    elif d.is_dir() and not (d / "truth.nc").exists() and ((d / "study.toml").is_file() or (d / "chunks").is_dir()):
+        return build_sweep_report(d)
+    if d.is_dir() and not (d / "truth.nc").exists() and ((d / "study.toml").is_file() or (d / "chunks").is_dir()):
         # a sweep directory (study.toml, chunks/) whose result was never combined: a sweep
         # killed outright (SIGKILL, a lost node) before it wrote result.nc
         n = len(list((d / "chunks").glob("*.nc"))) if (d / "chunks").is_dir() else 0
@@ -47,8 +59,12 @@ def run(args) -> int:
                               f"{'s' if n != 1 else ''} in {d / 'chunks'}) whose result was never written -- the "
                               "sweep was stopped before it could combine them; run the same `testbed sweep` "
                               "command again: it resumes from the chunks and writes result.nc")
-    else:
-        html_path, pdf_path = build_report(args.run_dir)
+    return build_run_report(d)
+
+
+def run(args) -> int:
+    """Run the ``report`` verb: 0 when both files were written."""
+    html_path, pdf_path = build_report(args.run_dir)
     print(f"wrote {html_path} and {pdf_path}")
     return 0
 

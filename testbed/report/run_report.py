@@ -24,7 +24,7 @@ from . import figures as F
 from .document import (Banner, Document, FigureBlock, Heading, Paragraph, Preformatted, Section, Table,
                        render_html, render_pdf)
 
-__all__ = ["EstimateEntry", "RunFiles", "load_run", "run_document", "build_report", "differs",
+__all__ = ["EstimateEntry", "RunFiles", "load_run", "run_document", "build_run_report", "differs",
            "FAILED_STATUSES"]
 
 MANIFEST = "run.json"
@@ -93,15 +93,19 @@ def load_run(run_dir) -> RunFiles:
                               "(made by `testbed run`)")
     truth = read_flight_data(truth_path, kind="truth")
     measurements = {}
-    for p in sorted((run_dir / "measurements").glob("example*.nc")):
-        m = re.fullmatch(r"example(\d+)\.nc", p.name)
-        if not m:
-            continue
-        # with a manifest, only the sets this run wrote (an earlier run's files are ignored)
-        if manifest and "measurements" in manifest and m.group(1) not in manifest["measurements"]:
-            continue
-        if not manifest.get("examples") or int(m.group(1)) in manifest["examples"]:
-            measurements[int(m.group(1))] = read_flight_data(p, kind="measurements")
+    if manifest and "measurements" in manifest:
+        # the files this run wrote, as its manifest names them (an earlier run's are ignored); a
+        # listed file that is gone is left out, and the report's first page says so
+        for key, e in manifest["measurements"].items():
+            p = run_dir / e["file"]
+            if p.is_file() and (not manifest.get("examples") or int(key) in manifest["examples"]):
+                measurements[int(key)] = read_flight_data(p, kind="measurements")
+    else:
+        # a directory put together by hand: the files by their names
+        for p in sorted((run_dir / "measurements").glob("example*.nc")):
+            m = re.fullmatch(r"example(\d+)\.nc", p.name)
+            if m:
+                measurements[int(m.group(1))] = read_flight_data(p, kind="measurements")
     estimates = {}
     if manifest and "estimates" in manifest:
         for e in manifest["estimates"].values():
@@ -547,8 +551,9 @@ def _write_text_atomic(text: str, path: Path) -> Path:
     return path
 
 
-def build_report(run_dir) -> tuple[Path, Path]:
-    """Build ``RUN_DIR/report.html`` and ``RUN_DIR/report.pdf`` from the run's files alone.
+def build_run_report(run_dir) -> tuple[Path, Path]:
+    """Build ``RUN_DIR/report.html`` and ``RUN_DIR/report.pdf`` from the run's files alone
+    (:func:`testbed.report.build_report` takes a run or a sweep directory).
 
     Returns
     -------
