@@ -259,3 +259,27 @@ def test_the_local_misfit_windows_fit_each_channels_rate():
     assert set(found) == {"ax", "range"}
     assert found["range"][1] - found["range"][0] == pytest.approx(100.0) and 400 <= found["range"][0] <= 700
     assert found["ax"][1] == pytest.approx(t[-1])
+
+
+def test_heading_cause_only_where_the_iteration_ran_out_and_nothing_pins_the_heading():
+    """The verdict's "only the wind's variation determines the heading" cause: on an
+    example-2 record whose iteration ran out, not on a stop for another reason (here the
+    delay search's message), and a record that fits vn, ve is not such a record."""
+    import dataclasses
+
+    from testbed.estimation import build_problem, example_config, smack
+
+    truth = kinematic_truth()
+    meas = sense(truth, load_suite("example2"), seed=2)
+    res = estimate(meas, example_config(2).with_(max_iterations=2))
+    assert res.message.startswith(smack.RAN_OUT) and "only the wind's variation" in res.message
+    other = dataclasses.replace(res.solution, message="not converged: the delay of tas (2.5 s) does not settle")
+    ok, msg = api.verdict(res.problem, other, res.dataset.copy(), "euler")
+    assert not ok and "wind's variation" not in msg
+    assert res.problem.heading_seen_by_wind_only
+    vel = sense(truth, load_suite("example2"), seed=2)
+    for c in ("vn", "ve"):
+        vel[c] = truth[c].interp(time=vel.time)
+        vel[c].attrs.update(units="m s-1", sigma=0.5)
+    pb = build_problem(vel, example_config(2).with_(fit=example_config(2).fit + ("vn", "ve")))
+    assert not pb.heading_seen_by_wind_only

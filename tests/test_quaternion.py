@@ -202,29 +202,45 @@ def test_smack_step_equals_dense_gauss_newton_step(small_problem):
     np.testing.assert_allclose(ref, z, atol=1e-6 * np.abs(z).max())
 
 
-def test_chunked_passes_equal_the_single_block(small_problem, monkeypatch):
+@pytest.fixture(scope="module")
+def irregular_problem():
+    """Irregular steps (1 and 1.5 s), a gap in the air data, a broken attitude triple."""
+    chans = EX4 + ("tas", "alpha", "beta")
+    meas, _ = loop_measurements(chans, rate=2.0, duration=20.0)
+    meas = meas.isel(time=np.r_[0:20, 21:41:3])
+    meas["tas"][5:8] = np.nan
+    meas["psi"][3] = np.nan
+    qp = build_quaternion_problem(meas, config(chans))
+    q0, x0, d, _ = initial_guess(qp)
+    return qp, q0, x0, d
+
+
+@pytest.mark.parametrize("case", ["small_problem", "irregular_problem"])
+def test_chunked_passes_equal_the_single_block(case, request, monkeypatch):
     """The solver, the smoothed covariance, the likelihood and the initial information
     processed in chunks (memory O(CHUNK n^2), re-linearizing a chunk when a pass reaches it)
     give what one block gives: the same arithmetic, regrouped."""
     from testbed.estimation import quaternion as qmod, smack
 
-    qp, q0, x0, d = small_problem                  # 41 samples
+    qp, q0, x0, d = request.getfixturevalue(case)  # 41 / 27 samples
     one = qmod.solve(qp, q0, x0, d)
     P1 = qmod.smoothed_covariance(qp, one)
     nll1 = qmod.negative_log_likelihood(qp, one)
     A1, Ad1 = qmod.initial_information(qp, q0, x0, d, deterministic=True)
-    monkeypatch.setattr(smack, "CHUNK", 6)         # 7 chunks, a short first one
+    monkeypatch.setattr(smack, "CHUNK", 6)         # the solver's first chunk and the covariance's last are short
     many = qmod.solve(qp, q0, x0, d)
     chunks = []
     Pm = np.empty_like(P1)
     qmod.smoothed_covariance(qp, one, consumer=lambda k0, k1, P: (chunks.append(k1 - k0), Pm.__setitem__(
         slice(k0, k1), P)))
-    assert len(chunks) == 7 and max(chunks) == 6
+    assert len(chunks) == -(-qp.N // 6) and max(chunks) == 6 and sum(chunks) == qp.N
     assert one.iterations == many.iterations
     np.testing.assert_allclose(many.cost_history, one.cost_history, rtol=1e-10)
     np.testing.assert_allclose(many.Q, one.Q, rtol=0, atol=1e-10)
     sd1, sdm = np.sqrt(np.einsum("kii->ki", P1)), np.sqrt(np.einsum("kii->ki", Pm))
     np.testing.assert_allclose(sdm, sd1, rtol=1e-8)
+    np.testing.assert_allclose(Pm / (sd1[:, :, None] * sd1[:, None, :]), P1 / (sd1[:, :, None] * sd1[:, None, :]),
+                               rtol=0, atol=1e-9)
     assert qmod.negative_log_likelihood(qp, one) == pytest.approx(nll1, rel=1e-12)
     A, Ad = qmod.initial_information(qp, q0, x0, d, deterministic=True)
     np.testing.assert_allclose(A, A1, rtol=1e-10, atol=1e-10 * np.abs(A1).max())

@@ -141,6 +141,28 @@ def test_report_without_manifest_uses_the_files(run_dir, tmp_path):
     assert set(stats) >= {(n, "smack") for n in range(1, 6)}
 
 
+def test_measurement_files_follow_the_manifest(run_dir, tmp_path):
+    """With a manifest, the measurement files it lists (and only its examples'); a manifest
+    without that list still limits the files by name to its examples; a list in another
+    shape is refused, naming the manifest and the key."""
+    import json
+
+    from testbed.errors import FlightDataError
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    man = json.loads((copy / "run.json").read_text())
+    assert sorted(load_run(copy).measurements) == sorted(int(k) for k in man["measurements"])
+    del man["measurements"]
+    man["examples"] = [2]
+    (copy / "run.json").write_text(json.dumps(man))
+    assert sorted(load_run(copy).measurements) == [2]       # example1.nc ... are there as well
+    man["measurements"] = [{"file": "measurements/example2.nc"}]
+    (copy / "run.json").write_text(json.dumps(man))
+    with pytest.raises(FlightDataError, match=r"run\.json: measurements: expected"):
+        load_run(copy)
+
+
 def test_missing_truth_is_a_clear_error(tmp_path):
     from testbed.errors import FlightDataError
     from testbed.report import main

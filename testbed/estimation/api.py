@@ -255,7 +255,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     the data or leaves states undetermined)."""
     success, message = bool(sol.converged), sol.message
     if (not success and getattr(problem, "heading_seen_by_wind_only", False)
-            and sol.iterations >= problem.config.max_iterations):
+            and str(message).startswith(smack.RAN_OUT)):
         # the usual cause of an iteration that runs out on such a record (example 2 on a steady wind)
         message = (f"{message} -- likely cause: only the wind's variation along the flight determines the "
                    "heading here (no heading, position or radar channel is fitted), so J' is nearly flat "

@@ -71,7 +71,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from .smack import SmackSolution, _intervals
+from .smack import RAN_OUT, SmackSolution, _intervals
 
 __all__ = ["EkfRtsSolution", "solve", "filter_smoother_pass", "diffuse_prior", "decision_variables",
            "PRIOR_SCALE"]
@@ -353,5 +353,5 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, prior_scale=PRIOR_
                 return done(msg, False)
             return done(f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last pass "
                         f"(first pass: {start_mode})", True)
-    return done(f"not converged: J' still falling after {max_iterations} passes (last relative fall "
+    return done(f"{RAN_OUT} {max_iterations} passes (last relative fall "
                 f"{(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})", False)

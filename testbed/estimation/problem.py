@@ -260,11 +260,13 @@ class RecordProblem:
     @property
     def heading_seen_by_wind_only(self) -> bool:
         """Whether only the wind's variation along the flight determines the heading: the
-        horizontal velocity is a state, and neither a position state nor a heading channel
-        pins it (the inertial velocity is then seen only as the air data rotated by the
-        attitude, plus the wind; docs/estimation.md, "Example 2: what determines the heading")."""
+        horizontal velocity is a state, and neither a position state nor a heading or
+        inertial-velocity channel pins it (the inertial velocity is then seen only as the air
+        data rotated by the attitude, plus the wind; docs/estimation.md, "Example 2: what
+        determines the heading")."""
         names = set(self.names)
-        return {"north_dot", "east_dot"} <= names and "north" not in names and "psi" not in self.channels
+        return ({"north_dot", "east_dot"} <= names and "north" not in names
+                and not {"psi", "vn", "ve"} & set(self.channels))
 
     @property
     def delayed(self) -> list:

@@ -68,7 +68,7 @@ from testbed import frames
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem, wind_rate_term
-from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, refine_delay_shifts, solve_initial_step,
+from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, RAN_OUT, SmackSolution, refine_delay_shifts, solve_initial_step,
                     weak_directions)
 from .state_models import LinearStateModel, build_euler_model, euler_chains
 
@@ -506,8 +506,9 @@ def transitions(problem: QuaternionProblem, rho, k0: int = 0):
     :func:`error_transition` and :func:`forcing_transition`; every other row is the linear
     model's.
     """
-    inv = problem._inv[k0:k0 + len(rho)]
-    Phi, Jr = error_transition(np.stack([dc[0] for dc in problem._disc])[inv], rho, problem.rot)
+    # the distinct interval lengths of these intervals only (a jittered clock has ~one per interval)
+    uniq, loc = np.unique(problem._inv[k0:k0 + len(rho)], return_inverse=True)
+    Phi, Jr = error_transition(np.stack([problem._disc[i][0] for i in uniq])[loc], rho, problem.rot)
     return Phi, forcing_transition(Jr, problem.n, problem.nd, problem.rot)
 
 
@@ -767,7 +768,7 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
             break
     else:
-        message = (f"not converged: J' still falling after {max_iterations} iterations "
+        message = (f"{RAN_OUT} {max_iterations} iterations "
                    f"(last relative fall {(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})")
     return QuaternionSolution(q0=q0, x0=x0, d=d, Q=Q, X=X, cost_history=hist, converged=converged,
                               message=message, iterations=it, unresolved=unresolved,
@@ -1022,6 +1023,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
                 qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol))
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)
+    sol.wall_time_s = time.perf_counter() - t0           # the covariance is computed for the dataset
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
     success, message = verdict(qp, sol, ds, "quaternion")    # the Euler path's goodness of fit too
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),

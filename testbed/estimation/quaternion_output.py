@@ -21,7 +21,7 @@ from .output import OUTPUT_QUANTITIES, time_coordinate
 from . import output as _euler_output
 from .quaternion import (EULER_TO_BODY, QuaternionKinematics, QuaternionProblem, QuaternionSolution, _quantity_states,
                          smoothed_covariance)
-from .smack import CHUNK
+from . import smack as _smack
 from .state_models import euler_chains
 
 __all__ = ["estimate_dataset", "quat_jacobian"]
@@ -82,8 +82,9 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
             P0["P"] = P[0].copy()
 
     if sol.covariance is not None:          # a method that carries its own (EKF-RTS)
-        for k0 in range(0, N, CHUNK):
-            consume(k0, min(N, k0 + CHUNK), sol.covariance[k0:k0 + CHUNK])
+        C = _smack.CHUNK
+        for k0 in range(0, N, C):
+            consume(k0, min(N, k0 + C), sol.covariance[k0:k0 + C])
     else:
         smoothed_covariance(problem, sol, consumer=consume)
     k = QuaternionKinematics(sol.Q, sol.X, problem.names, wind_input=problem.wind_input)

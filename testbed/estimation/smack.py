@@ -39,12 +39,15 @@ import numpy as np
 from scipy.linalg import lapack
 
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
-           "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK"]
+           "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK", "RAN_OUT"]
 
 #: Messages of an iteration that no step along its direction improves.
 NO_STEP_CONVERGED = "converged: no step lowers J' further"
 NO_STEP_NOT_CONVERGED = ("not converged: no step along the Gauss-Newton direction lowers J' (the "
                          "linearization does not describe the cost here; check the initial guess)")
+
+#: How the message of an iteration that used up its iterations begins (every method's).
+RAN_OUT = "not converged: J' still falling after"
 
 #: Samples linearized at a time (bounds the (chunk, m, n) Jacobian in memory).
 CHUNK = 4096
@@ -457,7 +460,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
             break
     else:
-        message = (f"not converged: J' still falling after {max_iterations} iterations "
+        message = (f"{RAN_OUT} {max_iterations} iterations "
                    f"(last relative fall {(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})")
     if check is not None and converged:
         msg = check(X)

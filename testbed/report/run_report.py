@@ -93,18 +93,24 @@ def load_run(run_dir) -> RunFiles:
                               "(made by `testbed run`)")
     truth = read_flight_data(truth_path, kind="truth")
     measurements = {}
+    wanted = manifest.get("examples")
     if manifest and "measurements" in manifest:
         # the files this run wrote, as its manifest names them (an earlier run's are ignored); a
         # listed file that is gone is left out, and the report's first page says so
-        for key, e in manifest["measurements"].items():
+        listed = manifest["measurements"]
+        if not isinstance(listed, dict) or not all(isinstance(e, dict) and isinstance(e.get("file"), str)
+                                                   and str(k).isdigit() for k, e in listed.items()):
+            raise FlightDataError(f"{man_path}: measurements: expected {{example number: {{\"file\": path, ...}}}} "
+                                  "as `testbed run` writes it")
+        for key, e in listed.items():
             p = run_dir / e["file"]
-            if p.is_file() and (not manifest.get("examples") or int(key) in manifest["examples"]):
+            if p.is_file() and (not wanted or int(key) in wanted):
                 measurements[int(key)] = read_flight_data(p, kind="measurements")
     else:
-        # a directory put together by hand: the files by their names
+        # no list of files: the files by their names, of the manifest's examples if it has any
         for p in sorted((run_dir / "measurements").glob("example*.nc")):
             m = re.fullmatch(r"example(\d+)\.nc", p.name)
-            if m:
+            if m and (not wanted or int(m.group(1)) in wanted):
                 measurements[int(m.group(1))] = read_flight_data(p, kind="measurements")
     estimates = {}
     if manifest and "estimates" in manifest:

@@ -222,7 +222,8 @@ CLOSE_TIMEOUT_S = 10
 def _probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
     """Fail fast where nothing listens at a ``tcp://HOST:PORT`` address: dask's client would
     retry a refused connection for its whole 30 s timeout. Raises OSError (connection
-    refused, unknown host, no answer within ``timeout_s``); other protocols are left to dask."""
+    refused, unknown host). A connection that is neither accepted nor refused within
+    ``timeout_s`` (a slow or busy host) is left to dask's own timeout, as are other protocols."""
     import socket
     from urllib.parse import urlsplit
 
@@ -235,8 +236,11 @@ def _probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
         return
     if not host or port is None:
         return
-    with socket.create_connection((host, port), timeout=timeout_s):
-        pass
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except TimeoutError:
+        return
 
 
 def open_client(scheduler=None, n_workers=None):
@@ -249,7 +253,9 @@ def open_client(scheduler=None, n_workers=None):
         try:
             _probe_scheduler(scheduler)
             return Client(scheduler, timeout="30s"), None
-        except (ValueError, OSError) as exc:  # not an address; nobody answered (after the 30 s)
+        except Exception as exc:  # noqa: BLE001 -- not an address; nobody answered (after the 30 s); or
+            # something that is not a dask scheduler answered (seen: its bytes read as a 3 EiB
+            # message length, MemoryError)
             raise ConfigError("<command line>", "--scheduler",
                               f"cannot connect to a dask scheduler at {scheduler!r}: {exc}; expected the "
                               "address of a running scheduler, tcp://HOST:PORT") from None
