@@ -51,13 +51,19 @@ def _add_fly(sub) -> None:
 
 
 def check_output(path, option: str = "-o", *, directory: bool = False, expected: str | None = None,
-                 source: str = "<command line>") -> None:
+                 source: str = "<command line>", inputs=()) -> None:
     """ConfigError naming ``option`` when ``path`` cannot be written: checked before any work.
     ``expected`` says what the path should be (default: a file or directory this process can
-    write)."""
+    write). ``inputs``: files the command reads, which ``path`` must not be (writing the
+    estimate over its measurement file would lose the record)."""
+    import os
+
     from testbed.io.atomic import output_problem
 
     problem = output_problem(path, directory=directory)
+    for src in inputs:
+        if src is not None and os.path.exists(src) and os.path.exists(path) and os.path.samefile(src, path):
+            problem = f"{path} is the input file {src}; writing there would replace it"
     if problem:
         expected = expected or (f"{'a directory' if directory else 'a file'} this process can write "
                                 "(missing parent directories are created)")

@@ -508,3 +508,19 @@ def test_a_report_that_cannot_be_built_is_exit_1(truth_file, tmp_path, monkeypat
     assert "failed at stage 'report'" in capsys.readouterr().err
     man = pipeline.read_manifest(out)
     assert man["status"] == "failed" and man["error"]["stage"] == "report"
+
+
+def test_output_over_the_input_file_is_refused(truth_file, tmp_path, capsys):
+    """`-o` naming the file the command reads (the measurement file, the truth) is refused
+    before any work: the record would be replaced by the estimate."""
+    meas = tmp_path / "meas.nc"
+    assert cli.main(["sense", str(truth_file), "--sensors", "example3", "--seed", "1", "-o", str(meas)]) == 0
+    before = meas.read_bytes()
+    assert cli.main(["estimate", str(meas), "--example", "3", "-o", str(meas)]) == 2
+    err = capsys.readouterr().err
+    assert "-o" in err and "is the input file" in err
+    assert meas.read_bytes() == before
+    copy = tmp_path / "truth.nc"
+    copy.write_bytes(truth_file.read_bytes())
+    assert cli.main(["sense", str(copy), "--sensors", "example3", "-o", str(copy)]) == 2
+    assert "is the input file" in capsys.readouterr().err

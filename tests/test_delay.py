@@ -191,3 +191,44 @@ def test_a_delay_that_cycles_between_indexings_ends_with_a_clear_message(turn):
     assert not res.success
     assert "delay of tas" in res.message and "does not settle on a whole-sample re-indexing" in res.message
     assert res.dataset.attrs["converged"] == 0
+
+
+def test_regular_grid_of_jittered_clocks_with_missing_samples():
+    """The grid the whole-sample re-indexing works on: a clock jittered by up to 20 % of a
+    step, over thousands of samples (where the median interval alone drifts by whole steps),
+    with samples missing; float32 times; not a clock jittered beyond a quarter step."""
+    from testbed.estimation.problem import _regular_grid
+
+    rng = np.random.default_rng(1)
+    k = np.sort(rng.choice(np.arange(20000), 18000, replace=False))
+    t = 100.0 + 0.01 * k + rng.uniform(-0.002, 0.002, k.size)
+    step, grid = _regular_grid(t)
+    assert step == pytest.approx(0.01, rel=1e-5)
+    np.testing.assert_array_equal(grid, k - k[0])
+    step32, grid32 = _regular_grid(np.float32(345600.0) + np.float32(0.1) * np.arange(3000, dtype=np.float32))
+    assert step32 == pytest.approx(0.1, rel=1e-4) and grid32[-1] == 2999
+    assert _regular_grid(0.01 * np.arange(2000) + rng.uniform(-0.003, 0.003, 2000))[0] is None
+
+
+def test_delay_on_a_jittered_clock_with_missing_samples(turn):
+    """A 2 Hz record whose sample times jitter by up to 20 % of a step and lose 10 % of
+    the samples: re-indexed on its grid, each delayed sample read at its own time, the
+    delay of several samples comes back as on a uniform clock (same tolerance as
+    test_delay_of_several_samples_is_recovered)."""
+    tau = 1.5
+    rng = np.random.default_rng(4)
+    k = np.sort(rng.choice(np.arange(1, 359), 320, replace=False))
+    times = 0.5 * k + rng.uniform(-0.1, 0.1, k.size)
+    t = turn.time.values
+    ds = turn[list(CHANNELS_FIT) + list(WINDS)].interp(time=times)
+    for c in CHANNELS_FIT:
+        ds[c].attrs.update(turn[c].attrs, sigma=1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05)
+    for w in WINDS:
+        ds[w].attrs.update(turn[w].attrs)
+        ds[w].attrs.pop("sigma", None)
+    ds["alpha"] = ("time", np.interp(times - tau, t, turn["alpha"].values), dict(ds["alpha"].attrs))
+    res = estimate(ds, _config("alpha").with_(max_iterations=200))
+    assert res.success, res.message
+    assert res.problem.uniform_step == pytest.approx(0.5, rel=1e-3)
+    assert float(res.dataset.alpha_delay) == pytest.approx(tau, abs=0.03)
+    assert res.problem.delay_shift("alpha") == 3

@@ -625,3 +625,17 @@ def test_iteration_that_runs_out_on_a_heading_seen_by_the_wind_only_says_why():
     res = estimate(meas_psi, config(ex2 + ("psi",)).with_(known_inputs=("wind_n", "wind_e", "wind_d"),
                                                           max_iterations=1, attitude="quaternion"))
     assert not res.success and res.iterations == 1 and "wind's variation" not in res.message
+
+
+def test_euler_angles_never_sampled_together_start_from_the_rates():
+    """phi, theta and psi logged on clocks of their own (never at the same instant): the
+    initial guess integrates the rates (it crashed: no complete triple to interpolate), and
+    the loop through the vertical converges to the truth."""
+    meas, q_true = loop_measurements(EX5 + ("phi", "theta", "psi"), rate=2.0, duration=20.0)
+    k = np.arange(meas.sizes["time"])
+    for i, a in enumerate(("phi", "theta", "psi")):
+        meas[a] = meas[a].where(k % 3 == i)
+    res = estimate(meas, config(EX5 + ("phi", "theta", "psi")).with_(attitude="quaternion"))
+    assert res.success, res.message
+    # noiseless: the attitude comes back to far below the angles' 0.1 deg weights
+    assert np.degrees(attitude_error(quats(res.dataset), q_true)).max() < 0.01

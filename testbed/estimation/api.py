@@ -234,6 +234,13 @@ def _undetermined_directions(problem, sol, attitude: str) -> list:
     return [desc for _, desc in smack.weak_directions(A, problem.names)]     # as SMACK names them
 
 
+def _seconds(a: float, b: float) -> str:
+    """``a-b`` with the decimals that tell the window's ends apart (``0.2-0.3``, not ``0-0``)."""
+    for digits in range(0, 4):
+        if round(a, digits) != round(b, digits) or digits == 3:
+            return f"{a:.{digits}f}-{b:.{digits}f}"
+
+
 def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
     """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, or None."""
     if getattr(sol, "X", None) is None:
@@ -241,7 +248,7 @@ def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
     bad = problem.local_misfit(problem.whitened_residuals(sol))
     if not bad:
         return None
-    where = ", ".join(f"{c} at {a:.0f}-{b:.0f} s ({v:.1f} over {n} samples)" for v, c, a, b, n in bad[:top])
+    where = ", ".join(f"{c} at {_seconds(a, b)} s ({v:.1f} over {n} samples)" for v, c, a, b, n in bad[:top])
     more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
             "consistent fit gives about 1): the estimates there are biased beyond their sigmas -- forcing "
@@ -453,7 +460,7 @@ def run(args) -> int:
     if args.output is not None and not args.check:
         from testbed.cli import check_output
 
-        check_output(args.output)          # before the estimate is computed
+        check_output(args.output, inputs=(args.measurements, getattr(args, "config", None)))  # before the estimate
     meas = read_flight_data(args.measurements)
     res = estimate(meas, args.config, example=args.example, method=args.method, attitude=args.attitude,
                    check_only=args.check, source=str(args.measurements))

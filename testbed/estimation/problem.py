@@ -155,6 +155,13 @@ MAX_SHIFT_VISITS = 2
 #: Hysteresis of the whole-sample re-indexing, in steps: a channel is re-indexed once its
 #: delay is more than ``1/2 + SHIFT_HYSTERESIS`` steps from its shift (its window).
 SHIFT_HYSTERESIS = 0.1
+#: A record whose sample times lie within this fraction of a step of a regular grid (clock
+#: jitter, float32 or GPS-seconds-of-week rounding; samples may be missing) is re-indexed by
+#: whole grid steps: row j's delayed sample is the one of grid index grid[j] + m, the sample
+#: nearest t_j + m dt. The model reads it at its own time (``delay_offsets``), so the jitter
+#: costs nothing but a longer extrapolation (up to this fraction of a step each way); a
+#: quarter step keeps every sample's grid index unambiguous.
+GRID_JITTER = 0.25
 
 
 def wind_rate_term(jac, wdot):
@@ -167,6 +174,47 @@ def wind_rate_term(jac, wdot):
         if w in jac:
             out = out + jac[w] * wdot[:, i]
     return out
+
+
+def _regular_grid(t) -> tuple:
+    """``(step, grid)`` of sample times on a regular grid: ``t_k ~ a + grid_k step`` with
+    integer, increasing ``grid_k`` and every sample within :data:`GRID_JITTER` of a step of
+    its grid point; ``(None, arange(N))`` otherwise.
+
+    The step starts as the mean of the intervals of about one step and is fitted by least
+    squares on a prefix that doubles until it spans the record (a jittered clock's mean
+    interval is off by ~0.1 %, which over thousands of samples would put the grid indices
+    off by whole steps)."""
+    t = np.asarray(t, float)
+    N = len(t)
+    plain = np.arange(N)
+    if N < 3:
+        return None, plain
+    d = np.diff(t)
+    step = float(np.median(d))
+    if not step > 0:
+        return None, plain
+    # the mean of the single steps: a median is biased by missing samples (their 2 or 3 step
+    # intervals) and by a clock quantized coarser than the jitter (float32 times)
+    one = d[(d > 0.5 * step) & (d < 1.5 * step)]
+    step = float(np.mean(one)) if len(one) else step
+    # a least-squares slope over k points jittered by a fifth of a step is good to
+    # ~0.4 k^-1.5, so from 64 points on each doubling of the prefix stays within the grid
+    k = min(N, 64)
+    while True:
+        g = np.round((t[:k] - t[0]) / step)
+        if np.any(np.diff(g) < 1):
+            return None, plain
+        gm, tm = g.mean(), t[:k].mean()
+        step = float(np.sum((g - gm) * (t[:k] - tm)) / np.sum((g - gm) ** 2))
+        a = tm - gm * step
+        if k == N:
+            break
+        k = min(N, 2 * k)
+    grid = np.round((t - a) / step).astype(np.int64)
+    if np.any(np.diff(grid) < 1) or np.max(np.abs(t - a - grid * step)) > GRID_JITTER * step:
+        return None, plain
+    return step, grid - grid[0]
 
 
 @dataclass
@@ -242,20 +290,20 @@ class RecordProblem:
 
     def _init_delays(self):
         """State of the whole-sample re-indexing of delayed channels (:meth:`update_delay_shifts`):
-        the raw measurements, the shift of each channel, the uniform step (None if not)."""
+        the raw measurements, the shift of each channel, the grid step (None if the record is
+        not on a regular grid) and each row's grid index."""
         self._delay = {c: (self.model.index(f"{c}_delay") if self.model.has(f"{c}_delay") else None)
                        for c in self.channels}
-        # Delayed channels are re-indexed by whole samples: z's column of such a channel holds
-        # at row i the sample taken at t_{i+m}. Uniform sampling only.
+        # Delayed channels are re-indexed by whole grid steps: z's column of such a channel
+        # holds at row i the sample of grid index grid[i] + m (NaN where there is none).
         self._z_raw = self.z.copy()
         self._shift = {c: 0 for c in self.channels}
+        self._shift_time = {c: np.zeros(len(self.t)) for c in self.channels}
         self._visits = {c: {0: 1} for c in self.channels}
         #: True: update_delay_shifts never re-indexes (pinned profile solves keep the indexing
         #: their J' is compared under)
         self.freeze_delay_shifts = False
-        dts = np.diff(self.t)
-        self._dt_uniform = (float(np.mean(dts)) if len(dts) and np.ptp(dts) <= 1e-9 * np.mean(dts)
-                            else None)
+        self._dt_uniform, self._grid = _regular_grid(self.t)
 
     @property
     def heading_seen_by_wind_only(self) -> bool:
@@ -275,13 +323,16 @@ class RecordProblem:
 
     @property
     def uniform_step(self) -> float | None:
-        """The sample interval of a uniformly sampled record, else None (no re-indexing). [s]"""
+        """The step of the record's regular grid (:func:`_regular_grid`), else None (no
+        re-indexing). [s]"""
         return self._dt_uniform
 
-    def delay_offset(self, channel, tau) -> float:
-        """``delta = m dt - tau``: the delayed channel's model instant relative to its row's. [s]"""
-        m = self._shift[channel]
-        return (m * self._dt_uniform if m else 0.0) - tau
+    def delay_offsets(self, channel, tau, sl=slice(None)) -> np.ndarray:
+        """``delta_j = t_src(j) - t_j - tau`` (rows ``sl``): the delayed channel's model instant
+        relative to row ``j``'s, ``src(j)`` the sample re-indexed to row ``j``
+        (:meth:`set_delay_shift`; ``m dt - tau`` on a uniform grid; ``-tau`` where the row holds
+        no sample). [s]"""
+        return self._shift_time[channel][sl] - tau
 
     def unsettled_delays(self, x0) -> list:
         """``[(channel, tau, m)]`` of the delays of ``x0`` outside their indexing's window
@@ -301,7 +352,9 @@ class RecordProblem:
         derivatives by ``tau^2 / 2`` and lets the channel fit noise through them. The
         channel's column of ``z`` then holds at row ``j`` the sample of ``t_{j+m}`` (NaN
         where none); ``m`` changes only once ``|tau / dt - m| > 1/2 + hysteresis`` (no
-        flip-flop at a half step). Uniform sampling only (else ``m = 0``). A shift is
+        flip-flop at a half step). Records on a regular grid only (:func:`_regular_grid`:
+        samples may be missing, times may jitter by :data:`GRID_JITTER` of a step; else
+        ``m = 0``), re-indexed by grid steps. A shift is
         entered at most :data:`MAX_SHIFT_VISITS` times since :meth:`reset_delay_history`: a
         weakly determined delay whose best value under each of two indexings lies in the
         other's window would cycle between them forever; a return after an early overshoot
@@ -390,17 +443,26 @@ class RecordProblem:
         """Samples by which a delayed channel is re-indexed (:meth:`update_delay_shifts`)."""
         return self._shift[channel]
 
+    def _rows_shifted(self, m: int):
+        """``(rows, sources)``: the rows ``j`` whose grid index ``grid[j] + m`` is a sample,
+        and that sample's row."""
+        target = self._grid + m
+        pos = np.clip(np.searchsorted(self._grid, target), 0, self.N - 1)
+        ok = self._grid[pos] == target
+        return np.nonzero(ok)[0], pos[ok]
+
     def set_delay_shift(self, channel, m: int) -> None:
-        """Re-index delayed ``channel`` by ``m`` whole samples: its column of ``z`` holds at
-        row ``j`` the sample of ``t_{j+m}`` (NaN where none)."""
+        """Re-index delayed ``channel`` by ``m`` whole grid steps: its column of ``z`` holds
+        at row ``j`` the sample of grid index ``grid[j] + m`` (``t_{j+m}`` on a record with
+        no sample missing; NaN where none), and ``delay_offsets`` that sample's time."""
         N, j = self.N, self.channels.index(channel)
         col = np.full(N, np.nan)
-        src = self._z_raw[:, j]
-        if m >= 0:
-            col[:N - m] = src[m:]
-        else:
-            col[-m:] = src[:N + m]
+        rows, src = self._rows_shifted(int(m))
+        col[rows] = self._z_raw[src, j]
         self.z[:, j] = col
+        shift_time = np.zeros(N)
+        shift_time[rows] = self.t[src] - self.t[rows]
+        self._shift_time[channel] = shift_time
         self._shift[channel] = int(m)
         visits = self._visits.setdefault(channel, {})
         visits[int(m)] = visits.get(int(m), 0) + 1
@@ -413,10 +475,8 @@ class RecordProblem:
         if m == 0:
             return col
         out = np.full(self.N, np.nan)
-        if m > 0:
-            out[m:] = col[:self.N - m]
-        else:
-            out[:self.N + m] = col[-m:]
+        rows, src = self._rows_shifted(int(m))
+        out[src] = col[rows]
         return out
 
     def wind_input_at(self, tq):
@@ -475,6 +535,7 @@ class Problem(RecordProblem):
         the delayed channels' current re-indexing."""
         out = dataclasses.replace(self, P0_inv=P0_inv, x0_prior=x0_prior, z=self._z_raw.copy())
         out.z, out.mask, out._shift = self.z.copy(), self.mask.copy(), dict(self._shift)
+        out._shift_time = {c: v.copy() for c, v in self._shift_time.items()}
         out._visits = {c: dict(v) for c, v in self._visits.items()}
         out.freeze_delay_shifts = self.freeze_delay_shifts
         return out
@@ -507,11 +568,12 @@ class Problem(RecordProblem):
             ib, isc, idl = self._par[c]
             wdot = None
             if idl is not None:
-                # row i holds the sample of t_{i+m} = t_i + m dt: the model is h(Phi(m dt - tau) x_i)
+                # row i holds the sample of t_src(i) (t_{i+m} on a uniform grid): the model is
+                # h(Phi(t_src - t_i - tau) x_i)
                 tau = float(Xs[0, idl])
-                offset = self.delay_offset(c, tau)
-                Pm = self.model.transition(offset)
-                Xd = Xs @ Pm.T
+                offset = self.delay_offsets(c, tau, sl)
+                Pm = self.model.transitions_at(offset)
+                Xd = np.einsum("nij,nj->ni", Pm, Xs)
                 if self.wind_input is None:
                     k = self.kinematics(Xd, sl, partials=jacobian)
                 else:
@@ -533,7 +595,7 @@ class Problem(RecordProblem):
                     dtau = -np.einsum("ni,ni->n", row, Xd @ self.model.F.T)  # d/dtau of h(Phi(m dt - tau) x)
                     if wdot is not None:  # ... and of h(., w(t - tau)): the known wind's rate
                         dtau = dtau - wind_rate_term(qv.jac, wdot)
-                    row = row @ Pm
+                    row = np.einsum("ni,nij->nj", row, Pm)
                     row[:, idl] = dtau
                 row *= (1.0 + s) if np.ndim(s) == 0 else (1.0 + s)[:, None]
                 if isc is not None:

@@ -341,9 +341,10 @@ class QuaternionProblem(RecordProblem):
 
     def _delayed_value(self, c, Q, X, sl, jacobian):
         """Model of delayed channel ``c`` on ``Q``, ``X``, the histories over the samples ``sl``
-        (already sliced): the reading at
-        ``t_i + delta``, ``delta = m dt - tau`` (``m`` the channel's whole-sample re-indexing,
-        :meth:`update_delay_shifts`), from sample ``i``'s state extrapolated without forcing.
+        (already sliced): the reading at ``t_i + delta``, ``delta = t_src - t_i - tau``
+        (:meth:`~.problem.RecordProblem.delay_offsets`: ``m dt - tau`` on a uniform grid, ``m``
+        the channel's whole-sample re-indexing, :meth:`update_delay_shifts`), from sample
+        ``i``'s state extrapolated without forcing.
 
         The linear states go to ``Phi(delta) x_i``; the attitude to
         ``q_i (x) exp(rho / 2)``, ``rho`` the body rotation of the rate chain over ``delta``
@@ -363,11 +364,11 @@ class QuaternionProblem(RecordProblem):
         """
         idl, rot = self._delay[c], self.rot
         tau = float(X[0, idl])
-        offset = self.delay_offset(c, tau)
-        Pm = self.model.transition(offset)
+        offset = self.delay_offsets(c, tau, sl)
+        Pm = self.model.transitions_at(offset)
         Xl = X.copy()
         Xl[:, rot] = 0.0
-        Xd = Xl @ Pm.T
+        Xd = np.einsum("nij,nj->ni", Pm, Xl)
         rho = Xd[:, rot]
         Qd = _qmul(Q, _qexp(rho))
         wi = wdot = None

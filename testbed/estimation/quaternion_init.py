@@ -141,9 +141,22 @@ def initial_guess(problem: QuaternionProblem):
 
     # --- attitude -------------------------------------------------------------------------
     Q = None
-    if all(_series(problem, a) is not None for a in ("phi", "theta", "psi")):
-        ok = np.all([np.isfinite(_series(problem, a)) for a in ("phi", "theta", "psi")], axis=0)
-        zq = sign_continuous(frames.quat_from_euler(*(_series(problem, a)[ok] for a in ("phi", "theta", "psi"))))
+    angles = [_series(problem, a) for a in ("phi", "theta", "psi")]
+    triples = all(a is not None for a in angles) and int(np.sum(np.all(
+        [np.isfinite(a) for a in angles], axis=0))) >= 2
+    if all(a is not None for a in angles) and (triples or rates is None):
+        ok = np.all([np.isfinite(a) for a in angles], axis=0)
+        if not triples:
+            # the three angles never (or once) at the same instant (channels logged on their own
+            # clocks) and no rates to integrate: each angle on every sample time from its own
+            # samples, roll and heading unwrapped first, for the guess only
+            filled = []
+            for name, a in zip(("phi", "theta", "psi"), angles):
+                have = np.isfinite(a)
+                v = np.unwrap(a[have]) if name != "theta" else a[have]
+                filled.append(np.interp(t, t[have], v))
+            angles, ok = filled, np.ones(len(t), bool)
+        zq = sign_continuous(frames.quat_from_euler(*(a[ok] for a in angles)))
         Qm = np.stack([np.interp(t, t[ok], zq[:, i]) for i in range(4)], 1)
         Q, Qdot = _smooth_quats(t, Qm, window_s=min(win, 3.0))
     elif rates is not None:

@@ -22,6 +22,8 @@ least-squares value is arbitrary, so carrying them would only make ``M`` singula
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -135,6 +137,21 @@ class LinearStateModel:
                 groups.setdefault(find(i), []).append(i)
             self._cache["blocks"] = [np.array(g) for g in groups.values()]
         return self._cache["blocks"]
+
+    def transitions_at(self, dts) -> np.ndarray:
+        """``Phi(dt_i) = expm(F dt_i)`` (B, n, n) of many intervals at once: ``F`` is strictly
+        upper triangular (nilpotent), so ``expm(F dt) = sum_k (F dt)^k / k!`` ends exactly at
+        the first power of ``F`` that vanishes."""
+        dts = np.asarray(dts, float)
+        powers = self._cache.get("F_powers")
+        if powers is None:
+            powers, P = [], np.eye(self.n)
+            while np.any(P) and len(powers) <= self.n:
+                powers.append(P)
+                P = P @ self.F
+            self._cache["F_powers"] = powers = np.stack(powers)
+        coef = np.stack([dts ** k / math.factorial(k) for k in range(len(powers))], axis=1)   # (B, K)
+        return np.einsum("bk,kij->bij", coef, powers)
 
     def transition(self, dt: float) -> np.ndarray:
         """``Phi = expm(F dt)`` (any sign of ``dt``; ``dt < 0`` propagates backward). [1]"""

@@ -367,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
     from testbed.cli import check_output
 
     try:
-        check_output(args.output)          # before any work
+        check_output(args.output, inputs=(args.truth,))          # before any work
         suite = load_suite(args.sensors)
         truth = read_flight_data(args.truth, kind="truth")
         meas = sense(truth, suite, seed=args.seed, runs=args.runs, truth_source=str(args.truth))
