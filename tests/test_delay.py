@@ -232,3 +232,15 @@ def test_delay_on_a_jittered_clock_with_missing_samples(turn):
     assert res.problem.uniform_step == pytest.approx(0.5, rel=1e-3)
     assert float(res.dataset.alpha_delay) == pytest.approx(tau, abs=0.03)
     assert res.problem.delay_shift("alpha") == 3
+
+
+def test_iterations_used_up_while_reindexing_say_so():
+    """J' moves with a delayed channel's whole-sample re-indexing (it may rise there): an
+    iteration that runs out while re-indexing does not call J' still falling alone."""
+    from testbed.estimation.smack import RAN_OUT, ran_out_message
+
+    hist = [5e8, 2202.0, 2053.0, 2202.0, 2053.0]
+    plain = ran_out_message(50, hist, 0)
+    assert plain.startswith(RAN_OUT) and "re-indexed" not in plain
+    msg = ran_out_message(50, hist, 24)
+    assert msg.startswith(RAN_OUT) and "re-indexed 24 time(s)" in msg and "2053 to 5e+08" in msg

@@ -68,7 +68,7 @@ from testbed import frames
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem, wind_rate_term
-from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, RAN_OUT, SmackSolution, refine_delay_shifts, solve_initial_step,
+from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, ran_out_message, refine_delay_shifts, solve_initial_step,
                     weak_directions)
 from .state_models import LinearStateModel, build_euler_model, euler_chains
 
@@ -728,12 +728,14 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
                                   "measurements)", iterations=0, wall_time_s=time.perf_counter() - t_start,
                                   q0=q0, Q=Q)
     problem.reset_delay_history()
+    reindexed = 0
     for it in range(1, max_iterations + 1):
         if problem.update_delay_shifts(X):
             # a delayed channel was re-indexed by whole samples (see smack.solve): go on from
             # the same (q0, x0, d) under the new indexing
             J = problem.cost_at(Q, X, x0, d)
             hist.append(J)
+            reindexed += 1
         M0, a0, ck, first, _ = _backward_checkpoints(problem, Q, X, rho, d)
         A = problem.P0_inv + M0
         b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
@@ -764,13 +766,13 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
             if problem.update_delay_shifts(X):
                 J = problem.cost_at(Q, X, x0, d)   # converged under the old indexing: go on
                 hist.append(J)
+                reindexed += 1
                 continue
             converged = True
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
             break
     else:
-        message = (f"{RAN_OUT} {max_iterations} iterations "
-                   f"(last relative fall {(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})")
+        message = ran_out_message(max_iterations, hist, reindexed)
     return QuaternionSolution(q0=q0, x0=x0, d=d, Q=Q, X=X, cost_history=hist, converged=converged,
                               message=message, iterations=it, unresolved=unresolved,
                               wall_time_s=time.perf_counter() - t_start)

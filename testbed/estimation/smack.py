@@ -39,7 +39,8 @@ import numpy as np
 from scipy.linalg import lapack
 
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
-           "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK", "RAN_OUT"]
+           "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK", "RAN_OUT",
+           "ran_out_message"]
 
 #: Messages of an iteration that no step along its direction improves.
 NO_STEP_CONVERGED = "converged: no step lowers J' further"
@@ -48,6 +49,19 @@ NO_STEP_NOT_CONVERGED = ("not converged: no step along the Gauss-Newton directio
 
 #: How the message of an iteration that used up its iterations begins (every method's).
 RAN_OUT = "not converged: J' still falling after"
+
+def ran_out_message(max_iterations, hist, reindexed, unit="iterations") -> str:
+    """The message of an iteration that used up its iterations. Where delayed channels were
+    re-indexed on the way, J' moved with the indexing (it may rise at a re-indexing), and
+    the message says so instead of calling J' still falling."""
+    fall = (hist[-2] - hist[-1]) / max(hist[-1], 1e-300) if len(hist) > 1 else float("nan")
+    msg = f"{RAN_OUT} {max_iterations} {unit} (last relative fall {fall:.1e})"
+    if reindexed:
+        msg += (f"; the delayed channels were re-indexed {reindexed} time(s) on the way, J' "
+                f"{min(hist):.6g} to {max(hist):.6g}: a delay the data barely determine moves the "
+                "whole-sample indexing (fix it, or check that its channel has a signal)")
+    return msg
+
 
 #: Samples linearized at a time (bounds the (chunk, m, n) Jacobian in memory).
 CHUNK = 4096
@@ -380,6 +394,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
     hist = [J]
     converged, message, it = False, "", 0
     unresolved = []
+    reindexed = 0
     bend = forcing and getattr(problem, "has_heading_retraction", False)
     backward_info = None
     if getattr(problem, "reset_delay_history", None) is not None:
@@ -399,6 +414,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             # the same (x0, d) has a slightly different J'; the iteration goes on from it
             J = problem.cost(x0, d)
             hist.append(J)
+            reindexed += 1
         if forcing:
             disc, inv = _intervals(problem)
             M0, a0, ck, first = _backward_checkpoints(problem, X, d, disc, inv)
@@ -455,13 +471,13 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             if getattr(problem, "update_delay_shifts", None) is not None and problem.update_delay_shifts(X):
                 J = problem.cost(x0, d)      # converged under the old indexing: go on under the new
                 hist.append(J)
+                reindexed += 1
                 continue
             converged = True
             message = f"converged: J' fell by {fall / max(J, 1e-300):.1e} (relative) in the last iteration"
             break
     else:
-        message = (f"{RAN_OUT} {max_iterations} iterations "
-                   f"(last relative fall {(hist[-2] - hist[-1]) / max(hist[-1], 1e-300):.1e})")
+        message = ran_out_message(max_iterations, hist, reindexed)
     if check is not None and converged:
         msg = check(X)
         if msg:
