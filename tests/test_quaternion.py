@@ -639,3 +639,35 @@ def test_euler_angles_never_sampled_together_start_from_the_rates():
     assert res.success, res.message
     # noiseless: the attitude comes back to far below the angles' 0.1 deg weights
     assert np.degrees(attitude_error(quats(res.dataset), q_true)).max() < 0.01
+
+
+@pytest.mark.parametrize("attitude", ["quaternion", "euler"])
+def test_heading_that_nothing_sees_is_not_determined(attitude):
+    """Accelerometers and rates alone, no air data: turning the whole solution about the
+    vertical leaves J' exactly flat, yet the Gauss-Newton covariance gave the heading a
+    5 deg sigma (the straight-line model's forcing curvature) and "converged". The verdict
+    now says the heading is not determined; with the heading fitted it is a success."""
+    imu = ("ax", "ay", "az", "p", "q", "r")
+    rng = np.random.default_rng(2)
+    if attitude == "quaternion":
+        meas, _ = loop_measurements(imu, rate=2.0, duration=20.0)
+    else:   # the Euler model away from the vertical: the analytic turn
+        from testbed.synthetic import kinematic_truth
+        tr = kinematic_truth(duration=80.0, rate=20.0, turn_deg=60.0)
+        meas = tr[list(imu) + ["wind_n", "wind_e", "wind_d", "psi"]].isel(time=slice(0, None, 10))
+        for c in imu + ("psi",):
+            meas[c].attrs["sigma"] = SIGMA[c]
+        for w in ("wind_n", "wind_e", "wind_d"):
+            meas[w].attrs.pop("sigma", None)
+    for c in imu:
+        meas[c] = meas[c] + rng.normal(0.0, SIGMA[c], meas.sizes["time"])
+        meas[c].attrs.update(units=UNITS[c], sigma=SIGMA[c])
+    cfg = config(imu).with_(known_inputs=("wind_n", "wind_e", "wind_d"), attitude=attitude)
+    res = estimate(meas, cfg)
+    # converged (quaternion) it is "not determined"; one that creeps along the flat heading
+    # until its iterations run out (Euler) names it as the likely cause
+    assert not res.success and "the heading -- turning the whole solution" in res.message, res.message
+    assert res.problem.heading_rotation_rise(res.solution, np.radians(30.0)) < 1e-6
+    if attitude == "euler":
+        res = estimate(meas, cfg.with_(fit=imu + ("psi",)))
+        assert res.success, res.message

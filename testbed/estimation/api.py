@@ -241,6 +241,37 @@ def _seconds(a: float, b: float) -> str:
             return f"{a:.{digits}f}-{b:.{digits}f}"
 
 
+#: The heading test of :func:`verdict`: turned about the vertical by this angle, a solution
+#: whose J' rises by less than HEADING_RISE_LIMIT (one sigma of a profile likelihood) has a
+#: heading the data do not determine to within it. [deg]
+HEADING_TEST_DEG = 30.0
+HEADING_RISE_LIMIT = 0.5
+#: Channels that pin the heading outright (the test is skipped).
+_HEADING_CHANNELS = {"psi", "bearing", "north", "east", "vn", "ve"}
+
+
+def _undetermined_heading(problem, sol) -> str | None:
+    """The message when turning the whole solution about the vertical leaves J' flat.
+
+    A Gauss-Newton covariance can call such a heading determined: along a rotation its
+    straight-line model adds the forcing's own energy (the turned jerk history) as
+    curvature, which the true, curved valley does not have (measured: accelerometers and
+    rates alone, no air data, a 5 deg "sigma" on a heading J' does not see at all). The
+    rise of J' along the rotation is an upper bound of the heading's profile rise
+    (:meth:`~.problem.RecordProblem.heading_rotation_rise`), so a small one is conclusive."""
+    if getattr(sol, "X", None) is None or getattr(sol, "d", None) is None \
+            or _HEADING_CHANNELS & set(problem.channels) or not hasattr(problem, "heading_rotation_rise"):
+        return None
+    a = np.radians(HEADING_TEST_DEG)
+    rise = max(problem.heading_rotation_rise(sol, s * a) for s in (1.0, -1.0))
+    if rise >= HEADING_RISE_LIMIT:
+        return None
+    return (f"not determined: the heading -- turning the whole solution about the vertical by "
+            f"+-{HEADING_TEST_DEG:g} deg raises J' by at most {max(rise, 0.0):.3g} (less than {HEADING_RISE_LIMIT:g}, one "
+            "sigma), so the data do not determine it to within that and its sigma is not meaningful. Fit "
+            "psi, a position, radar or velocity channel, or air data with winds that vary")
+
+
 def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
     """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, or None."""
     if getattr(sol, "X", None) is None:
@@ -269,6 +300,11 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                    "along it and is not determined at all on a steady wind; fit psi or a position or radar "
                    "channel (see --check)")
         ds.attrs["message"] = message
+    elif not success and str(message).startswith(smack.RAN_OUT):
+        flat = _undetermined_heading(problem, sol)
+        if flat:      # the iteration crept along a heading J' does not see
+            message = f"{message} -- likely cause: {flat[len('not determined: '):]}"
+            ds.attrs["message"] = message
     chi2, misfit = goodness_of_fit(problem, float(sol.cost_history[-1]), attitude=attitude)
     ds.attrs["reduced_chi2"] = chi2
     undetermined = None
@@ -281,7 +317,8 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                         f"initial state ({'; '.join(unresolved)}); along them the estimate is the initial "
                         "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
                         "information (P0) in an estimation file")
-    for bad in (misfit, undetermined):
+    heading = _undetermined_heading(problem, sol) if success and not misfit and not undetermined else None
+    for bad in (misfit, undetermined, heading):
         if success and bad:
             success, message = False, bad
             ds.attrs["converged"] = 0

@@ -316,6 +316,57 @@ class RecordProblem:
         return ({"north_dot", "east_dot"} <= names and "north" not in names
                 and not {"psi", "vn", "ve"} & set(self.channels))
 
+    #: Horizontal (north, east) state pairs that a rotation of the whole solution about the
+    #: vertical turns (positions about the site, velocities, accelerations, winds).
+    HORIZONTAL_PAIRS = (("north", "east"), ("north_dot", "east_dot"), ("north_ddot", "east_ddot"),
+                        ("wind_n", "wind_e"))
+
+    def _rotate_horizontal(self, X, angle, air_relative=False):
+        """A copy of the history ``X`` (N, n) turned by ``angle`` about the vertical (NED:
+        north to east positive) [rad]: every horizontal state pair (positions about the site,
+        velocities, accelerations, wind states); with ``air_relative``, the velocity relative
+        to the wind instead (wind states or known winds stay: the valley of example 2)."""
+        names = list(self.names)
+        out = np.array(X, float, copy=True)
+        c, s = np.cos(angle), np.sin(angle)
+        wind = None
+        if air_relative:
+            if "wind_n" in names:
+                wind = X[:, [names.index("wind_n"), names.index("wind_e")]]
+            elif self.wind_input is not None:
+                wind = self.wind_input[:, :2]
+        for a, b in self.HORIZONTAL_PAIRS:
+            if a in names and b in names:
+                if air_relative and a == "wind_n":
+                    continue
+                i, j = names.index(a), names.index(b)
+                base = wind if (air_relative and a == "north_dot" and wind is not None) else 0.0
+                va, vb = X[:, i] - (base[:, 0] if np.ndim(base) else 0.0), X[:, j] - (base[:, 1] if np.ndim(base) else 0.0)
+                out[:, i] = c * va - s * vb + (base[:, 0] if np.ndim(base) else 0.0)
+                out[:, j] = s * va + c * vb + (base[:, 1] if np.ndim(base) else 0.0)
+        return out
+
+    def heading_rotation_rise(self, sol, angle) -> float:
+        """How much ``J'`` rises when the solution is turned about the vertical by ``angle``:
+        the smaller over two paths, the whole solution turned rigidly and the air-relative
+        velocity turned with the winds kept (the data, known winds and constants stay). Each
+        is an upper bound of the heading's profile-likelihood rise at that angle (the other
+        states are not re-optimized), so a rise below 1/2 at +-angle means the data do not
+        determine the heading to within that angle. Exactly 0 where nothing sees it."""
+        J = self.cost_of(sol)
+        return float(min(self.rotated_cost(sol, angle, air) for air in (False, True)) - J)
+
+    def forcing_of(self, X) -> np.ndarray:
+        """The forcing ``d`` (N-1, nd) whose propagation from ``X[0]`` is the history ``X``
+        (constants must be constant in ``X``)."""
+        d = np.empty((self.N - 1, self.nd))
+        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
+        for u_i, u in enumerate(uniq):
+            Phi = self.model.discretize(u)[0]
+            sel = np.nonzero(inv == u_i)[0]
+            d[sel] = (X[sel + 1] - X[sel] @ Phi.T)[:, :self.nd]
+        return d
+
     @property
     def delayed(self) -> list:
         """``[(channel, index of its delay state)]`` of the delayed channels."""
@@ -670,17 +721,6 @@ class Problem(RecordProblem):
             out[:, i_n], out[:, i_e] = new[:, 0], new[:, 1]
         return out
 
-    def forcing_of(self, X) -> np.ndarray:
-        """The forcing ``d`` (N-1, nd) whose propagation from ``X[0]`` is the history ``X``
-        (constants must be constant in ``X``)."""
-        d = np.empty((self.N - 1, self.nd))
-        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
-        for u_i, u in enumerate(uniq):
-            Phi = self.model.discretize(u)[0]
-            sel = np.nonzero(inv == u_i)[0]
-            d[sel] = (X[sel + 1] - X[sel] @ Phi.T)[:, :self.nd]
-        return d
-
     # -- cost -----------------------------------------------------------------------------
     def propagate(self, x0, d) -> np.ndarray:
         """State history (N, n) of initial state ``x0`` (n,) and forcing ``d`` (N-1, nd)."""
@@ -719,6 +759,19 @@ class Problem(RecordProblem):
         """
         v = self.weighted_residuals(x0, d)
         return 0.5 * float(v @ v)
+
+    def cost_of(self, sol) -> float:
+        """``J'`` of a solution, recomputed from its history."""
+        return self.cost_at(sol.X, sol.x0, sol.d)
+
+    def rotated_cost(self, sol, angle, air_relative=False) -> float:
+        """``J'`` of the solution turned about the vertical by ``angle`` (see
+        :meth:`heading_rotation_rise`): heading ``+ angle``, horizontal pairs rotated."""
+        X = self._rotate_horizontal(sol.X, angle, air_relative)
+        if self.model.has("psi"):
+            X[:, self.model.index("psi")] += angle
+        x0 = X[0].copy()
+        return self.cost_at(X, x0, self.forcing_of(X))
 
     def cost_at(self, X, x0, d) -> float:
         """J' of ``(x0, d)`` whose state history ``X = propagate(x0, d)`` is already known."""

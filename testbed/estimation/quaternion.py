@@ -471,6 +471,20 @@ class QuaternionProblem(RecordProblem):
         Q, X, _ = self.propagate(q0, x0, d)
         return self.cost_at(Q, X, x0, d)
 
+    def cost_of(self, sol) -> float:
+        """``J'`` of a solution, recomputed from its history."""
+        return self.cost_at(sol.Q, sol.X, sol.x0, sol.d)
+
+    def rotated_cost(self, sol, angle, air_relative=False) -> float:
+        """``J'`` of the solution turned about the vertical by ``angle``
+        (:meth:`~.problem.RecordProblem.heading_rotation_rise`): every attitude left-multiplied
+        by the NED rotation, the horizontal state pairs rotated (the body-rate chains and their
+        accumulated increments stay), the forcing that propagates to them."""
+        qz = frames.quat_from_euler(0.0, 0.0, float(angle))
+        Q = frames.quat_normalize(_qmul(np.broadcast_to(qz, sol.Q.shape), sol.Q))
+        X = self._rotate_horizontal(sol.X, angle, air_relative)
+        return self.cost_at(Q, X, X[0].copy(), self.forcing_of(X))
+
     def cost_at(self, Q, X, x0, d) -> float:
         r, _ = self.linearize(Q, X, jacobian=False)
         pw = self.prior_whitened(x0)
