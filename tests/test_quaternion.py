@@ -668,6 +668,8 @@ def test_heading_that_nothing_sees_is_not_determined(attitude):
     # until its iterations run out (Euler) names it as the likely cause
     assert not res.success and "the heading -- turning the whole solution" in res.message, res.message
     assert res.problem.heading_rotation_rise(res.solution, np.radians(30.0)) < 1e-6
+    rep = estimate(meas, cfg, check_only=True)        # --check says so before any iteration
+    assert not rep.success and rep.solution.full_rank and "HEADING not determined" in rep.message
     if attitude == "euler":
         res = estimate(meas, cfg.with_(fit=imu + ("psi",)))
         assert res.success, res.message

@@ -29,6 +29,7 @@ from .observability import check_observability
 from .output import estimate_dataset
 from .problem import build_problem
 from . import smack
+from .smack import SmackSolution
 from .profile import heading_profile, needs_heading_profile
 
 __all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_singularity", "goodness_of_fit",
@@ -272,6 +273,14 @@ def _undetermined_heading(problem, sol) -> str | None:
             "psi, a position, radar or velocity channel, or air data with winds that vary")
 
 
+def check_heading(report, problem, nominal) -> None:
+    """``--check``: mark the report when the heading is flat at the nominal
+    (:func:`_undetermined_heading`)."""
+    flat = _undetermined_heading(problem, nominal)
+    if flat:
+        report.heading_undetermined = flat
+
+
 def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
     """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, or None."""
     if getattr(sol, "X", None) is None:
@@ -359,8 +368,11 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     x0, d, Xg = initial_guess(pb)
     check = euler_singularity(pb)
     if check_only:
-        rep = check_observability(pb, pb.propagate(x0, d), d)
-        return EstimateResult(None, rep.full_rank, str(rep), 0, [], cfg, pb, rep)
+        X = pb.propagate(x0, d)
+        rep = check_observability(pb, X, d)
+        check_heading(rep, pb, SmackSolution(x0=x0, d=d, X=X, cost_history=[], converged=False, message="",
+                                             iterations=0))
+        return EstimateResult(None, rep.determined, str(rep), 0, [], cfg, pb, rep)
     msg = check(Xg) if check else None
     if msg:
         J = pb.cost(x0, d)

@@ -48,10 +48,18 @@ class ObservabilityReport:
     weak: list = field(default_factory=list)
     rel_tol: float = 1e-12
     notes: list = field(default_factory=list)
+    #: Set by the caller when turning the nominal about the vertical leaves J' flat: the
+    #: heading is not determined although the information's rank is full (api.check_heading).
+    heading_undetermined: str | None = None
 
     @property
     def full_rank(self) -> bool:
         return self.rank == len(self.names)
+
+    @property
+    def determined(self) -> bool:
+        """Full rank, and a heading that J' sees."""
+        return self.full_rank and not self.heading_undetermined
 
     def __str__(self) -> str:
         lines = [f"states in the model: {len(self.names)}"]
@@ -68,6 +76,9 @@ class ObservabilityReport:
         for k, v in self.sigma0.items():
             lines.append(f"  {k:18s} {v:.4g}")
         lines += self.notes
+        if self.heading_undetermined:
+            lines.append("HEADING " + self.heading_undetermined + " (at this nominal; the rank above is the "
+                         "Gauss-Newton information's, which counts the turned forcing as curvature)")
         return "\n".join(lines)
 
 

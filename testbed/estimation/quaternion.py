@@ -1027,8 +1027,13 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
     qp = build_quaternion_problem(meas, cfg, source)
     q0, x0, d, _ = initial_guess(qp)
     if check_only:
+        from .api import check_heading
+
         rep = check_quaternion_observability(qp, q0, x0, d)
-        return EstimateResult(None, rep.full_rank, str(rep), 0, [], cfg, qp, rep)
+        Q, X, _ = qp.propagate(q0, x0, d)
+        check_heading(rep, qp, QuaternionSolution(x0=x0, d=d, X=X, cost_history=[], converged=False, message="",
+                                                  iterations=0, q0=q0, Q=Q))
+        return EstimateResult(None, rep.determined, str(rep), 0, [], cfg, qp, rep)
     if cfg.method == "ekf-rts":
         from .quaternion_ekf import solve_single_pass
 
