@@ -78,6 +78,16 @@ def test_an_array_sigma_is_refused_naming_the_variable(tmp_path, flat_truth):
         estimate(read_flight_data(path), example=4)
 
 
+def test_a_sigma_written_as_text_is_refused_naming_the_variable(tmp_path, flat_truth):
+    """``sigma = "0.5"`` (a string attribute) is a writer's mistake: refused on reading."""
+    path = tmp_path / "s.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    with netCDF4.Dataset(path, "a") as nc:
+        nc["theta"].sigma = "0.1"
+    with pytest.raises(FlightDataError, match=r"s\.nc: attribute theta\.sigma = '0\.1' is text; expected a number"):
+        read_flight_data(path)
+
+
 def test_non_finite_numbers_in_an_estimation_file_are_refused(tmp_path):
     p = tmp_path / "e.toml"
     p.write_text('[channels]\nfit = ["phi", "theta", "psi"]\n[forcing]\nattitude = inf\n')
@@ -283,3 +293,16 @@ def test_heading_cause_only_where_the_iteration_ran_out_and_nothing_pins_the_hea
         vel[c].attrs.update(units="m s-1", sigma=0.5)
     pb = build_problem(vel, example_config(2).with_(fit=example_config(2).fit + ("vn", "ve")))
     assert not pb.heading_seen_by_wind_only
+
+
+def test_a_prior_on_a_parameter_that_is_not_estimated_says_what_to_add(tmp_path):
+    from testbed.estimation.config import EstimationConfigError
+
+    p = tmp_path / "e.toml"
+    p.write_text('[channels]\nfit = ["phi", "theta", "psi"]\nknown_inputs = ["wind_n", "wind_e", "wind_d"]\n'
+                 '[prior]\nsigma = {psi_bias = 0.1}\n')
+    with pytest.raises(EstimationConfigError, match=r"prior\.sigma\.psi_bias: psi_bias is not estimated.*"
+                       r"list 'psi' in parameters\.bias"):
+        load_config(p)
+    p.write_text(p.read_text().replace("[prior]", '[parameters]\nbias = ["psi"]\n[prior]'))
+    assert load_config(p).prior_sigma == {"psi_bias": 0.1}

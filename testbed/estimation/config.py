@@ -183,6 +183,11 @@ def _float_map(t: Table, allowed, positive=True):
     out = {}
     for k in list(t.data):
         if k not in allowed:
+            for kind, listed in (("_bias", "bias"), ("_scale_factor", "scale_factor"), ("_delay", "delay")):
+                if str(k).endswith(kind) and str(k)[:-len(kind)] in CHANNELS:
+                    raise EstimationConfigError(t.source, t.key(k), (
+                        f"{k} is not estimated: a-priori information is for estimated states and parameters; "
+                        f"list {str(k)[:-len(kind)]!r} in parameters.{listed} to estimate it"))
             raise EstimationConfigError(t.source, t.key(k), f"unknown name; expected one of {sorted(allowed)}")
         out[k] = t.get(k, float, positive=positive)
     t.done()

@@ -185,6 +185,10 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
         attrs = dict(var.attrs)
         for a in CONVERTED_ATTRS:
             if a in attrs:
+                if isinstance(attrs[a], (str, bytes)):
+                    # a number written as text ("0.5") is a writer's mistake, not a value to guess at
+                    raise FlightDataError(f"{source}: attribute {name}.{a} = {attrs[a]!r} is text; expected a "
+                                          f"number in the variable's units ({unit})")
                 attrs[a] = to_si(attrs[a], unit, dimension=spec.dimension, name=f"{name}.{a}", source=source)
                 if attrs[a].ndim == 0:
                     attrs[a] = float(attrs[a])
