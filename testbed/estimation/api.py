@@ -264,7 +264,7 @@ def _undetermined_heading(problem, sol) -> str | None:
             or _HEADING_CHANNELS & set(problem.channels) or not hasattr(problem, "heading_rotation_rise"):
         return None
     a = np.radians(HEADING_TEST_DEG)
-    rise = max(problem.heading_rotation_rise(sol, s * a) for s in (1.0, -1.0))
+    rise = problem.heading_rotation_rise(sol, (a, -a))
     if rise >= HEADING_RISE_LIMIT:
         return None
     return (f"not determined: the heading -- turning the whole solution about the vertical by "

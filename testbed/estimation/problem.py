@@ -329,32 +329,32 @@ class RecordProblem:
         names = list(self.names)
         out = np.array(X, float, copy=True)
         c, s = np.cos(angle), np.sin(angle)
-        wind = None
-        if air_relative:
-            if "wind_n" in names:
-                wind = X[:, [names.index("wind_n"), names.index("wind_e")]]
-            elif self.wind_input is not None:
-                wind = self.wind_input[:, :2]
+        wind = np.zeros((len(X), 2))           # what the velocity is turned relative to
+        if air_relative and "wind_n" in names:
+            wind = X[:, [names.index("wind_n"), names.index("wind_e")]]
+        elif air_relative and self.wind_input is not None:
+            wind = self.wind_input[:, :2]
         for a, b in self.HORIZONTAL_PAIRS:
-            if a in names and b in names:
-                if air_relative and a == "wind_n":
-                    continue
-                i, j = names.index(a), names.index(b)
-                base = wind if (air_relative and a == "north_dot" and wind is not None) else 0.0
-                va, vb = X[:, i] - (base[:, 0] if np.ndim(base) else 0.0), X[:, j] - (base[:, 1] if np.ndim(base) else 0.0)
-                out[:, i] = c * va - s * vb + (base[:, 0] if np.ndim(base) else 0.0)
-                out[:, j] = s * va + c * vb + (base[:, 1] if np.ndim(base) else 0.0)
+            if a not in names or b not in names or (air_relative and a == "wind_n"):
+                continue
+            i, j = names.index(a), names.index(b)
+            w = wind if a == "north_dot" else np.zeros((len(X), 2))
+            va, vb = X[:, i] - w[:, 0], X[:, j] - w[:, 1]
+            out[:, i] = c * va - s * vb + w[:, 0]
+            out[:, j] = s * va + c * vb + w[:, 1]
         return out
 
-    def heading_rotation_rise(self, sol, angle) -> float:
-        """How much ``J'`` rises when the solution is turned about the vertical by ``angle``:
-        the smaller over two paths, the whole solution turned rigidly and the air-relative
-        velocity turned with the winds kept (the data, known winds and constants stay). Each
-        is an upper bound of the heading's profile-likelihood rise at that angle (the other
-        states are not re-optimized), so a rise below 1/2 at +-angle means the data do not
-        determine the heading to within that angle. Exactly 0 where nothing sees it."""
+    def heading_rotation_rise(self, sol, angles) -> float:
+        """How much ``J'`` rises when the solution is turned about the vertical by ``angles``
+        (one or several, [rad]; the largest rise over them): at each, the smaller over two
+        paths, the whole solution turned rigidly and the air-relative velocity turned with
+        the winds kept (the data, known winds and constants stay). Each is an upper bound of
+        the heading's profile-likelihood rise at that angle (the other states are not
+        re-optimized), so a rise below 1/2 at +-angle means the data do not determine the
+        heading to within that angle. Exactly 0 where nothing sees it."""
         J = self.cost_of(sol)
-        return float(min(self.rotated_cost(sol, angle, air) for air in (False, True)) - J)
+        return float(max(min(self.rotated_cost(sol, a, air) for air in (False, True))
+                         for a in np.atleast_1d(angles)) - J)
 
     def forcing_of(self, X) -> np.ndarray:
         """The forcing ``d`` (N-1, nd) whose propagation from ``X[0]`` is the history ``X``
