@@ -180,7 +180,9 @@ def test_a_delay_that_cycles_between_indexings_ends_with_a_clear_message(turn):
     max_iterations ("J' still falling" with a negative fall); now a shift is entered at most
     twice per solve, the whole-sample search re-solves the shifts the delay asks for, and as
     none is consistent the estimate is NOT converged and says why (its Gauss-Newton sigma,
-    0.02-0.09 s on such records, is not to be believed: there is nothing to determine)."""
+    0.02-0.09 s on such records, is not to be believed: there is nothing to determine). The
+    re-solves show it: the delay moves by several of its sigmas (8.3 here) between
+    indexings while J' stays flat, so the message names the missing signal."""
     ds = _record(turn, "tas", 0.0, step=4)
     rng = np.random.default_rng(3)
     for c in CHANNELS_FIT:
@@ -189,7 +191,7 @@ def test_a_delay_that_cycles_between_indexings_ends_with_a_clear_message(turn):
         ds[c].attrs.update(a)
     res = estimate(ds, _config("tas"))
     assert not res.success
-    assert "delay of tas" in res.message and "does not settle on a whole-sample re-indexing" in res.message
+    assert "the delay of tas is not determined by its channel's signal" in res.message, res.message
     assert res.dataset.attrs["converged"] == 0
 
 
@@ -234,6 +236,36 @@ def test_delay_on_a_jittered_clock_with_missing_samples(turn):
     assert res.problem.delay_shift("alpha") == 3
 
 
+def _off_grid_record(turn, tau, seed=4):
+    """The 2 Hz turn on a clock jittered by +-40 % of a step: on no regular grid
+    (:data:`~testbed.estimation.problem.GRID_JITTER` is a quarter step), alpha ``tau`` late."""
+    rng = np.random.default_rng(seed)
+    times = 0.5 * np.arange(1, 359) + rng.uniform(-0.2, 0.2, 358)
+    ds = turn[list(CHANNELS_FIT) + list(WINDS)].interp(time=times)
+    for c in CHANNELS_FIT:
+        ds[c].attrs.update(turn[c].attrs, sigma=1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05)
+    for w in WINDS:
+        ds[w].attrs.update(turn[w].attrs)
+        ds[w].attrs.pop("sigma", None)
+    ds["alpha"] = ("time", np.interp(times - tau, turn.time.values, turn["alpha"].values), dict(ds["alpha"].attrs))
+    return ds
+
+
+def test_a_delay_beyond_a_step_off_any_grid_is_not_a_converged_answer(turn):
+    """Off any regular grid a delayed channel is not re-indexed: its model extrapolates the
+    state over the whole delay. Within a step of the channel's clock that is the model
+    meant (0.2 s here: recovered); beyond it the solution is marked not converged, saying
+    why and what to do (a user's multi-clock record gave an alpha delay of -8 s, its bias 4
+    sigma off, at a J' above the true delay's, reported converged)."""
+    near = estimate(_off_grid_record(turn, 0.2), _config("alpha").with_(max_iterations=200))
+    assert near.problem.uniform_step is None
+    assert near.success, near.message
+    assert float(near.dataset.alpha_delay) == pytest.approx(0.2, abs=0.03)
+    far = estimate(_off_grid_record(turn, 1.5), _config("alpha").with_(max_iterations=200))
+    assert not far.success and far.dataset.attrs["converged"] == 0
+    assert "the delay of alpha" in far.message and "on no regular grid" in far.message, far.message
+
+
 def test_iterations_used_up_while_reindexing_say_so():
     """J' moves with a delayed channel's whole-sample re-indexing (it may rise there): an
     iteration that runs out while re-indexing does not call J' still falling alone."""
@@ -244,3 +276,53 @@ def test_iterations_used_up_while_reindexing_say_so():
     assert plain.startswith(RAN_OUT) and "re-indexed" not in plain
     msg = ran_out_message(50, hist, 24)
     assert msg.startswith(RAN_OUT) and "re-indexed 24 time(s)" in msg and "2053 to 5e+08" in msg
+
+
+def test_delay_search_rules_on_a_stubbed_resolve(turn):
+    """The rules of smack.refine_delay_shifts with the re-solve stubbed:
+
+    * a delay left outside its indexing's window whose re-solves fit worse and stay outside
+      theirs: "does not settle" when its sigma is under a step; accepted, saying so, when
+      its sigma exceeds a step (the neighbouring indexings are then within its
+      uncertainty), after a single re-solve (a long high-rate record spent ~700 s on five);
+    * a re-solve that fits as well with the delay 3 sigmas away: not determined by the
+      channel's signal (a flat profile: the no-signal case)."""
+    import dataclasses
+
+    from testbed.estimation.smack import refine_delay_shifts
+
+    res = estimate(_record(turn, "alpha", 0.2, step=10, noise_seed=2), _config("alpha").with_(max_iterations=200))
+    assert res.success
+    pb, sol = res.problem, res.solution
+    idl, dt = dict(pb.delayed)["alpha"], pb.uniform_step
+    m0 = pb.delay_shift("alpha")
+    calls = []
+
+    def worse(s, x0):
+        """Outside the window of the indexing tried (1.5 steps off), J' 50 higher."""
+        calls.append(x0[idl])
+        out = dataclasses.replace(s, x0=s.x0.copy(), cost_history=[s.cost_history[-1] + 50.0], iterations=3)
+        out.x0[idl] = (pb.delay_shift("alpha") + 1.5) * dt
+        return out
+
+    def flat(s, x0):
+        """As good a fit with the delay 3 sigmas (of 0.01 s) away."""
+        out = dataclasses.replace(s, x0=s.x0.copy(), cost_history=[s.cost_history[-1]], iterations=3)
+        out.x0[idl] += 0.03
+        return out
+
+    def run(resolve, sigma):
+        pb.set_delay_shift("alpha", m0 + 2)                 # the delay now 2 steps outside its window
+        s = dataclasses.replace(sol, converged=True, message="converged", cost_history=list(sol.cost_history))
+        calls.clear()
+        return refine_delay_shifts(pb, s, resolve, delay_sigma=lambda _: {"alpha": sigma})
+
+    narrow = run(worse, 0.2 * dt)
+    assert not narrow.converged and "does not settle" in narrow.message, narrow.message
+    wide = run(worse, 2.0 * dt)
+    assert wide.converged, wide.message
+    assert "its sigma exceeds a step, so the indexing is within its uncertainty" in wide.message
+    assert len(calls) == 1
+    no_signal = run(flat, 0.01)
+    assert not no_signal.converged and "not determined by its channel's signal" in no_signal.message
+    pb.set_delay_shift("alpha", m0)

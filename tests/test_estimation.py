@@ -455,3 +455,42 @@ def test_smoothing_matches_scipy_savgol():
     v, d1 = smooth_series(t, y, derivatives=1, window_s=10.0)
     np.testing.assert_allclose(v, savgol_filter(y, 201, 3, mode="interp"), atol=1e-10)
     np.testing.assert_allclose(d1, savgol_filter(y, 201, 3, deriv=1, delta=0.05, mode="interp"), atol=1e-9)
+
+
+@pytest.mark.parametrize("attitude", ["euler", "quaternion"])
+def test_air_data_and_specific_force_are_reported_at_the_cg(truth, attitude):
+    """Vanes and pitot on a boom 20 m ahead, accelerometers 8 m aft and off the centre line:
+    the sensors read omega x r and omega_dot x r + omega x (omega x r) more than the c.g.
+    does. The residuals model the sensors; the estimate file reports the aircraft's own air
+    data and specific force at the c.g., the contract's quantities. Lever-arm terms here (max
+    over the record): alpha 1.1 mrad, beta 1.9 mrad, ay and az 0.12 m/s^2 (tas and ax: 0.009,
+    below this 1 Hz fit's own errors, not checked). Errors of the noiseless fit against the
+    c.g. truth, measured: alpha 0.14-0.35 mrad, beta 0.35 mrad, ay, az 0.007 m/s^2 (the
+    forcing's smoothing of the 1 Hz record), so 0.4 and 0.1 of the lever terms separate c.g.
+    from sensor (reporting the sensor's value makes the error the whole term)."""
+    from testbed.sensors import ChannelSpec, SensorSuite
+    from testbed.sensors.suite import RadarSite
+
+    r_air, r_acc = (20.0, 0.0, 0.5), (-8.0, 1.5, 1.0)
+    chans = ("phi", "theta", "psi", "ax", "ay", "az", "tas", "alpha", "beta", "range", "bearing", "h")
+    loc = {c: r_air for c in ("tas", "alpha", "beta")} | {c: r_acc for c in ("ax", "ay", "az")}
+    suite = SensorSuite(channels=tuple(ChannelSpec(c, location=loc.get(c)) for c in chans), site=RadarSite())
+    meas = sense(truth, suite)
+    for c in chans:
+        meas[c].attrs["sigma"] = 1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05
+    for w in ("wind_n", "wind_e", "wind_d"):
+        meas[w] = truth[w].interp(time=meas.time)
+        meas[w].attrs = {k: v for k, v in truth[w].attrs.items() if k != "sigma"}
+    cfg = EstimationConfig(fit=chans, known_inputs=("wind_n", "wind_e", "wind_d"), attitude=attitude,
+                           air_data_position=r_air, accelerometer_position=r_acc)
+    res = estimate(meas, cfg)
+    assert res.success, res.message
+    est, tr = res.dataset, truth.interp(time=res.dataset.time)
+    for c, share in (("alpha", 0.4), ("beta", 0.4), ("ay", 0.1), ("az", 0.1)):
+        at_cg = np.abs(est[c].values - tr[c].values).max()
+        lever = np.abs(meas[c].values - truth[c].interp(time=meas.time).values).max()
+        assert at_cg < share * lever, (c, at_cg, lever)
+    # and the residuals are the sensors' own: measured minus the model at the sensor, as
+    # small as the fit's errors (against the c.g. model they would be the whole term)
+    assert np.nanmax(np.abs(est["residual_beta"].values)) < 0.4 * np.abs(
+        meas["beta"].values - truth["beta"].interp(time=meas.time).values).max()

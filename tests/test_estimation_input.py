@@ -88,6 +88,42 @@ def test_a_sigma_written_as_text_is_refused_naming_the_variable(tmp_path, flat_t
         read_flight_data(path)
 
 
+@pytest.mark.parametrize("name, value", [("origin_lat", "37N"), ("gravity", "9.81"), ("origin_alt", np.nan)])
+def test_a_numeric_global_attribute_written_as_text_is_refused(tmp_path, flat_truth, name, value):
+    """``origin_lat = "37N"`` crashed the Earth model with a ValueError; a text gravity was
+    read as a number. Both are refused on reading (and by the in-memory API), naming the
+    file and attribute."""
+    path = tmp_path / "s.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    ds = read_flight_data(path)
+    with netCDF4.Dataset(path, "a") as nc:
+        setattr(nc, name, value)
+    with pytest.raises(FlightDataError, match=rf"s\.nc: global attribute {name} = .*expected a finite number"):
+        read_flight_data(path)
+    ds.attrs[name] = value
+    if name == "origin_alt":
+        ds.attrs["origin_lat"] = 37.0          # the site's altitude is read with its latitude
+    with pytest.raises(FlightDataError, match=rf"global attribute {name} = .*expected a finite number"):
+        estimate(ds, example=4)
+
+
+def test_values_outside_the_cf_valid_range_are_missing(tmp_path, flat_truth):
+    """CF's ``valid_min`` / ``valid_max`` (in the variable's unit): a recorder's -9999
+    sentinel inside a declared 0-50,000 ft range is a missing sample, not data to fit."""
+    path = tmp_path / "s.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    with netCDF4.Dataset(path, "a") as nc:
+        v = nc["h"]
+        data = v[:]
+        data[10] = -9999.0
+        v[:] = data
+        v.valid_min, v.valid_max = 0.0, 50000.0
+    ds = read_flight_data(path)
+    assert np.isnan(ds["h"].values[10]) and np.isfinite(ds["h"].values[9])
+    res = estimate(ds, example=4)
+    assert res.success, res.message
+
+
 def test_non_finite_numbers_in_an_estimation_file_are_refused(tmp_path):
     p = tmp_path / "e.toml"
     p.write_text('[channels]\nfit = ["phi", "theta", "psi"]\n[forcing]\nattitude = inf\n')
@@ -193,6 +229,11 @@ def test_a_local_misfit_is_noted_where_the_global_check_passes():
     assert "theta at" in note and "local misfit" in res.message
     start = float(note.split("theta at ")[1].split("-")[0])
     assert 50.0 <= start <= 65.0                                        # a window holding the stretch
+    assert "constants" not in note                                      # example 4 estimates none
+    # with a constant estimated the note says it may carry the misfit over the whole record
+    cfg = res.config.with_(bias=("theta",))
+    note_b = estimate(bad, cfg).dataset.attrs["local_misfit"]
+    assert "the constants (theta_bias) are fitted to the whole record" in note_b, note_b
 
 
 @pytest.mark.parametrize("method", ["ekf-rts", "iekf-rts"])
@@ -306,3 +347,14 @@ def test_a_prior_on_a_parameter_that_is_not_estimated_says_what_to_add(tmp_path)
         load_config(p)
     p.write_text(p.read_text().replace("[prior]", '[parameters]\nbias = ["psi"]\n[prior]'))
     assert load_config(p).prior_sigma == {"psi_bias": 0.1}
+
+
+@pytest.mark.parametrize("text, key", [('example = 7\n', "example"),
+                                       ('[channels]\nfit = ["phi"]\nestimated = ["banana", 3]\n', r"channels\.estimated\[0\]")])
+def test_an_unknown_example_or_estimated_quantity_is_refused(tmp_path, text, key):
+    """Both were taken unchecked and written to the estimate file's configuration."""
+    p = tmp_path / "e.toml"
+    body = text if "[channels]" in text else text + '[channels]\nfit = ["phi"]\n'
+    p.write_text(body)
+    with pytest.raises(ConfigError, match=rf"e\.toml: {key}: expected"):
+        load_config(p)

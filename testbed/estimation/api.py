@@ -290,9 +290,14 @@ def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
         return None
     where = ", ".join(f"{c} at {_seconds(a, b)} s ({v:.1f} over {n} samples)" for v, c, a, b, n in bad[:top])
     more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
+    consts = [nm for nm in problem.names if nm.endswith(("_bias", "_scale_factor", "_delay"))]
+    also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
+            "everywhere (seen: an alpha delay of 1 s, 5 sigma, absorbing a climb onset the stiff pitch weight "
+            "cannot follow): re-estimate with looser weights there, or without the window, and compare"
+            if consts else "")
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
             "consistent fit gives about 1): the estimates there are biased beyond their sigmas -- forcing "
-            "weights (Q) too stiff for that part of the maneuver, or an event the model lacks")
+            f"weights (Q) too stiff for that part of the maneuver, or an event the model lacks{also}")
 
 
 def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
@@ -381,7 +386,9 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
     if cfg.method == "smack" and cfg.delay:
         # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
-        sol = smack.refine_delay_shifts(pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check))
+        sol = smack.refine_delay_shifts(
+            pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check),
+            delay_sigma=lambda s: smack.delay_sigmas(pb, pb.P0_inv + smack.backward_pass(pb, s.X, s.d)[0]))
     if cfg.method == "smack" and sol.converged and needs_heading_profile(pb):
         # the heading's honest sigma where only the wind's variation determines it
         sol.heading_profile = heading_profile(pb, sol)

@@ -219,11 +219,14 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
         attitude = top.get("attitude", str, "euler", choices=ATTITUDE_MODELS)
         method = top.get("method", str, "smack", choices=METHOD_NAMES)
         example = top.get("example", int, -1)
+        if example != -1 and not 1 <= example <= 5:
+            raise EstimationConfigError(source, "example", f"expected a paper example 1..5 (or -1: none), "
+                                        f"got {example}")
         earth_model = top.get("earth_model", str, "auto", choices=EARTH_MODELS)
         ch = top.table("channels")
         fit = _names(ch, "fit", CHANNELS)
         known = _names(ch, "known_inputs", KNOWN_INPUTS)
-        estimated = tuple(ch.get("estimated", list, []))
+        estimated = _names(ch, "estimated", set(CHANNELS) | set(KNOWN_INPUTS))
         ch.done()
         if not fit:
             raise EstimationConfigError(source, "channels.fit", "expected at least one channel to fit")

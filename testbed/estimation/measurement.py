@@ -30,6 +30,7 @@ then a modelling error (it is a rotation of the whole problem, which such data c
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -164,6 +165,12 @@ class Geometry:
     r_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gravity: float = frames.G0
     earth: EarthModel | None = None
+
+    def at_cg(self) -> "Geometry":
+        """The same gravity and Earth model with both sensors at the c.g.: the aircraft's own
+        air data and specific force, which the estimate reports (the contract's quantities;
+        the sensors' own are the residuals' model)."""
+        return dataclasses.replace(self, r_air=np.zeros(3), r_acc=np.zeros(3))
 
 
 class Quantity:

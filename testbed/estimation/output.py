@@ -5,6 +5,8 @@ Every state and derived quantity the model determines is written with ``X_sigma`
 ``P_k`` the smoothed covariance); estimated constants as scalars with ``_sigma``; residuals
 ``residual_{channel}`` (measured minus model, SI, NaN where no sample); ``cost`` on an
 ``iteration`` dimension. Known-input winds are copied with ``_sigma`` NaN (not estimated).
+Air data and specific force are the aircraft's, at the c.g. (the contract's quantities),
+also where the sensors sit elsewhere (``[geometry]``): the residuals are the sensors' own.
 
 ``lean=True`` builds what a sweep scores and nothing else: the values, the constants with
 their 1-sigma, ``cost`` and the attributes -- no per-instant ``_sigma`` and no residuals.
@@ -116,7 +118,7 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
     def consume(k0, k1, P):
         k = problem.kinematics(X[k0:k1], slice(k0, k1))
         for q in quantities:
-            qv = channel_value(q, k, problem.geometry)
+            qv = channel_value(q, k, problem.geometry.at_cg())
             vals[q][k0:k1] = qv.val
             if qv.jac:
                 J = np.zeros((k1 - k0, n))
@@ -178,7 +180,7 @@ def _values(problem, X, quantities):
     k = problem.kinematics(X, slice(0, problem.N))
     out = {}
     for q in quantities:
-        v = channel_value(q, k, problem.geometry).val
+        v = channel_value(q, k, problem.geometry.at_cg()).val
         out[q] = frames.wrap_angle(v) if q in ("psi", "bearing", "wind_from", "phi") else np.asarray(v, float)
     return out
 

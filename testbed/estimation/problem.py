@@ -66,11 +66,25 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     if lat is None:
         raise FlightDataError(f"{source}: earth_model = 'round' needs the global attribute 'origin_lat' "
                               "(site latitude, degrees); the file has none")
-    lat = float(lat)
-    if not (np.isfinite(lat) and -90.0 <= lat <= 90.0):
+    lat = _global_number("origin_lat", lat, "degrees", source)
+    if not -90.0 <= lat <= 90.0:
         raise FlightDataError(f"{source}: attribute origin_lat = {lat!r}; expected degrees in [-90, 90]")
-    alt = float(meas.attrs.get("origin_alt", meas.attrs.get("truth_origin_alt", 0.0)))
+    alt = _global_number("origin_alt", meas.attrs.get("origin_alt", meas.attrs.get("truth_origin_alt", 0.0)),
+                         "m", source)
     return EarthModel.at_site(np.radians(lat), alt)
+
+
+def _global_number(name, value, unit, source) -> float:
+    """A numeric global attribute as float; text or a non-finite value is refused."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise ValueError
+        out = float(value)
+    except (TypeError, ValueError):
+        out = np.nan
+    if not np.isfinite(out):
+        raise FlightDataError(f"{source}: global attribute {name} = {value!r}; expected a finite number ({unit})")
+    return out
 
 
 def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
@@ -856,7 +870,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     if not np.all(np.diff(t) > 0):
         k = int(np.argmin(np.diff(t)))
         raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
-    gravity = float(meas.attrs.get("gravity", frames.G0))
+    gravity = _global_number("gravity", meas.attrs.get("gravity", frames.G0), "m s-2", source)
     earth = earth_model_of(meas, config.earth_model, source)
 
     cfg = config

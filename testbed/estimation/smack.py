@@ -40,7 +40,7 @@ from scipy.linalg import lapack
 
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
            "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK", "RAN_OUT",
-           "ran_out_message"]
+           "ran_out_message", "delay_sigmas"]
 
 #: Messages of an iteration that no step along its direction improves.
 NO_STEP_CONVERGED = "converged: no step lowers J' further"
@@ -492,9 +492,50 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
 #: a different fraction of a step changes; the iteration's own choice then stands.
 KEEP_SHIFT = 0.5
 
+#: A delay that moves by more than this many of its sigmas when its channel is re-indexed by
+#: a sample, while J' rises by less than ``min(dev^2 / 8, DELAY_FLAT)``, is not determined by
+#: its signal (:func:`refine_delay_shifts`; measured: at most 0.6 sigma where a signal
+#: determines it, 1.6-13 sigma with J' within -5 to +2.4 where the channel has none).
+DELAY_CONSISTENCY = 1.0
+DELAY_FLAT = 5.0
 
-def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
-    """Whole-sample search over the delayed channels' re-indexing, after convergence.
+
+def delay_sigmas(problem, A) -> dict:
+    """``{channel: 1-sigma of its delay}`` from the initial-state information ``A``
+    (``P0^-1 + M_0``; a delay is a constant state, so its variance is the same at every
+    sample). [s]"""
+    if not problem.delayed:
+        return {}
+    P = _robust_inv(A)
+    return {c: float(np.sqrt(max(P[i, i], 0.0))) for c, i in problem.delayed}
+
+
+def _check_unindexed_delays(problem, sol):
+    """On a record on no regular grid a delayed channel is not re-indexed: its model is the
+    state extrapolated over the whole delay, ``h(Phi(-tau) x_k)``. Over more than a step of
+    the channel's own clock that extrapolation weights the second derivatives by
+    ``tau^2 / 2`` and can trade with a bias (seen: an alpha delay of -8 s with its bias 4
+    sigma off, at a lower J' than the true 0.3 s would give, reported converged). Such a
+    solution is marked not converged, saying why and what to do."""
+    bad = []
+    for c, i in problem.delayed:
+        t = problem.t[problem.mask[:, problem.channels.index(c)]]
+        step = float(np.median(np.diff(t))) if t.size > 1 else np.inf
+        if abs(sol.x0[i]) > step:
+            bad.append(f"the delay of {c} ({sol.x0[i]:.3g} s) is more than a step of its channel ({step:.3g} s) "
+                       "on a record whose samples are on no regular grid (channels on clocks of their own), "
+                       "where the channel is modelled by extrapolating the state over the whole delay: a poor "
+                       "model over that long, which can trade with a bias. Put the channels on one regular "
+                       "grid (samples may be missing; each channel is then re-indexed by whole samples), or "
+                       "fix the delay")
+    if bad:
+        sol.converged = False
+        sol.message = "not converged: " + "; ".join(bad)
+
+
+def refine_delay_shifts(problem, sol, resolve, *, delay_sigma, max_moves=4):
+    """Whole-sample search over the delayed channels' re-indexing, after convergence, and
+    the test that each delay is determined by its channel's signal.
 
     The iteration moves a delay continuously and re-indexes its channel only past half a
     step, entering a shift at most twice (``update_delay_shifts``). Where extrapolating the
@@ -512,6 +553,20 @@ def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
     ``r^2 / 2`` at the solution, so that fewer fitted samples do not pass for a better fit,
     whatever the sigmas' scale.
 
+    A delay whose 1-sigma exceeds a step is re-solved under one other indexing only (the
+    one it asks for, else the next) and may stay outside its window: the neighbouring
+    indexings are within its uncertainty, and re-solving a long high-rate record under each
+    would cost minutes apiece to follow the noise.
+
+    Every re-solve is also a test. A delay that its channel's signal determines comes back
+    under a neighbouring indexing within a fraction of its sigma (measured: at most 0.6);
+    one whose channel has no signal is fitted to the noise through the extrapolation, and
+    its Gauss-Newton sigma (the curvature of fitted noise) is meaningless: it moves by
+    several sigmas (measured: 1.6-13) while J' stays within a few units. A delay moving by
+    more than :data:`DELAY_CONSISTENCY` of its sigma under a fit nearly as good (J' within
+    ``min(dev^2 / 8, DELAY_FLAT)``: a profile at least 4x flatter than the sigma says) makes
+    the solution not converged.
+
     Parameters
     ----------
     problem : RecordProblem
@@ -521,23 +576,29 @@ def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
         A converged solution (``x0``, ``cost_history``, ``iterations``, ``converged``).
     resolve : callable(sol, x0) -> solution
         The solver, warm from ``sol`` with the initial state ``x0``.
+    delay_sigma : callable(sol) -> dict
+        ``{channel: 1-sigma of its delay [s]}`` at solution ``sol`` (:func:`delay_sigmas`).
 
     Returns
     -------
     solution
         ``sol`` or a better one, with ``iterations`` the total over every solve (the first,
         and every candidate tried), ``cost_history`` the first solve's followed by each
-        kept candidate's, ``delay_moves`` the shifts taken, and the message saying how many
-        were tried and taken.
+        kept candidate's, ``delay_moves`` the shifts taken, ``delay_trials`` the
+        ``(channel, shift, delay, converged, score)`` of the first solve and every candidate, and
+        the message saying how many were tried and taken.
     """
     delayed = problem.delayed
     dt = problem.uniform_step
     if not delayed or dt is None or not sol.converged:
         sol.delay_moves = 0
+        if delayed and dt is None and sol.converged:
+            _check_unindexed_delays(problem, sol)
         return sol
     hist = list(sol.cost_history)
     iterations = int(sol.iterations)
     moves_taken = tries = 0
+    trials = [(c, problem.delay_shift(c), float(sol.x0[i]), True, float(sol.cost_history[-1])) for c, i in delayed]
 
     def counts():
         return np.count_nonzero(problem.mask, axis=0)
@@ -568,6 +629,7 @@ def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
         tries += 1
         iterations += int(cand.iterations)
         score = cand.cost_history[-1] + float(share @ (n_best - counts()))
+        trials.append((c, m, float(cand.x0[idl]), bool(cand.converged), float(score)))
         cand_settled = settled(cand)
         if cand.converged and ((cand_settled and not best_settled)
                                or (cand_settled == best_settled and score < best.cost_history[-1] - KEEP_SHIFT)):
@@ -582,11 +644,21 @@ def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
                 problem.set_delay_shift(ch, mm)
         return False
 
+    def usable(m):
+        return abs(m) <= problem.N - 2
+
+    wide = {c for c, sg in delay_sigma(best).items() if not sg <= dt}      # NaN counts as wide
     for c, idl in delayed:
         # a delay left outside its indexing's window (the iteration does not go back to a
         # shift it left): first the shift the delay itself asks for, kept unless clearly worse
         m_tau = int(np.round(best.x0[idl] / dt))
-        if any(ch == c for ch, _, _ in problem.unsettled_delays(best.x0)) and abs(m_tau) <= problem.N - 2:
+        outside = any(ch == c for ch, _, _ in problem.unsettled_delays(best.x0))
+        if c in wide:
+            m = m_tau if outside else problem.delay_shift(c) + 1
+            if usable(m):
+                attempt(c, idl, m)
+            continue
+        if outside and usable(m_tau):
             attempt(c, idl, m_tau)
         moved = False
         for direction in (1, -1):
@@ -594,22 +666,48 @@ def refine_delay_shifts(problem, sol, resolve, *, max_moves=4):
                 break
             for _ in range(max_moves):
                 m = problem.delay_shift(c) + direction
-                if abs(m) > problem.N - 2 or not attempt(c, idl, m):
+                if not usable(m) or not attempt(c, idl, m):
                     break
                 moved = True
     best.delay_moves = moves_taken
+    best.delay_trials = trials
+    sigma = delay_sigma(best) if moves_taken else delay_sigma(sol)
+    tau_best = {c: float(best.x0[i]) for c, i in delayed}
+    moving = {}
+    for c, _, tau, ok, score in trials:
+        dev = abs(tau - tau_best[c]) / sigma[c] if ok and sigma[c] > 0 else 0.0
+        # J' rises by dev^2 / 2 along a delay its data determine; a fit nearly as good (at
+        # least 4x flatter, and within DELAY_FLAT) that far away is a flat profile. A worse
+        # whole sample left behind rises by much more (the loop's accelerometer: 133 at 80
+        # sigma), no-signal channels by -5 to +2.4 at 1.6-13 sigma.
+        flat = score - best.cost_history[-1] < min(dev * dev / 8.0, DELAY_FLAT)
+        if dev > DELAY_CONSISTENCY and flat and dev > moving.get(c, (0.0, 0.0))[0]:
+            moving[c] = (dev, tau)
     unsettled = problem.unsettled_delays(best.x0)
-    if unsettled:
+    wide = {c for c in wide if c not in moving and not sigma[c] <= dt}
+    accepted = [(c, tau, m) for c, tau, m in unsettled if c in wide]
+    unsettled = [u for u in unsettled if u[0] not in wide and u[0] not in moving]
+    failures = [
+        f"the delay of {c} is not determined by its channel's signal: re-solved under another whole-sample "
+        f"indexing it moves from {tau_best[c]:.3g} to {tau:.3g} s, {dev:.1f} times its sigma of {sigma[c]:.2g} s "
+        "(the fit follows the noise through the extrapolation; check that the channel varies over the record, "
+        "or fix the delay)" for c, (dev, tau) in moving.items()]
+    failures += [
+        f"the delay of {c} ({tau:.3g} s) does not settle on a whole-sample re-indexing (left at {m} samples "
+        f"of {dt:.3g} s, it asks for {int(np.round(tau / dt))}): under each indexing its best value lies in "
+        "another's window, a delay the data barely determine (the extrapolation over a fraction of a step "
+        "weighs more than its signal); fix it, or estimate it with a larger sigma of the channel"
+        for c, tau, m in unsettled]
+    if failures:
         best.converged = False
-        best.message = "not converged: " + "; ".join(
-            f"the delay of {c} ({tau:.3g} s) does not settle on a whole-sample re-indexing (left at {m} samples "
-            f"of {dt:.3g} s, it asks for {int(np.round(tau / dt))}): under each indexing its best value lies in "
-            "another's window, a delay the data barely determine (the extrapolation over a fraction of a step "
-            "weighs more than its signal); fix it, or estimate it with a larger sigma of the channel"
-            for c, tau, m in unsettled)
+        best.message = "not converged: " + "; ".join(failures)
+    note = "".join(
+        f"; the delay of {c} ({tau:.3g} +- {sigma[c]:.2g} s) is left outside its whole-sample re-indexing's "
+        f"window ({m} samples of {dt:.3g} s): its sigma exceeds a step, so the indexing is within its "
+        "uncertainty" for c, tau, m in accepted)
     best.iterations = iterations
     best.cost_history = hist
-    best.message = (f"{best.message}; whole-sample delay search: {tries} shift(s) re-solved, "
+    best.message = (f"{best.message}{note}; whole-sample delay search: {tries} shift(s) re-solved, "
                     f"{moves_taken} taken")
     return best
 

@@ -155,6 +155,42 @@ def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
     return ds
 
 
+#: Numeric global attributes and their units: text or a non-finite value is refused.
+NUMERIC_GLOBALS = {"origin_lat": "degrees", "origin_lon": "degrees", "origin_alt": "m", "gravity": "m s-2",
+                   "truth_origin_lat": "degrees", "truth_origin_lon": "degrees", "truth_origin_alt": "m"}
+
+
+def _outside_valid_as_missing(values, attrs):
+    """CF's valid range (``valid_min``, ``valid_max``, ``valid_range``, already in SI): values
+    outside it are missing (a recorder's -9999 sentinel), not data to fit."""
+    lo, hi = -np.inf, np.inf
+    if "valid_range" in attrs:
+        vr = np.ravel(attrs["valid_range"])
+        if vr.size == 2:
+            lo, hi = float(vr[0]), float(vr[1])
+    lo = float(attrs.get("valid_min", lo))
+    hi = float(attrs.get("valid_max", hi))
+    if not (np.isfinite(lo) or np.isfinite(hi)) or values.dtype == bool:
+        return values
+    values = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.where((values < lo) | (values > hi), np.nan, values)
+
+
+def _check_numeric_globals(ds: xr.Dataset, source: str) -> None:
+    for name, unit in NUMERIC_GLOBALS.items():
+        if name not in ds.attrs:
+            continue
+        v = ds.attrs[name]
+        ok = not isinstance(v, (str, bytes, bool, np.bool_)) and np.ndim(v) == 0
+        try:
+            ok = ok and bool(np.isfinite(float(v)))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise FlightDataError(f"{source}: global attribute {name} = {v!r}; expected a finite number ({unit})")
+
+
 def _check_kind(ds: xr.Dataset, source: str, kind: str | None) -> None:
     found = ds.attrs.get("kind")
     if found is not None and found not in KINDS:
@@ -200,6 +236,7 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
                     raise FlightDataError(f"{source}: attribute {name}.{a} = {attrs[a]!r}; expected a number "
                                           f"({SI_UNITS[dim]})") from None
         if convert:
+            values = _outside_valid_as_missing(values, attrs)
             attrs["units"] = spec.units
             out[name] = xr.Variable(var.dims, values, attrs)
     if convert and out:
@@ -232,6 +269,7 @@ def convert_to_si(ds: xr.Dataset, source: str = "<dataset>", kind: str | None = 
         The first violation found, naming ``source`` and the variable.
     """
     _check_kind(ds, source, kind)
+    _check_numeric_globals(ds, source)
     ds = _check_time(ds, source, convert=True)
     return _convert(ds, source, convert=True)
 
@@ -245,6 +283,7 @@ def validate_flight_data(ds: xr.Dataset, source: str = "<dataset>", kind: str | 
     ``kind`` if given).
     """
     _check_kind(ds, source, kind)
+    _check_numeric_globals(ds, source)
     _check_time(ds, source, convert=False)
     _convert(ds, source, convert=False)
 
