@@ -358,3 +358,16 @@ def test_an_unknown_example_or_estimated_quantity_is_refused(tmp_path, text, key
     p.write_text(body)
     with pytest.raises(ConfigError, match=rf"e\.toml: {key}: expected"):
         load_config(p)
+
+
+def test_measurement_sigma_of_the_estimation_file_overrides_the_files(tmp_path, flat_truth):
+    """An analyst's ``[measurement_sigma]`` was silently ignored where the file has a
+    ``sigma``; it is the estimation file's explicit statement, so it wins (and the
+    residual records the sigma used)."""
+    path = tmp_path / "s.nc"
+    _write(path, flat_truth, np.random.default_rng(5))
+    ds = read_flight_data(path)
+    cfg = api.example_config(4).with_(measurement_sigma={"theta": 0.01})
+    res = estimate(ds, cfg)
+    assert res.dataset["residual_theta"].attrs["sigma"] == pytest.approx(0.01)
+    assert res.dataset["residual_phi"].attrs["sigma"] == pytest.approx(ds["phi"].attrs["sigma"])

@@ -25,7 +25,7 @@ An estimation file (TOML) states, for any measurement set::
     sigma = { psi = 0.5 }
     mean = { psi = 0.0 }
 
-    [measurement_sigma]           # used where a file variable has no `sigma` attribute
+    [measurement_sigma]           # 1-sigma of a channel, SI: overrides the file's `sigma`
     tas = 0.5
 
     [geometry]                    # sensor positions from the c.g., body axes, m
@@ -109,7 +109,8 @@ class EstimationConfig:
         A-priori 1-sigma and mean of initial states / parameters (P0); a state not named
         has zero a-priori information (P0^-1 = 0).
     measurement_sigma : dict
-        1-sigma of channels whose file variable has no ``sigma`` attribute. [SI]
+        1-sigma of channels, overriding the file variable's ``sigma`` attribute (or standing
+        in where it has none). [SI]
     air_data_position, accelerometer_position : tuple of 3 float
         Sensor positions from the c.g., body axes. [m]
     max_iterations : int

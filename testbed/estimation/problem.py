@@ -925,7 +925,8 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             raise FlightDataError(f"{source}: variable {c!r} has infinite values")
         if not np.any(np.isfinite(vals)):
             raise FlightDataError(f"{source}: variable {c!r} has no finite sample (all NaN)")
-        s = attrs["sigma"] if attrs["sigma"] is not None else cfg.measurement_sigma.get(c)
+        # the estimation file's [measurement_sigma] is the analyst's statement: it overrides the file's
+        s = cfg.measurement_sigma.get(c, attrs["sigma"])
         if s is None:
             raise FlightDataError(f"{source}: variable {c!r} has no 'sigma' attribute and the estimation "
                                   f"config ({cfg.source}) gives no [measurement_sigma] {c}; the fit needs "
