@@ -396,3 +396,29 @@ def test_an_estimates_notes_are_shown_in_its_example_section(run_dir):
     html = render_html(run_document(rf))
     section = html.split('id="example3"')[1].split("<section")[0]
     assert 'class="banner note"' in section and "SMACK: note: local misfit: the fit does not follow theta" in section
+
+
+def test_tall_figure_and_its_caption_share_one_page(tmp_path):
+    """A figure taller than the page is shrunk so that it and its whole caption fit on one
+    page: nothing before it is pushed to a page of its own, the caption is not split."""
+    import io
+
+    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    from testbed.report.document import _Pager
+
+    fig = plt.figure(figsize=(6.0, 14.0), dpi=20)  # taller than A4's text height; low dpi: fast
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    caption = "A tall figure. " * 60  # several lines at the caption's 110 characters
+    with PdfPages(tmp_path / "t.pdf") as pdf:
+        pg = _Pager(pdf)
+        pg.new_page()  # a fresh page: the image has all of it
+        pg.image(buf.getvalue(), (6.0, 14.0), caption)
+        texts = [t.get_text() for t in pg.fig.texts]
+        assert pg.page_no == 1 and pg.y <= pg.bottom + 0.15  # 0.15: the caption's gap after its last line
+        cap = next(t for t in texts if t.startswith("A tall figure."))
+        assert cap.replace("\n", " ").strip() == caption.strip()  # the whole caption on this page
+        pg.flush()

@@ -112,6 +112,17 @@ def test_point_key_follows_content():
     ("seeds = 2\nexamples = [7]", "examples[0]", "1..5"),
     ("seeds = 2\nmethods = ['kalman']", "methods[0]", "smack"),
     ("seeds = 2\n[[axis]]\nname = 'seed'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]", "axis[0].name", "reserved"),
+    # result variables: the coordinate would collide with the variable when the result is combined
+    ("seeds = 2\n[[axis]]\nname = 'status'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]", "axis[0].name",
+     "per-estimate variable"),
+    ("seeds = 2\n[[axis]]\nname = 'converged'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]", "axis[0].name",
+     "per-estimate variable"),
+    ("seeds = 2\n[[axis]]\nname = 'message'\n[axis.sets]\nfull = []", "axis[0].name", "per-estimate variable"),
+    ("seeds = 2\n[[axis]]\nname = 'wind_speed_error_mean'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]",
+     "axis[0].name", "scored variable"),
+    ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]\n"
+     "[[axis]]\nname = 'alpha_bias_sigma'\nchannels = 'all'\nfield = 'sigma'\nvalues = [1]", "axis[1].name",
+     "scored variable"),
     ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'colour'\nvalues = [1]", "axis[0].field", "expected one of"),
     ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'rate'\nvalues = [1, 1]", "axis[0].values", "distinct"),
     ("seeds = 2\n[[axis]]\nname = 'x'\nchannels = ['range']\nfield = 'rate'\nmode='scale'\nunits='deg'\nvalues = [1]", "axis[0].units", "factor"),
@@ -330,6 +341,16 @@ def _synthetic_result(tmp_path):
     return store.combine(s, pts, tmp_path)
 
 
+def test_reserved_axis_names_cover_every_result_variable(tmp_path):
+    # with score_sigmas-style and constant scores too: every variable a combined result holds
+    ds = _synthetic_result(tmp_path)
+    assert set(ds.data_vars) <= store.result_variable_names()
+    for name in ("phi_nees", "iterations", "wall_time_s", "alpha_bias_error", "tas_scale_factor_true"):
+        assert name in store.result_variable_names()
+    # the shipped axis names (alpha_bias, tas_scale_factor) are constants, not variables: allowed
+    assert "alpha_bias" not in store.result_variable_names()
+
+
 def test_sensitivity_table_hand_values(tmp_path):
     ds = _synthetic_result(tmp_path)
     rows = {(r["axis"], r["method"]): r for r in sensitivity_rows(ds) if r["quantity"] == "wind_speed_error_dev"}
@@ -357,3 +378,125 @@ def test_cli_parser_and_bad_study(tmp_path):
     assert args.run is run and args.seeds == 2 and args.scheduler is None
     with pytest.raises(ConfigError, match=r"bad.toml: seeds: expected a positive value"):
         run(args)
+
+
+def _silent_server():
+    """A loopback TCP server that accepts connections and never answers (a plain TCP or HTTP
+    server where a dask scheduler was expected). Returns (address, close)."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    accepted = []
+
+    def serve():
+        while True:
+            try:
+                accepted.append(srv.accept()[0])
+            except OSError:          # closed
+                return
+
+    threading.Thread(target=serve, daemon=True).start()
+
+    def close():
+        for c in accepted:
+            c.close()
+        srv.close()
+
+    return f"tcp://127.0.0.1:{srv.getsockname()[1]}", close
+
+
+def test_scheduler_that_never_answers_is_refused_within_the_timeout():
+    import time
+
+    from testbed.study.engine import open_client
+
+    address, close = _silent_server()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(ConfigError) as e:
+            open_client(address, connect_timeout_s=1.0)
+        # 1 s asked; the deadline is 1 s past dask's own timeout: 10 s is generous on 2 busy cores
+        assert time.monotonic() - t0 < 10.0
+    finally:
+        close()
+    assert e.value.key == "--scheduler" and address in e.value.problem and "1 s" in e.value.problem
+
+
+def test_interrupt_while_connecting_writes_nothing(tmp_path, monkeypatch):
+    from testbed.io import write_flight_data
+    from testbed.study import engine
+
+    truth = tmp_path / "truth.nc"
+    write_flight_data(kinematic_truth(duration=60.0, rate=10.0, turn_deg=45.0), truth)
+    text = f'maneuvers = ["{truth}"]\nseeds = 1\nexamples = [1]\n' + STUDY.split("seeds = 3", 1)[1]
+
+    def interrupted(scheduler=None, n_workers=None, connect_timeout_s=None):
+        raise KeyboardInterrupt  # a Ctrl-C while the client waits for the scheduler
+
+    monkeypatch.setattr(engine, "open_client", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        engine.run_sweep(study(text), tmp_path / "out", scheduler="tcp://127.0.0.1:1",
+                         cache_dir=tmp_path / "cache", progress=False)
+    assert not (tmp_path / "out").exists()  # the sweep never started: no study.toml, no result.nc
+
+
+@pytest.mark.parametrize("holds, words", [
+    ({"run.json": "{}"}, "holds a `testbed run` (run.json)"),
+    ({"study.toml": 'name = "other"\nseeds = 1\n'}, "another study, 'other'"),
+    ({"study.toml": "name = \n"}, "cannot be read as a study"),
+])
+def test_output_directory_of_something_else_is_refused(tmp_path, holds, words):
+    from testbed import cli
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for name, text in holds.items():
+        (out / name).write_text(text)
+    before = sorted(p.name for p in out.iterdir())
+    src = tmp_path / "t.toml"
+    src.write_text(STUDY)
+    # refused at once, before any truth is flown or scheduler asked
+    with pytest.raises(ConfigError) as e:
+        from testbed.study.engine import run_sweep
+        run_sweep(study(), out, scheduler="tcp://127.0.0.1:1", cache_dir=tmp_path / "cache")
+    assert e.value.key == "-o" and str(out) in e.value.problem and words in e.value.problem
+    assert cli.main(["sweep", str(src), "-o", str(out), "--no-progress"]) == 2
+    assert sorted(p.name for p in out.iterdir()) == before and not (tmp_path / "cache").exists()
+
+
+def test_output_directory_of_the_same_study_is_resumed(tmp_path):
+    from testbed.study.engine import check_sweep_directory
+
+    out = tmp_path / "out"
+    out.mkdir()
+    # the same study with an axis value added: resumed (its chunks that still apply are reused)
+    (out / "study.toml").write_text(STUDY.replace("[1.0, 2.0, 4.0]", "[1.0, 2.0]"))
+    check_sweep_directory(study(), out)
+    # a study named after its file (no `name`): the result's `study` attribute says which it was
+    (out / "study.toml").write_text(STUDY.replace('name = "t"\n', ""))
+    store.write_result(xr.Dataset(attrs={"study": "t"}), out)
+    check_sweep_directory(study(), out)
+    store.write_result(xr.Dataset(attrs={"study": "u"}), out)
+    with pytest.raises(ConfigError, match="another study, 'u'"):
+        check_sweep_directory(study(), out)
+
+
+def test_set_axis_coordinates_get_the_channels_si_unit(tmp_path):
+    axis = "[[axis]]\nname = '{n}'\nchannels = {c}\nfield = '{f}'\n{u}values = [1, 2]\n"
+    text = "seeds = 1\n" + "".join(axis.format(n=n, c=c, f=f, u=u) for n, c, f, u in [
+        ("alpha_sigma", "['alpha', 'beta']", "sigma", ""),      # both angles: rad
+        ("range_bias", "['range']", "bias", ""),                # a length: m
+        ("tas_drift", "['tas']", "drift", ""),                  # a speed: m s-1
+        ("alpha_deg", "['alpha']", "bias", "units = 'deg'\n"),  # as written
+        ("mixed", "['alpha', 'range']", "quantization", ""),    # rad and m: no single unit
+        ("every", "'all'", "sigma", ""),                        # every channel of the suite: none either
+    ])
+    ds = store.combine(study(text), [], tmp_path)  # no chunks needed: the coordinates only
+    units = {a: ds[a].attrs.get("units") for a in ds.attrs["axes"].split()}
+    assert units == {"alpha_sigma": "rad", "range_bias": "m", "tas_drift": "m s-1", "alpha_deg": "deg",
+                     "mixed": None, "every": None}
+    assert "SI unit of each channel" in ds["mixed"].attrs["comment"]
+    assert "SI unit of each channel" in ds["every"].attrs["long_name"]  # the label says so too

@@ -338,3 +338,29 @@ def test_report_of_something_else_is_a_clear_error(tmp_path):
     write_flight_data(kinematic_truth(duration=60.0, rate=5.0, turn_deg=45.0), tmp_path / "truth.nc")
     with pytest.raises(FlightDataError, match=r"truth.nc: attribute 'kind' is 'truth'; expected 'sweep'"):
         build_sweep_report(tmp_path / "truth.nc")
+
+
+def test_report_of_a_damaged_missing_or_wrong_path_names_it(tmp_path, capsys):
+    from testbed.report import main
+
+    ds = _synthetic_result(tmp_path / "sweep")
+    store.write_result(ds, tmp_path / "sweep")
+    full = (tmp_path / "sweep" / "result.nc").read_bytes()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "result.nc").write_bytes(full[:5000])  # `head -c 5000`: truncated, HDF5 error
+    write_flight_data(kinematic_truth(duration=60.0, rate=5.0, turn_deg=45.0), tmp_path / "truth.nc")
+    cases = [
+        (tmp_path / "cut", [f"{tmp_path / 'cut' / 'result.nc'}: unreadable", "damaged or truncated"]),
+        (tmp_path / "cut" / "result.nc", ["result.nc: unreadable", "not a directory"]),
+        (tmp_path / "truth.nc", [f"{tmp_path / 'truth.nc'}: not a directory", "kind 'truth'"]),
+        (tmp_path / "nowhere", [f"{tmp_path / 'nowhere'}: does not exist"]),
+    ]
+    for path, words in cases:
+        with pytest.raises(FlightDataError) as e:
+            build_report(path)
+        for w in words:
+            assert w in str(e.value), (path, str(e.value))
+        assert "missing" not in str(e.value) and "truth.nc/truth.nc" not in str(e.value)
+        assert main([str(path)]) == 2
+        capsys.readouterr()
+    assert not list((tmp_path / "cut").glob("report.*"))

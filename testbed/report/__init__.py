@@ -46,11 +46,31 @@ def build_report(path) -> tuple[Path, Path]:
         A file is missing or unreadable, or a sweep directory has no combined result.
     """
     from testbed.errors import FlightDataError
-    from testbed.study.report import build_sweep_report, is_sweep
+    from testbed.study.report import build_sweep_report, result_kind
 
     d = Path(path)
-    if is_sweep(d):
-        return build_sweep_report(d)
+    expected = ("expected a run directory made by `testbed run`, or a sweep directory (or its result.nc) "
+                "made by `testbed sweep`")
+    if not d.exists():
+        raise FlightDataError(f"{d}: does not exist; {expected}")
+    if not d.is_dir():  # only a sweep's result file may be given instead of its directory
+        try:
+            kind = result_kind(d)
+        except FlightDataError as exc:
+            raise FlightDataError(f"{exc}: {d} is not a directory, nor a sweep result; {expected}") from None
+        if kind == "sweep":
+            return build_sweep_report(d)
+        what = f"a NetCDF file of kind {kind!r}" if kind else "a NetCDF file"
+        raise FlightDataError(f"{d}: not a directory ({what}); {expected}")
+    if (d / "result.nc").is_file():
+        try:
+            kind = result_kind(d / "result.nc")
+        except FlightDataError as exc:  # damaged, not missing: say so, and how to rewrite it
+            raise FlightDataError(f"{exc}: {d} is a sweep directory whose result is damaged or truncated; "
+                                  "run the same `testbed sweep` command again: it rewrites result.nc from "
+                                  "the chunks") from None
+        if kind == "sweep":
+            return build_sweep_report(d)
     if d.is_dir() and not (d / "truth.nc").exists() and ((d / "study.toml").is_file() or (d / "chunks").is_dir()):
         # a sweep directory (study.toml, chunks/) whose result was never combined: a sweep
         # killed outright (SIGKILL, a lost node) before it wrote result.nc

@@ -266,11 +266,15 @@ class _Pager:
 
     def image(self, png: bytes, size_in: tuple, caption: str):
         w, h = size_in
-        scale = min(1.0, TEXT_WIDTH_IN / w, (self.bottom - _TOP_IN - 0.5) / h)
-        w, h = w * scale, h * scale
         cap = textwrap.fill(caption, 110)
-        cap_h = (cap.count("\n") + 1) * 8 * 1.35 * _PT + 0.1
-        self.need(h + cap_h)
+        # what the caption takes below the image: the 0.05 in gap, then its lines (the 8 pt
+        # lines of self.text; its gap after the last line may fall off the page)
+        cap_h = 0.05 + (cap.count("\n") + 1) * 8 * 1.35 * _PT
+        # image and caption fit on one page (0.02 in spare: text() counts whole lines in the
+        # room left, and a rounding error must not push the last caption line over)
+        scale = min(1.0, TEXT_WIDTH_IN / w, (self.bottom - _TOP_IN - cap_h - 0.02) / h)
+        w, h = w * scale, h * scale
+        self.need(h + cap_h + 0.02)
         img = mpimg.imread(io.BytesIO(png), format="png")
         x0 = _MARGIN_IN + (TEXT_WIDTH_IN - w) / 2
         ax = self.fig.add_axes([x0 / A4_SIZE_IN[0], self._fy(self.y + h), w / A4_SIZE_IN[0], h / A4_SIZE_IN[1]])

@@ -73,6 +73,12 @@ def run(args) -> int:
     study = load_study(args.study)
     out = args.output if args.output is not None else Path("sweeps") / study.name
     check_output(out, directory=True, expected="a sweep directory to create or resume")
+    result = out / "result.nc"
+
+    def result_stamp():
+        return result.stat().st_mtime_ns if result.is_file() else None
+
+    before = result_stamp()  # an interrupt before the sweep started leaves an earlier result as it was
     try:
         with _sigterm_as_interrupt():
             outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,
@@ -80,7 +86,7 @@ def run(args) -> int:
                                 progress=False if args.no_progress else None)
     except KeyboardInterrupt as exc:
         how, rc = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
-        if (out / "result.nc").is_file():
+        if result_stamp() != before:
             print(f"testbed sweep: {how}; finished chunks are kept in {out}/chunks and a partial "
                   f"{out}/result.nc written; run the same command again to resume", file=sys.stderr)
         else:  # stopped before anything was planned

@@ -243,18 +243,67 @@ def _probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
         return
 
 
-def open_client(scheduler=None, n_workers=None):
-    """(client, cluster or None): a client of the scheduler at ``scheduler``, else of a new
-    embedded local cluster of ``n_workers`` single-threaded worker processes (default: one
-    per core) with :data:`LOCAL_CLUSTER_CONFIG`. The caller closes both."""
+#: How long connecting to a ``--scheduler`` may take, handshake included. [s]
+CONNECT_TIMEOUT_S = 30.0
+
+
+def _connect(client_class, address: str, timeout_s: float):
+    """``client_class(address)`` within ``timeout_s`` seconds, or TimeoutError.
+
+    dask's ``timeout`` bounds the TCP connection but not the handshake after it: a server that
+    accepts and never answers (a plain TCP or HTTP server on that port) blocks ``Client.start``
+    forever. So the client is made on a daemon thread and waited for with a deadline. A client
+    that is made after the deadline is closed by that thread; one that never is leaves only
+    the daemon thread (and its socket), which does not keep the process alive. The wait is
+    interruptible (Ctrl-C)."""
+    import threading
+
+    lock = threading.Lock()
+    box: dict = {}
+
+    def connect():
+        try:
+            client = client_class(address, timeout=timeout_s)
+        except BaseException as exc:  # noqa: BLE001 -- handed to the waiting thread
+            box["error"] = exc
+            return
+        with lock:
+            if box.get("abandoned"):
+                client.close(timeout=CLOSE_TIMEOUT_S)
+            else:
+                box["client"] = client
+
+    thread = threading.Thread(target=connect, name="testbed-scheduler-connect", daemon=True)
+    thread.start()
+    try:
+        # a little over dask's own timeout, so that its message wins where it has one
+        thread.join(timeout_s + 1.0)
+    finally:
+        with lock:
+            if "client" not in box:
+                box["abandoned"] = True
+    if "client" in box:
+        return box["client"]
+    if "error" in box:
+        raise box["error"]
+    raise TimeoutError(f"no answer as a dask scheduler within {timeout_s:g} s (something accepted the "
+                       "connection but did not speak dask's protocol)")
+
+
+def open_client(scheduler=None, n_workers=None, connect_timeout_s: float | None = None):
+    """(client, cluster or None): a client of the scheduler at ``scheduler`` (connected within
+    ``connect_timeout_s`` seconds, default :data:`CONNECT_TIMEOUT_S`, else ConfigError), else of a new embedded local cluster of
+    ``n_workers`` single-threaded worker processes (default: one per core) with
+    :data:`LOCAL_CLUSTER_CONFIG`. The caller closes both."""
     from distributed import Client, LocalCluster
 
     if scheduler:
         try:
             _probe_scheduler(scheduler)
-            return Client(scheduler, timeout="30s"), None
-        except Exception as exc:  # noqa: BLE001 -- not an address; nobody answered (after the 30 s); or
-            # something that is not a dask scheduler answered (seen: its bytes read as a 3 EiB
+            timeout_s = CONNECT_TIMEOUT_S if connect_timeout_s is None else connect_timeout_s
+            return _connect(Client, scheduler, timeout_s), None
+        except Exception as exc:  # noqa: BLE001 -- not an address; nobody answered (after the timeout);
+            # or something that is not a dask scheduler answered (seen: its bytes read as a 3 EiB
             # message length, MemoryError)
             raise ConfigError("<command line>", "--scheduler",
                               f"cannot connect to a dask scheduler at {scheduler!r}: {exc}; expected the "
@@ -269,6 +318,46 @@ def open_client(scheduler=None, n_workers=None):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     return Client(cluster), cluster
+
+
+def check_sweep_directory(study: Study, out_dir: str | Path, option: str = "-o") -> None:
+    """ConfigError naming ``option`` when ``out_dir`` holds something other than a sweep of
+    ``study``: a ``testbed run`` directory (``run.json``, or its ``truth.nc``), or the sweep
+    of a study of another name (its ``study.toml``; where that has no ``name``, the ``study``
+    attribute of its ``result.nc``). Resuming there would mix the results (or overwrite the
+    other study's ``result.nc``). A new or empty directory, or one of the same study -- also
+    after its axes were edited, which reuses the chunks that still apply -- is fine."""
+    import tomllib
+
+    import xarray as xr
+
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return
+    expected = f"a new or empty directory, or the sweep directory of study {study.name!r} to resume"
+    for marker in ("run.json", "truth.nc"):
+        if (out_dir / marker).exists():
+            raise ConfigError("<command line>", option,
+                              f"{out_dir} holds a `testbed run` ({marker}), not a sweep; expected {expected}")
+    other = None
+    toml_path = out_dir / "study.toml"
+    if toml_path.exists():
+        try:
+            other = tomllib.loads(toml_path.read_text(encoding="utf-8")).get("name")
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError("<command line>", option,
+                              f"{out_dir} holds a study.toml that cannot be read as a study ({exc}); "
+                              f"expected {expected}") from None
+    if not isinstance(other, str) and (out_dir / store.RESULT_NAME).is_file():
+        try:  # the study was named after its file: the result says which
+            with xr.open_dataset(out_dir / store.RESULT_NAME, engine="netcdf4") as ds:
+                other = ds.attrs.get("study")
+        except Exception:  # noqa: BLE001 -- unreadable: rewritten from the chunks at the end
+            other = None
+    if isinstance(other, str) and other != study.name:
+        raise ConfigError("<command line>", option,
+                          f"{out_dir} holds the sweep of another study, {other!r} (this one is {study.name!r}); "
+                          f"its results would be mixed with this study's; expected {expected}")
 
 
 def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None, client=None,
@@ -314,16 +403,19 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     Raises
     ------
     ConfigError
-        A bad study (names the file and key), a truth cache that cannot be written or a
-        scheduler that cannot be reached: found before ``out_dir`` is written.
+        A bad study (names the file and key), an ``out_dir`` that holds a run or another
+        study's sweep (:func:`check_sweep_directory`), a truth cache that cannot be written or
+        a scheduler that cannot be reached: found before ``out_dir`` is written.
     KeyboardInterrupt
         After the finished chunks are kept and a partial ``result.nc`` written (also a
-        subclass of it, as ``testbed sweep`` raises for SIGTERM).
+        subclass of it, as ``testbed sweep`` raises for SIGTERM); an interrupt while
+        connecting to ``scheduler``, before the sweep started, writes nothing.
     """
     log = log or sys.stderr
     if seeds is not None:
         study = study.with_seeds(seeds)
     out_dir = Path(out_dir)
+    check_sweep_directory(study, out_dir)
     # Everything that can be refused (the maneuvers, the sensors, every point's settings, the
     # scheduler) is refused before the sweep directory is written: a bad study leaves nothing.
     points, truths = plan(study, Path(cache_dir) if cache_dir is not None else None)
@@ -381,9 +473,10 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
                         closable.close(timeout=CLOSE_TIMEOUT_S)
                     except Exception:  # closing is best effort: the chunks are already on disk
                         pass
-            if finished or interrupted:  # the complete result, or the partial one
-                if not prepared:         # interrupted before the directory was made
-                    _prepare(study, out_dir)
+            # The complete result, or the partial one. An interrupt before the directory was
+            # prepared (while connecting to a --scheduler) came before the sweep started: nothing
+            # is written (a directory of an earlier run keeps its own result.nc).
+            if prepared and (finished or interrupted):
                 _finish(study, points, out_dir, outcome, missing_methods)
     return outcome
 

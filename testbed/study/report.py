@@ -84,6 +84,24 @@ def is_sweep(path) -> bool:
         return False
 
 
+def result_kind(path) -> str | None:
+    """The ``kind`` attribute of the NetCDF file ``path`` (None if it has none).
+
+    Raises FlightDataError naming the file where it cannot be read (truncated, not NetCDF):
+    unlike :func:`is_sweep`, which answers False for that too."""
+    p = Path(path)
+    try:
+        with xr.open_dataset(p) as ds:
+            kind = ds.attrs.get("kind")
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, ValueError) and "did not find a match" in str(exc):
+            why = "not a NetCDF file"            # xarray's "no backend" message, shortened
+        else:
+            why = getattr(exc, "strerror", None) or str(exc)
+        raise FlightDataError(f"{p}: unreadable ({why})") from None
+    return None if kind is None else str(kind)
+
+
 def load_sweep(path) -> xr.Dataset:
     """The result Dataset of a sweep directory or result file (FlightDataError if not one)."""
     p = _result_path(path)

@@ -29,7 +29,8 @@ optional unless noted)::
     mode = "set"                        # "set": the value replaces the base suite's;
                                         #   "scale": it multiplies it (noise scale: field sigma)
     units = "deg"                       # unit of set values of sigma/bias/drift/quantization
-                                        #   (default: the channel's SI unit)
+                                        #   (default: the channel's SI unit; the coordinate's
+                                        #   ``units``, none where the channels' SI units differ)
     values = [1.0, 0.5, 0.2, 0.1]       # the grid along this axis (required, distinct)
 
     [[axis]]                            # measurement sets: channels switched off
@@ -82,7 +83,8 @@ FIELDS = {
 }
 SI_FIELD_UNITS = {k: v for k, v in FIELDS.items() if v != "unit"}
 
-# Reserved dimension names of the result (an axis may not take one).
+# Reserved dimension names of the result (an axis may not take one); the result's variable
+# names are reserved too (testbed.study.store.result_variable_names, checked in _parse_axis).
 _RESERVED = ("maneuver", "example", "method", "seed", "time", "run", "iteration")
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -136,15 +138,37 @@ class Axis:
         return f"{chans}: {self.field} {verb}{unit}"
 
     @property
-    def unit_label(self) -> str:
-        """Unit of the coordinate values."""
+    def cf_units(self) -> str | None:
+        """CF ``units`` of the coordinate values; None where there is no single unit.
+
+        Set values of sigma/bias/drift/quantization without ``units`` are in the SI unit of
+        each channel (:func:`_si_value` leaves them as written): that unit where every channel
+        of the axis has the same one (the flight-data contract's ``testbed.io.VARIABLES``,
+        which agrees with the estimator's ``_SI[CHANNELS[c]]``), else None -- an axis over
+        channels of different units (``"all"``, or alpha and range) has no unit that CF could
+        state: a made-up string ("SI", "mixed") is not a UDUNITS unit and "1" would claim it
+        dimensionless, so the coordinate gets no ``units`` and a ``comment`` says why."""
         if self.kind == "sets":
-            return ""
+            return None
         if self.mode == "scale":
             return "1"
-        if FIELDS[self.field] == "unit":
-            return self.units or "SI"
-        return FIELDS[self.field]
+        if FIELDS[self.field] != "unit":
+            return FIELDS[self.field]
+        if self.units:
+            return self.units
+        if self.channels is None:  # every channel of the base suite: angles, lengths, rates ...
+            return None
+        from testbed.io import VARIABLES
+
+        found = {VARIABLES[c].units for c in self.channels}
+        return found.pop() if len(found) == 1 else None
+
+    @property
+    def unit_label(self) -> str:
+        """Unit of the coordinate values, for labels ("" for measurement sets)."""
+        if self.kind == "sets":
+            return ""
+        return self.cf_units or "SI unit of each channel"
 
     def canonical(self) -> dict:
         """What the axis does, JSON-able (part of each point's content key)."""
@@ -237,8 +261,16 @@ def _parse_axis(t: Table, used: set) -> Axis:
     name = t.get("name", str)
     if not _NAME_RE.match(name):
         raise ConfigError(t.source, t.key("name"), f"expected an identifier (letters, digits, _), got {name!r}")
-    if name in _RESERVED or name in used:
-        why = "reserved for the result" if name in _RESERVED else "used by another axis"
+    from .store import ESTIMATE_VARIABLES, result_variable_names
+
+    if name in _RESERVED or name in used or name in result_variable_names():
+        if name in _RESERVED:
+            why = "reserved for the result (a dimension)"
+        elif name in used:
+            why = "used by another axis"
+        else:  # the coordinate would collide with the variable when the result is combined
+            what = "a per-estimate" if name in ESTIMATE_VARIABLES else "a scored"
+            why = f"reserved for the result ({what} variable of that name)"
         raise ConfigError(t.source, t.key("name"), f"{name!r} is {why}; choose another name")
     if t.has("sets"):
         sets_tab = t.table("sets")

@@ -31,12 +31,25 @@ import xarray as xr
 from testbed.io import write_netcdf_atomic
 
 __all__ = ["chunk_name", "parse_chunk_name", "write_chunk", "chunk_dataset", "scan_done",
-           "combine", "write_result", "interrupts_held", "RESULT_NAME", "CHUNK_DIR", "STATUS_NOT_RUN"]
+           "combine", "write_result", "interrupts_held", "result_variable_names", "ESTIMATE_VARIABLES", "RESULT_NAME", "CHUNK_DIR", "STATUS_NOT_RUN"]
 
 RESULT_NAME = "result.nc"
 CHUNK_DIR = "chunks"
 #: ``status`` of a (point, method, seed) that no chunk holds yet.
 STATUS_NOT_RUN = -2
+
+#: Per-estimate variables of the result (besides the scored ones of
+#: :func:`testbed.study.tasks.scored_names`); a chunk holds all but ``converged``.
+ESTIMATE_VARIABLES = ("status", "converged", "iterations", "wall_time_s", "message")
+
+
+def result_variable_names() -> set[str]:
+    """Every data-variable name a result can hold (a study axis may not take one: the
+    coordinate and the variable would collide when the result is combined)."""
+    from .tasks import scored_names
+
+    return set(ESTIMATE_VARIABLES) | scored_names()
+
 
 _CHUNK_RE = re.compile(r"^([0-9a-f]+)\.([A-Za-z0-9_\-]+)\.s(\d+)-(\d+)\.nc$")
 
@@ -188,7 +201,7 @@ def combine(study, points, out_dir: Path, *, missing_methods=()) -> xr.Dataset:
         wall[where] = ch["wall_time_s"].values[keep]
         message[where] = np.asarray(ch["message"].values[keep], dtype=object)
         for name in ch.data_vars:
-            if name in ("status", "iterations", "wall_time_s", "message"):
+            if name in ESTIMATE_VARIABLES:
                 continue
             if name not in arrays:
                 arrays[name] = np.full(shape, np.nan)
@@ -197,9 +210,13 @@ def combine(study, points, out_dir: Path, *, missing_methods=()) -> xr.Dataset:
     coords = {"maneuver": ("maneuver", np.asarray(_labels(study), dtype=object))}
     for a in study.axes:
         vals = np.asarray(a.values, dtype=object if a.kind == "sets" else float)
-        coords[a.name] = (a.name, vals, {"long_name": a.describe(), "units": a.unit_label,
-                                         "sweep_field": a.field or "channels_off",
-                                         "sweep_mode": a.mode if a.kind == "field" else "off"})
+        attrs = {"long_name": a.describe(), "units": a.cf_units or "", "sweep_field": a.field or "channels_off",
+                 "sweep_mode": a.mode if a.kind == "field" else "off"}
+        if a.kind == "field" and a.cf_units is None:  # see Axis.cf_units: no single unit to state
+            del attrs["units"]
+            attrs["comment"] = ("values in the SI unit of each channel (flight-data contract), which differ "
+                                "between the channels of this axis: no single unit")
+        coords[a.name] = (a.name, vals, attrs)
     coords["example"] = ("example", np.asarray(study.examples, dtype=np.int32))
     coords["method"] = ("method", np.asarray(methods, dtype=object))
     coords["seed"] = ("seed", seeds, {"long_name": "master seed of the sensor models"})

@@ -20,7 +20,8 @@ import numpy as np
 from testbed.metrics import QUANTITIES, error_series, sigma_name
 
 __all__ = ["TruthRef", "TaskSpec", "resolve_truth", "load_truth", "run_task", "score_estimate",
-           "warm_up", "tune_process", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS"]
+           "warm_up", "tune_process", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS",
+           "ERROR_STATS", "PARAMETER_SCORES", "scored_names"]
 
 #: ``status`` of one estimate in the result.
 STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_ERROR = 1, 0, -1
@@ -28,6 +29,27 @@ STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_ERROR = 1, 0, -1
 #: Estimated constants of an estimate file, ``{channel}_{kind}``, and the sensor attribute
 #: holding the value the sensor models applied.
 PARAMETER_KINDS = {"bias": "sensor_bias", "scale_factor": "sensor_scale_factor", "delay": "sensor_delay"}
+#: Statistics of a quantity's error (``{q}_error_{stat}``) and scores of an estimated
+#: constant (``{channel}_{kind}_{score}``) that :func:`score_estimate` writes.
+ERROR_STATS = ("mean", "dev", "max")
+PARAMETER_SCORES = ("error", "sigma", "true")
+
+
+def scored_names(quantities=None) -> set[str]:
+    """Every variable name :func:`score_estimate` can write: for each quantity (default: all
+    of :data:`testbed.metrics.QUANTITIES`) its error statistics and ``_nees``, and for each
+    channel of the flight-data contract and each of :data:`PARAMETER_KINDS` the scores of
+    that constant. (Which constants appear depends on the estimator; all are listed.)"""
+    from testbed.sensors.suite import CHANNEL_NAMES
+
+    names = set()
+    for q in (QUANTITIES if quantities is None else quantities):
+        names.update(f"{q}_error_{stat}" for stat in ERROR_STATS)
+        names.add(f"{q}_nees")
+    for channel in CHANNEL_NAMES:
+        for kind in PARAMETER_KINDS:
+            names.update(f"{channel}_{kind}_{score}" for score in PARAMETER_SCORES)
+    return names
 
 
 @dataclass(frozen=True)
@@ -230,7 +252,7 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
         d = np.array([]) if err is None else err * factor
         d = d[np.isfinite(d)]
         stats = (np.mean(d), np.std(d), np.max(np.abs(d))) if d.size else (np.nan,) * 3
-        for suffix, v in zip(("mean", "dev", "max"), stats):
+        for suffix, v in zip(ERROR_STATS, stats):
             values[f"{q}_error_{suffix}"] = float(v)
             units[f"{q}_error_{suffix}"] = unit
         if sigma_name(q) in est:
@@ -248,7 +270,7 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
                 values[f"{name}_error"] = (value - true) * factor
                 values[f"{name}_sigma"] = sig * factor
                 values[f"{name}_true"] = true * factor
-                for s in ("error", "sigma", "true"):
+                for s in PARAMETER_SCORES:
                     units[f"{name}_{s}"] = unit
     return values, units
 
