@@ -212,6 +212,18 @@ def test_regular_grid_of_jittered_clocks_with_missing_samples():
     assert _regular_grid(0.01 * np.arange(2000) + rng.uniform(-0.003, 0.003, 2000))[0] is None
 
 
+def _record_at(turn, times, tau):
+    """Noiseless samples of the turn at ``times`` (any clock), alpha ``tau`` late, winds exact."""
+    ds = turn[list(CHANNELS_FIT) + list(WINDS)].interp(time=times)
+    for c in CHANNELS_FIT:
+        ds[c].attrs.update(turn[c].attrs, sigma=1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05)
+    for w in WINDS:
+        ds[w].attrs.update(turn[w].attrs)
+        ds[w].attrs.pop("sigma", None)
+    ds["alpha"] = ("time", np.interp(times - tau, turn.time.values, turn["alpha"].values), dict(ds["alpha"].attrs))
+    return ds
+
+
 def test_delay_on_a_jittered_clock_with_missing_samples(turn):
     """A 2 Hz record whose sample times jitter by up to 20 % of a step and lose 10 % of
     the samples: re-indexed on its grid, each delayed sample read at its own time, the
@@ -220,16 +232,8 @@ def test_delay_on_a_jittered_clock_with_missing_samples(turn):
     tau = 1.5
     rng = np.random.default_rng(4)
     k = np.sort(rng.choice(np.arange(1, 359), 320, replace=False))
-    times = 0.5 * k + rng.uniform(-0.1, 0.1, k.size)
-    t = turn.time.values
-    ds = turn[list(CHANNELS_FIT) + list(WINDS)].interp(time=times)
-    for c in CHANNELS_FIT:
-        ds[c].attrs.update(turn[c].attrs, sigma=1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05)
-    for w in WINDS:
-        ds[w].attrs.update(turn[w].attrs)
-        ds[w].attrs.pop("sigma", None)
-    ds["alpha"] = ("time", np.interp(times - tau, t, turn["alpha"].values), dict(ds["alpha"].attrs))
-    res = estimate(ds, _config("alpha").with_(max_iterations=200))
+    res = estimate(_record_at(turn, 0.5 * k + rng.uniform(-0.1, 0.1, k.size), tau),
+                   _config("alpha").with_(max_iterations=200))
     assert res.success, res.message
     assert res.problem.uniform_step == pytest.approx(0.5, rel=1e-3)
     assert float(res.dataset.alpha_delay) == pytest.approx(tau, abs=0.03)
@@ -240,15 +244,7 @@ def _off_grid_record(turn, tau, seed=4):
     """The 2 Hz turn on a clock jittered by +-40 % of a step: on no regular grid
     (:data:`~testbed.estimation.problem.GRID_JITTER` is a quarter step), alpha ``tau`` late."""
     rng = np.random.default_rng(seed)
-    times = 0.5 * np.arange(1, 359) + rng.uniform(-0.2, 0.2, 358)
-    ds = turn[list(CHANNELS_FIT) + list(WINDS)].interp(time=times)
-    for c in CHANNELS_FIT:
-        ds[c].attrs.update(turn[c].attrs, sigma=1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05)
-    for w in WINDS:
-        ds[w].attrs.update(turn[w].attrs)
-        ds[w].attrs.pop("sigma", None)
-    ds["alpha"] = ("time", np.interp(times - tau, turn.time.values, turn["alpha"].values), dict(ds["alpha"].attrs))
-    return ds
+    return _record_at(turn, 0.5 * np.arange(1, 359) + rng.uniform(-0.2, 0.2, 358), tau)
 
 
 def test_a_delay_beyond_a_step_off_any_grid_is_not_a_converged_answer(turn):
