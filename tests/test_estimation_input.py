@@ -234,6 +234,12 @@ def test_a_local_misfit_is_noted_where_the_global_check_passes():
     cfg = res.config.with_(bias=("theta",))
     note_b = estimate(bad, cfg).dataset.attrs["local_misfit"]
     assert "the constants (theta_bias) are fitted to the whole record" in note_b, note_b
+    # on times from an epoch the window is given into the record, not in epoch seconds
+    epoch = bad.assign_coords(time=bad.time + 1.7e9)
+    epoch.time.attrs = {"units": "s", "time_origin": "1970-01-01 00:00:00"}
+    note_e = estimate(epoch, example=4).dataset.attrs["local_misfit"]
+    start_e = float(note_e.split("theta at ")[1].split("-")[0])
+    assert start_e == start and "s into the record (its first sample 1700000000 s since 1970" in note_e, note_e
 
 
 @pytest.mark.parametrize("method", ["ekf-rts", "iekf-rts"])

@@ -288,7 +288,12 @@ def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
     bad = problem.local_misfit(problem.whitened_residuals(sol))
     if not bad:
         return None
-    where = ", ".join(f"{c} at {_seconds(a, b)} s ({v:.1f} over {n} samples)" for v, c, a, b, n in bad[:top])
+    t0, unit = 0.0, "s"
+    origin = getattr(problem, "raw", {}).get("time", {}).get("time_origin")
+    if origin:      # times from an epoch ("seconds since 1970-01-01"): say where in the record
+        t0, unit = float(problem.t[0]), f"s into the record (its first sample {problem.t[0]:.0f} s since {origin})"
+    where = ", ".join(f"{c} at {_seconds(a - t0, b - t0)} {unit if i == 0 else 's'} ({v:.1f} over {n} samples)"
+                      for i, (v, c, a, b, n) in enumerate(bad[:top]))
     more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
     consts = [nm for nm in problem.names if nm.endswith(("_bias", "_scale_factor", "_delay"))]
     also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
