@@ -494,3 +494,21 @@ def test_air_data_and_specific_force_are_reported_at_the_cg(truth, attitude):
     # small as the fit's errors (against the c.g. model they would be the whole term)
     assert np.nanmax(np.abs(est["residual_beta"].values)) < 0.4 * np.abs(
         meas["beta"].values - truth["beta"].interp(time=meas.time).values).max()
+
+
+def test_psi_and_bearing_biases_with_estimated_winds_leave_the_heading_undetermined(meas1):
+    """Example 1's channels with the psi and the bearing bias estimated (winds are states):
+    turning everything about the site, with both biases taking up the turn, leaves J' flat
+    (flat Earth), so nothing determines the heading. --check gave each bias a 0.5 deg sigma
+    and the solve wandered 16 deg off, "J' still falling", no cause given; the heading test
+    was skipped because psi and bearing are fitted. Now both say the heading is not
+    determined and name the biases."""
+    cfg = api.example_config(1).with_(bias=("psi", "bearing"))
+    pb = build_problem(meas1, cfg)
+    assert pb.heading_references == set()
+    assert build_problem(meas1, api.example_config(1)).heading_references == {"psi", "bearing"}
+    check = estimate(meas1, cfg, check_only=True)
+    assert not check.success and "not determined: the heading" in check.message
+    res = estimate(meas1, cfg)
+    assert not res.success
+    assert "not determined: the heading" in res.message and "psi_bias and bearing_bias take up the turn" in res.message

@@ -247,9 +247,6 @@ def _seconds(a: float, b: float) -> str:
 #: heading the data do not determine to within it. [deg]
 HEADING_TEST_DEG = 30.0
 HEADING_RISE_LIMIT = 0.5
-#: Channels that pin the heading outright (the test is skipped).
-_HEADING_CHANNELS = {"psi", "bearing", "north", "east", "vn", "ve"}
-
 
 def _undetermined_heading(problem, sol) -> str | None:
     """The message when turning the whole solution about the vertical leaves J' flat.
@@ -261,16 +258,19 @@ def _undetermined_heading(problem, sol) -> str | None:
     rise of J' along the rotation is an upper bound of the heading's profile rise
     (:meth:`~.problem.RecordProblem.heading_rotation_rise`), so a small one is conclusive."""
     if getattr(sol, "X", None) is None or getattr(sol, "d", None) is None \
-            or _HEADING_CHANNELS & set(problem.channels) or not hasattr(problem, "heading_rotation_rise"):
+            or not hasattr(problem, "heading_rotation_rise") or problem.heading_references:
         return None
     a = np.radians(HEADING_TEST_DEG)
+    absorbing = [f"{c}_bias" for c in ("psi", "bearing") if c in problem.channels and f"{c}_bias" in problem.names]
     rise = problem.heading_rotation_rise(sol, (a, -a))
     if rise >= HEADING_RISE_LIMIT:
         return None
     return (f"not determined: the heading -- turning the whole solution about the vertical by "
             f"+-{HEADING_TEST_DEG:g} deg raises J' by at most {max(rise, 0.0):.3g} (less than {HEADING_RISE_LIMIT:g}, one "
-            "sigma), so the data do not determine it to within that and its sigma is not meaningful. Fit "
-            "psi, a position, radar or velocity channel, or air data with winds that vary")
+            "sigma), so the data do not determine it to within that and its sigma is not meaningful. "
+            + (f"The estimated {' and '.join(absorbing)} take up the turn: fix one (or give it a prior), or fit "
+               "a position or velocity channel, or measured winds" if absorbing else
+               "Fit psi, a position, radar or velocity channel, or air data with winds that vary"))
 
 
 def check_heading(report, problem, nominal) -> None:

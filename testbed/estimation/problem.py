@@ -358,6 +358,23 @@ class RecordProblem:
             out[:, j] = s * va + c * vb + w[:, 1]
         return out
 
+    def _turn_heading_biases(self, X, angle):
+        """``X`` with the estimated psi and bearing biases taking up a turn of the solution by
+        ``angle`` (``bias - (1 + scale factor) angle``): a measured heading or bearing whose
+        bias is estimated does not see the turn, so it does not pin the heading."""
+        for c in ("psi", "bearing"):
+            if self.model.has(f"{c}_bias"):
+                s = X[:, self.model.index(f"{c}_scale_factor")] if self.model.has(f"{c}_scale_factor") else 0.0
+                X[:, self.model.index(f"{c}_bias")] -= (1.0 + s) * angle
+        return X
+
+    @property
+    def heading_references(self) -> set:
+        """The fitted channels that pin the heading outright: psi and bearing unless their
+        bias is estimated, measured positions and horizontal velocities."""
+        refs = {"psi", "bearing", "north", "east", "vn", "ve"} & set(self.channels)
+        return {c for c in refs if not (c in ("psi", "bearing") and self.model.has(f"{c}_bias"))}
+
     def heading_rotation_rise(self, sol, angles) -> float:
         """How much ``J'`` rises when the solution is turned about the vertical by ``angles``
         (one or several, [rad]; the largest rise over them): at each, the smaller over two
@@ -781,7 +798,7 @@ class Problem(RecordProblem):
     def rotated_cost(self, sol, angle, air_relative=False) -> float:
         """``J'`` of the solution turned about the vertical by ``angle`` (see
         :meth:`heading_rotation_rise`): heading ``+ angle``, horizontal pairs rotated."""
-        X = self._rotate_horizontal(sol.X, angle, air_relative)
+        X = self._turn_heading_biases(self._rotate_horizontal(sol.X, angle, air_relative), angle)
         if self.model.has("psi"):
             X[:, self.model.index("psi")] += angle
         x0 = X[0].copy()

@@ -482,7 +482,7 @@ class QuaternionProblem(RecordProblem):
         accumulated increments stay), the forcing that propagates to them."""
         qz = frames.quat_from_euler(0.0, 0.0, float(angle))
         Q = frames.quat_normalize(_qmul(np.broadcast_to(qz, sol.Q.shape), sol.Q))
-        X = self._rotate_horizontal(sol.X, angle, air_relative)
+        X = self._turn_heading_biases(self._rotate_horizontal(sol.X, angle, air_relative), angle)
         return self.cost_at(Q, X, X[0].copy(), self.forcing_of(X))
 
     def cost_at(self, Q, X, x0, d) -> float:
