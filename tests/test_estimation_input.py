@@ -234,6 +234,15 @@ def test_a_local_misfit_is_noted_where_the_global_check_passes():
     cfg = res.config.with_(bias=("theta",))
     note_b = estimate(bad, cfg).dataset.attrs["local_misfit"]
     assert "the constants (theta_bias) are fitted to the whole record" in note_b, note_b
+    # a stretch the model does not describe at all (theta 6 deg off for 10 s, residuals ~15
+    # sigma there) fails the verdict, though 2J'/m over the record stays under its limit
+    gross = meas.copy(deep=True)
+    gross["theta"] = gross["theta"] + np.where(stretch, np.radians(6.0), 0.0)
+    gross["theta"].attrs.update(meas["theta"].attrs)
+    res_g = estimate(gross, example=4)
+    assert res_g.dataset.attrs["reduced_chi2"] < api.MAX_REDUCED_CHI2
+    assert not res_g.success and res_g.message.startswith("misfit: the fit misses theta at"), res_g.message
+    assert res_g.dataset.attrs["converged"] == 0
     # on times from an epoch the window is given into the record, not in epoch seconds
     epoch = bad.assign_coords(time=bad.time + 1.7e9)
     epoch.time.attrs = {"units": "s", "time_origin": "1970-01-01 00:00:00"}

@@ -281,13 +281,33 @@ def check_heading(report, problem, nominal) -> None:
         report.heading_undetermined = flat
 
 
-def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
-    """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, or None."""
-    if getattr(sol, "X", None) is None:
+#: A local misfit (mean squared whitened residual over a window, :meth:`local_misfit`) above
+#: this fails the verdict: the model does not describe that stretch at all. Maneuver
+#: transients a stiff forcing weight does not follow leave 5-27 on the default flight (both
+#: methods, all five examples); a one-pass EKF-RTS that lost track on a user's mid-turn record
+#: left 215 (roll 25 sigma off, constants 5-8 sigma off) with 2J'/m at 3.0, under its limit.
+GROSS_LOCAL_MISFIT = 100.0
+
+
+def _gross_local_misfit(bad, t0=0.0) -> str | None:
+    """The verdict's message when the worst window of :meth:`local_misfit` is gross."""
+    if not bad or bad[0][0] <= GROSS_LOCAL_MISFIT:
         return None
+    v, c, a, b, n = bad[0]
+    return (f"misfit: the fit misses {c} at {_seconds(a - t0, b - t0)} s by a mean squared residual of "
+            f"{v:.0f} sigma^2 over {n} samples (above {GROSS_LOCAL_MISFIT:g}; a stiff forcing weight leaves 5-30 "
+            "at a maneuver transient): the model does not describe that stretch -- an event it lacks, a "
+            "sensor fault, or a method that lost track there -- and the estimates are not to be trusted")
+
+
+def _local_misfit_note(problem, sol, top: int = 3) -> tuple[str | None, str | None]:
+    """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, and the
+    verdict's message if the worst window is gross (:data:`GROSS_LOCAL_MISFIT`)."""
+    if getattr(sol, "X", None) is None:
+        return None, None
     bad = problem.local_misfit(problem.whitened_residuals(sol))
     if not bad:
-        return None
+        return None, None
     t0, unit = 0.0, "s"
     origin = getattr(problem, "raw", {}).get("time", {}).get("time_origin")
     if origin:      # times from an epoch ("seconds since 1970-01-01"): say where in the record
@@ -302,7 +322,8 @@ def _local_misfit_note(problem, sol, top: int = 3) -> str | None:
             if consts else "")
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
             "consistent fit gives about 1): the estimates there are biased beyond their sigmas -- forcing "
-            f"weights (Q) too stiff for that part of the maneuver, or an event the model lacks{also}")
+            f"weights (Q) too stiff for that part of the maneuver, or an event the model lacks{also}"), \
+        _gross_local_misfit(bad, t0)
 
 
 def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
@@ -343,7 +364,11 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
-    local = _local_misfit_note(problem, sol)       # 0.5 ms of a ~30 ms estimate
+    local, gross = _local_misfit_note(problem, sol)       # 0.5 ms of a ~30 ms estimate
+    if success and gross:
+        success, message = False, gross
+        ds.attrs["converged"] = 0
+        ds.attrs["message"] = message
     if local:
         notes.append(local)
         ds.attrs["local_misfit"] = local
