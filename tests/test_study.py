@@ -500,3 +500,21 @@ def test_set_axis_coordinates_get_the_channels_si_unit(tmp_path):
                      "mixed": None, "every": None}
     assert "SI unit of each channel" in ds["mixed"].attrs["comment"]
     assert "SI unit of each channel" in ds["every"].attrs["long_name"]  # the label says so too
+
+
+def test_a_rate_above_the_truth_rate_is_refused_before_the_sweep(tmp_path):
+    """A rate axis reaching 100 Hz on a 20 Hz truth: the sensor models refuse it, and found
+    only when the sweep ran it was a permanent failed case (status -1) of a sweep that
+    exited 0. It is refused at plan time, naming the axis."""
+    from testbed.study.engine import _check_rates
+
+    path = tmp_path / "truth.nc"
+    kinematic_truth(rate=20.0).isel(time=slice(0, 200)).to_netcdf(path)
+    text = "seeds = 1\n[[axis]]\nname = 'radar_rate'\nchannels = ['range']\nfield = 'rate'\nvalues = [1.0, 100.0]"
+    s = study(text)
+    truths = {m: TruthRef(label=m, kind="file", key="k", path=str(path), maneuver=None, cache_dir=None)
+              for m in s.maneuvers}
+    with pytest.raises(ConfigError, match=r"axis\[0\]\.values: range at 100 Hz .* above the truth rate 20 Hz"):
+        _check_rates(s, points(s), truths)
+    ok = study(text.replace("100.0", "20.0"))
+    _check_rates(ok, points(ok), truths)

@@ -116,7 +116,33 @@ def plan(study: Study, cache_dir: Path | None = None):
         except ConfigError as exc:
             raise ConfigError(study.source, "maneuvers", str(exc)) from None
     points = expand(study, {k: t.key for k, t in truths.items()})
+    _check_rates(study, points, truths)
     return points, truths
+
+
+def _check_rates(study: Study, points, truths) -> None:
+    """ConfigError naming the axis (or the sensors) when a point samples a channel faster
+    than its maneuver's truth: the sensor models refuse it, and found only when the sweep
+    runs it was a permanent failed case (status -1) of a sweep that exits 0."""
+    import xarray as xr
+
+    from testbed.sensors.sense import _RATE_RTOL, _truth_rate
+
+    rates = {}
+    for label, ref in truths.items():
+        with xr.open_dataset(ref.path, decode_times=False) as tr:
+            rates[label] = _truth_rate(np.asarray(tr["time"].values, float), ref.path)
+    for p in points:
+        for ch in p.suite.channels:
+            if ch.rate is None or ch.rate <= rates[p.maneuver] * (1.0 + _RATE_RTOL):
+                continue
+            axis = next((a for a in study.axes if a.kind == "field" and a.field == "rate"
+                         and (a.channels is None or ch.name in a.channels)), None)
+            key = f"{axis.key}.values" if axis is not None else "sensors"
+            raise ConfigError(study.source, key,
+                              f"{ch.name} at {ch.rate:g} Hz (point {p.settings}, example {p.example}) is above "
+                              f"the truth rate {rates[p.maneuver]:g} Hz of maneuver {p.maneuver!r}; expected rates "
+                              "a sensor can sample from that truth")
 
 
 def _contiguous_batches(seeds, size):
