@@ -364,3 +364,25 @@ def test_report_of_a_damaged_missing_or_wrong_path_names_it(tmp_path, capsys):
         assert main([str(path)]) == 2
         capsys.readouterr()
     assert not list((tmp_path / "cut").glob("report.*"))
+
+
+def test_sweep_report_scores_the_rms_error_so_a_bias_shows():
+    """A bias sweep moves the error's mean, not its spread: the report ranked by the
+    deviation alone (a user's 1 deg alpha bias: wind error mean 3.2 m/s, dev 0.21 -> 0.30,
+    "ratio 1.4"). score_estimate now writes the RMS, sqrt(mean^2 + dev^2) by hand here,
+    and the report's panels and sensitivity tables use it where the result has it."""
+    from testbed.study.report import scored_variables
+    from testbed.study.tasks import score_estimate
+
+    t = np.arange(10.0)
+    truth = xr.Dataset({"tas": ("time", np.full(10, 100.0))}, coords={"time": t})
+    est = truth.copy()
+    est["tas"] = est["tas"] + 1.0 + np.where(np.arange(10) % 2 == 0, 0.5, -0.5)   # mean 1, dev 0.5 [m/s]
+    values, _ = score_estimate(est, None, truth, ["tas"])
+    kt = 1.0 / 0.514444
+    assert values["tas_error_mean"] == pytest.approx(1.0 * kt, rel=1e-5)
+    assert values["tas_error_dev"] == pytest.approx(0.5 * kt, rel=1e-5)
+    assert values["tas_error_rms"] == pytest.approx(np.sqrt(1.25) * kt, rel=1e-5)
+    ds = xr.Dataset({"tas_error_dev": ("seed", [0.5]), "tas_error_rms": ("seed", [1.1])}, attrs={"quantities": "tas"})
+    assert [n for n, _ in scored_variables(ds)] == ["tas_error_rms"]
+    assert [n for n, _ in scored_variables(ds.drop_vars("tas_error_rms"))] == ["tas_error_dev"]

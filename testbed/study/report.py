@@ -18,14 +18,15 @@ What is shown
   did not converge, or was not run (an interrupted sweep, a method not available), with a
   table of the points concerned and the estimators' messages.
 * **Error against each swept setting** (one section per axis): per scored quantity, the
-  median over seeds of the error's standard deviation over the record (``*_error_dev``),
+  median over seeds of the RMS over the record of the error (``*_error_rms``, which a bias
+  moves as much as noise does; ``*_error_dev`` in results written before it was scored),
   with the 16th-84th percentile band over seeds, one line per method; when the study has
   exactly one other axis (of at most 6 values) one line per value of that axis as well,
   otherwise the other axes are held at their first value (list the baseline first in the
   study file). Estimated constants (``alpha_bias`` ...) are shown as the median absolute
   error. Statistics use converged estimates only; the last panel is the fraction that
   converged. Then the axis's **sensitivity table**: per quantity, method and example, the
-  error deviation at the axis's smallest and largest values (first and last label of a
+  error (RMS, or deviation) at the axis's smallest and largest values (first and last label of a
   measurement-set axis) (median over seeds, then mean over the other axes), their ratio,
   and the log-log slope ``d ln(err) / d ln(setting)`` when every value is positive.
 * **Honesty of the sigmas** (when the study scored them, ``score_sigmas = true``, or
@@ -34,7 +35,7 @@ What is shown
   per constant the mean of ``(error / sigma)^2`` and the share within 3 sigma, with the
   interval that 95 % of honest sweeps would fall in (chi-square over the seeds, the independent samples); then, per axis, that
   mean against the setting.
-* **Method against method**: per quantity, each (point, seed)'s error deviation of one
+* **Method against method**: per quantity, each (point, seed)'s RMS error (or deviation) of one
   method against the first method's, with the line y = x (converged estimates of both).
 * **Provenance**: the result file, the study file as run (text), the software versions
   the result records, the estimators' wall times.
@@ -118,13 +119,16 @@ def load_sweep(path) -> xr.Dataset:
 
 
 def scored_variables(ds: xr.Dataset) -> list[tuple[str, str]]:
-    """[(variable, label)]: each quantity's ``*_error_dev`` and each constant's ``*_error``."""
+    """[(variable, label)]: each quantity's ``*_error_rms`` (``*_error_dev`` in results
+    written before the RMS was scored) and each constant's ``*_error``."""
     out = []
     for q in str(ds.attrs.get("quantities", "")).split():
-        name = f"{q}_error_dev"
-        if name in ds and np.isfinite(ds[name].values).any():
-            label, unit = QUANTITIES[q][0], ds[name].attrs.get("units", "")
-            out.append((name, f"{label} error dev [{unit}]"))
+        for stat, what in (("rms", "RMS error"), ("dev", "error dev")):
+            name = f"{q}_error_{stat}"
+            if name in ds and np.isfinite(ds[name].values).any():
+                label, unit = QUANTITIES[q][0], ds[name].attrs.get("units", "")
+                out.append((name, f"{label} {what} [{unit}]"))
+                break
     for name in sorted(ds.data_vars):
         if name.endswith("_error") and np.isfinite(ds[name].values).any():
             out.append((name, f"|{name[:-6]} error| [{ds[name].attrs.get('units', '')}]"))
@@ -178,9 +182,10 @@ def _figure(size_in):
 def _panel_text(ds: xr.Dataset, name: str) -> tuple[str, str]:
     """(panel title, y label with unit) of a scored variable: the label is short enough for a panel."""
     unit = _unit(ds, name) or "1"
-    if name.endswith("_error_dev"):
-        q = name[: -len("_error_dev")]
-        return (QUANTITIES[q][0] if q in QUANTITIES else q), f"error deviation [{unit}]"
+    for suffix, what in (("_error_rms", "RMS error"), ("_error_dev", "error deviation")):
+        if name.endswith(suffix):
+            q = name[: -len(suffix)]
+            return (QUANTITIES[q][0] if q in QUANTITIES else q), f"{what} [{unit}]"
     return f"{name[: -len('_error')]} (estimated constant)", f"|estimate - applied| [{unit}]"
 
 
@@ -599,7 +604,8 @@ def _axis_section(ds: xr.Dataset, axis: str, sens_rows: list):
         sec.blocks.append(FigureBlock(
             fig, f"{what} against {axis}" + (f" ({k + 1} of {len(chunks)})" if len(chunks) > 1 else "")
             + f": median over seeds (lines) and the {_BAND[0]:g}th-{_BAND[1]:g}th percentile band over seeds, "
-              "converged estimates only; quantities: standard deviation over the record of estimate minus truth; "
+              "converged estimates only; quantities: RMS over the record of estimate minus truth (its standard "
+              "deviation in results written before the RMS was scored); "
               "constants: absolute estimate minus applied value."
             + (" Last panel: fraction of the run estimates that converged." if last and part else ""),
             ident=f"fig-{axis}-{k}"))

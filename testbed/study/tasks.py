@@ -31,7 +31,7 @@ STATUS_CONVERGED, STATUS_NOT_CONVERGED, STATUS_ERROR = 1, 0, -1
 PARAMETER_KINDS = {"bias": "sensor_bias", "scale_factor": "sensor_scale_factor", "delay": "sensor_delay"}
 #: Statistics of a quantity's error (``{q}_error_{stat}``) and scores of an estimated
 #: constant (``{channel}_{kind}_{score}``) that :func:`score_estimate` writes.
-ERROR_STATS = ("mean", "dev", "max")
+ERROR_STATS = ("mean", "dev", "max", "rms")
 PARAMETER_SCORES = ("error", "sigma", "true")
 
 
@@ -251,7 +251,8 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
             err = None
         d = np.array([]) if err is None else err * factor
         d = d[np.isfinite(d)]
-        stats = (np.mean(d), np.std(d), np.max(np.abs(d))) if d.size else (np.nan,) * 3
+        # rms = sqrt(mean^2 + dev^2): what a bias sweep moves (dev alone hides a constant offset)
+        stats = (np.mean(d), np.std(d), np.max(np.abs(d)), np.sqrt(np.mean(d * d))) if d.size else (np.nan,) * 4
         for suffix, v in zip(ERROR_STATS, stats):
             values[f"{q}_error_{suffix}"] = float(v)
             units[f"{q}_error_{suffix}"] = unit
