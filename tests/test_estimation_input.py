@@ -386,3 +386,32 @@ def test_measurement_sigma_of_the_estimation_file_overrides_the_files(tmp_path, 
     res = estimate(ds, cfg)
     assert res.dataset["residual_theta"].attrs["sigma"] == pytest.approx(0.01)
     assert res.dataset["residual_phi"].attrs["sigma"] == pytest.approx(ds["phi"].attrs["sigma"])
+
+
+def test_a_recorder_dropout_gets_estimate_rows_with_growing_sigmas():
+    """Every channel silent for 40 s (a recorder dropout): the record has no rows there, so
+    the estimate had none exactly where an investigator needs it. Rows without
+    measurements are inserted at the median step (problem.fill_gaps, with a note); the
+    smoother carries the state across under its forcing model, and the sigmas grow (theta
+    0.0008 -> 0.02 rad, north 1.6 -> 8.7 m measured). Errors in the gap stay within 3 of
+    those sigmas for attitude, position and altitude (measured max |z| 0.7-1.7; the known
+    limit: the wind's random walk is too stiff for this flight's wind change over 40 s,
+    |z| up to 4.7, docs/estimation.md)."""
+    tr = kinematic_truth(duration=180.0, rate=20.0)
+    meas = sense(tr, load_suite("example4"), seed=2)
+    t = meas.time.values
+    cut = meas.isel(time=np.nonzero((t < 60.0) | (t >= 100.0))[0])
+    res = estimate(cut, example=4)
+    assert res.success, res.message
+    assert "40 row(s) without measurements inserted in 1 gap(s)" in res.message
+    e = res.dataset
+    te = e.time.values
+    gap = (te > 60.0) & (te < 100.0)
+    assert gap.sum() == 39 and e.sizes["time"] == cut.sizes["time"] + 40
+    truth = tr.interp(time=e.time)
+    for q in ("theta", "psi", "north", "h"):
+        sig = e[f"{q}_sigma"].values
+        assert sig[gap].mean() > 3.0 * sig[~gap].mean(), q
+        z = (e[q].values - truth[q].values)[gap] / sig[gap]
+        assert np.abs(z).max() < 3.0, (q, np.abs(z).max())
+    assert np.isnan(e["residual_theta"].values[gap]).all()

@@ -104,6 +104,47 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
             "rotating round-Earth model, or declare earth_model = \"flat\" where the data are flat by construction")
 
 
+#: An interval longer than this many median steps is a gap that :func:`fill_gaps` fills.
+GAP_FILL_FACTOR = 3.0
+
+
+def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR):
+    """The record with rows of no measurement inserted in its gaps, and a note (or None).
+
+    A recorder dropout leaves no rows, so the estimate would have none exactly where an
+    investigator needs it. Each interval longer than ``factor`` median steps gets rows at
+    the median step (on a regular grid with missing samples, its missing grid points): the
+    smoother carries the state across them under its forcing model, and the sigmas there
+    grow as they should. Every variable is NaN on the new rows (a known wind is
+    interpolated over them as over any gap). ``time`` must already be valid.
+
+    Returns
+    -------
+    (xarray.Dataset, str or None)
+    """
+    raw = np.asarray(meas["time"].values)
+    if raw.ndim != 1 or raw.size < 4 or not np.issubdtype(raw.dtype, np.number):
+        return meas, None
+    raw = raw.astype(float)
+    dt = np.diff(raw)
+    step = float(np.median(dt))
+    long = np.nonzero(dt > factor * step)[0]
+    if not long.size:
+        return meas, None
+    extra = [raw[i] + step * np.arange(1, int(np.floor(dt[i] / step - 0.5)) + 1) for i in long]
+    extra = np.concatenate(extra)
+    attrs = dict(meas["time"].attrs)
+    out = meas.reindex(time=np.sort(np.concatenate([raw, extra])))
+    out["time"].attrs.update(attrs)
+    widest = int(np.argmax(dt[long]))
+    a, b = raw[long[widest]], raw[long[widest] + 1]
+    unit = attrs.get("units", "s")
+    note = (f"{extra.size} row(s) without measurements inserted in {long.size} gap(s) of the record (the longest "
+            f"{b - a:.3g} {unit}, {a:.6g}-{b:.6g}), so that the estimate covers them; its sigmas there come from "
+            "the forcing model alone")
+    return out, note
+
+
 def _notes(meas, cfg, fit, earth, model) -> list:
     """The notes of :attr:`RecordProblem.notes` for a record read with a config."""
     notes = [earth_model_note(meas, cfg.earth_model, fit)]
@@ -887,6 +928,11 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     if not np.all(np.diff(t) > 0):
         k = int(np.argmin(np.diff(t)))
         raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
+    meas, gap_note = fill_gaps(meas, source)
+    if gap_note:
+        t = np.asarray(meas["time"].values, dtype=float)
+        if np.issubdtype(meas["time"].dtype, np.number):
+            t = to_si(t, tu, dimension="time", name="time", source=source)
     gravity = _global_number("gravity", meas.attrs.get("gravity", frames.G0), "m s-2", source)
     earth = earth_model_of(meas, config.earth_model, source)
 
@@ -985,4 +1031,4 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model))
+                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model) + ([gap_note] if gap_note else []))
