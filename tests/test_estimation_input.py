@@ -415,3 +415,24 @@ def test_a_recorder_dropout_gets_estimate_rows_with_growing_sigmas():
         z = (e[q].values - truth[q].values)[gap] / sig[gap]
         assert np.abs(z).max() < 3.0, (q, np.abs(z).max())
     assert np.isnan(e["residual_theta"].values[gap]).all()
+
+
+def test_fill_gaps_finds_dropouts_by_the_local_step():
+    """A gap is an interval longer than 3 times the median of its 10 neighbours on each
+    side: a 20 s dropout of a 1 Hz record is filled at 1 s (on its grid); a record whose
+    100 Hz channel stops after 10 s while 1 Hz air data go on has none (against the global
+    median step of 0.01 s every 1 s interval would have been a gap)."""
+    import xarray as xr
+
+    from testbed.estimation.problem import fill_gaps
+
+    def record(t):
+        return xr.Dataset({"tas": ("time", np.ones(t.size))}, coords={"time": ("time", t, {"units": "s"})})
+
+    t = np.delete(np.arange(100.0), np.arange(40, 60))
+    out, note = fill_gaps(record(t))
+    np.testing.assert_array_equal(out.time.values, np.arange(100.0))
+    assert np.isnan(out.tas.values[40:60]).all() and out.time.attrs["units"] == "s"
+    assert note.startswith("20 row(s) without measurements inserted in 1 gap(s)")
+    mixed = np.concatenate([np.arange(0.0, 10.0, 0.01), np.arange(10.0, 180.0, 1.0)])
+    assert fill_gaps(record(mixed))[1] is None

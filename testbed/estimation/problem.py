@@ -108,15 +108,17 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
 GAP_FILL_FACTOR = 3.0
 
 
-def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR):
+def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR, *, around: int = 10):
     """The record with rows of no measurement inserted in its gaps, and a note (or None).
 
     A recorder dropout leaves no rows, so the estimate would have none exactly where an
-    investigator needs it. Each interval longer than ``factor`` median steps gets rows at
-    the median step (on a regular grid with missing samples, its missing grid points): the
-    smoother carries the state across them under its forcing model, and the sigmas there
-    grow as they should. Every variable is NaN on the new rows (a known wind is
-    interpolated over them as over any gap). ``time`` must already be valid.
+    investigator needs it. An interval longer than ``factor`` times the local step (the
+    median of the ``around`` intervals on each side: a record whose 100 Hz channel stops
+    while 1 Hz air data go on has no gap) gets rows at that step (on a regular grid with
+    missing samples, its missing grid points; coarser if that would more than double the
+    record). The smoother carries the state across them under its forcing model, and the
+    sigmas there grow as they should. Every variable is NaN on the new rows (a known wind
+    is interpolated over them as over any gap). ``time`` must already be valid.
 
     Returns
     -------
@@ -127,17 +129,26 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
         return meas, None
     raw = raw.astype(float)
     dt = np.diff(raw)
-    step = float(np.median(dt))
-    long = np.nonzero(dt > factor * step)[0]
+    padded = np.concatenate([np.full(around, np.nan), dt, np.full(around, np.nan)])
+    win = np.lib.stride_tricks.sliding_window_view(padded, 2 * around + 1).copy()
+    win[:, around] = np.nan                          # the interval itself is not its own neighbour
+    local = np.nanmedian(win, axis=1)
+    long = np.nonzero(dt > factor * local)[0]
     if not long.size:
         return meas, None
-    extra = [raw[i] + step * np.arange(1, int(np.floor(dt[i] / step - 0.5)) + 1) for i in long]
-    extra = np.concatenate(extra)
+    fill = local[long]
+    total = float(np.sum(dt[long] / fill))
+    if total > raw.size:
+        fill = fill * total / raw.size
+    extra = np.concatenate([raw[i] + f * np.arange(1, int(np.floor(dt[i] / f - 0.5)) + 1)
+                            for i, f in zip(long, fill)])
+    if not extra.size:
+        return meas, None
     attrs = dict(meas["time"].attrs)
     out = meas.reindex(time=np.sort(np.concatenate([raw, extra])))
     out["time"].attrs.update(attrs)
-    widest = int(np.argmax(dt[long]))
-    a, b = raw[long[widest]], raw[long[widest] + 1]
+    widest = long[int(np.argmax(dt[long]))]
+    a, b = raw[widest], raw[widest + 1]
     unit = attrs.get("units", "s")
     note = (f"{extra.size} row(s) without measurements inserted in {long.size} gap(s) of the record (the longest "
             f"{b - a:.3g} {unit}, {a:.6g}-{b:.6g}), so that the estimate covers them; its sigmas there come from "
