@@ -238,6 +238,16 @@ def test_delay_on_a_jittered_clock_with_missing_samples(turn):
     assert res.problem.uniform_step == pytest.approx(0.5, rel=1e-3)
     assert float(res.dataset.alpha_delay) == pytest.approx(tau, abs=0.03)
     assert res.problem.delay_shift("alpha") == 3
+    # and with a 30 s dropout: its rows (problem.fill_gaps) are the grid's missing points, so
+    # the record stays on its grid and the delay keeps its re-indexing (review: filled at a
+    # median step, the record left the grid and the delay was refused as off-grid)
+    keep = (k < 150) | (k > 210)
+    res = estimate(_record_at(turn, (0.5 * k + rng.uniform(-0.1, 0.1, k.size))[keep], tau),
+                   _config("alpha").with_(max_iterations=200))
+    assert res.success, res.message
+    assert "without measurements inserted in" in res.message
+    assert res.problem.uniform_step == pytest.approx(0.5, rel=1e-3)
+    assert float(res.dataset.alpha_delay) == pytest.approx(tau, abs=0.03)
 
 
 def _off_grid_record(turn, tau, seed=4):
@@ -252,7 +262,9 @@ def test_a_delay_beyond_a_step_off_any_grid_is_not_a_converged_answer(turn):
     state over the whole delay. Within a step of the channel's clock that is the model
     meant (0.2 s here: recovered); beyond it the solution is marked not converged, saying
     why and what to do (a user's multi-clock record gave an alpha delay of -8 s, its bias 4
-    sigma off, at a J' above the true delay's, reported converged)."""
+    sigma off, at a J' above the true delay's, reported converged). The rule also refuses
+    this noiseless record's correct 1.5 s (SMACK recovers 1.49 s): it cannot tell the two
+    apart, and the message's remedy (one regular grid) serves both."""
     near = estimate(_off_grid_record(turn, 0.2), _config("alpha").with_(max_iterations=200))
     assert near.problem.uniform_step is None
     assert near.success, near.message
@@ -260,6 +272,10 @@ def test_a_delay_beyond_a_step_off_any_grid_is_not_a_converged_answer(turn):
     far = estimate(_off_grid_record(turn, 1.5), _config("alpha").with_(max_iterations=200))
     assert not far.success and far.dataset.attrs["converged"] == 0
     assert "the delay of alpha" in far.message and "on no regular grid" in far.message, far.message
+    # every method's model is the same extrapolation (review: EKF-RTS gave 2.77 +- 0.15 s,
+    # 8.7 sigma off, as a success)
+    ekf = estimate(_off_grid_record(turn, 1.5), _config("alpha"), method="ekf-rts")
+    assert not ekf.success and "on no regular grid" in ekf.message, ekf.message
 
 
 def test_iterations_used_up_while_reindexing_say_so():
@@ -294,10 +310,10 @@ def test_delay_search_rules_on_a_stubbed_resolve(turn):
     m0 = pb.delay_shift("alpha")
     calls = []
 
-    def worse(s, x0):
-        """Outside the window of the indexing tried (1.5 steps off), J' 50 higher."""
+    def worse(s, x0, by=50.0):
+        """Outside the window of the indexing tried (1.5 steps off), J' ``by`` higher."""
         calls.append(x0[idl])
-        out = dataclasses.replace(s, x0=s.x0.copy(), cost_history=[s.cost_history[-1] + 50.0], iterations=3)
+        out = dataclasses.replace(s, x0=s.x0.copy(), cost_history=[s.cost_history[-1] + by], iterations=3)
         out.x0[idl] = (pb.delay_shift("alpha") + 1.5) * dt
         return out
 
@@ -315,10 +331,17 @@ def test_delay_search_rules_on_a_stubbed_resolve(turn):
 
     narrow = run(worse, 0.2 * dt)
     assert not narrow.converged and "does not settle" in narrow.message, narrow.message
-    wide = run(worse, 2.0 * dt)
+    wide = run(worse, 3.0 * dt)            # 2.5 steps off: within half a step and a sigma
     assert wide.converged, wide.message
     assert "its sigma exceeds a step, so the indexing is within its uncertainty" in wide.message
     assert len(calls) == 1
+    # far outside its window (8.5 steps), a wide sigma does not make the indexing fine
+    pb.set_delay_shift("alpha", m0)
+    far = dataclasses.replace(sol, converged=True, message="converged", cost_history=list(sol.cost_history))
+    pb.set_delay_shift("alpha", m0 + 9)
+    far_res = refine_delay_shifts(pb, far, lambda s_, x0: worse(s_, x0, by=1e4),   # (the samples it drops
+                                  delay_sigma=lambda _: {"alpha": 2.0 * dt})          # must not make it "better")
+    assert not far_res.converged and "does not settle" in far_res.message, far_res.message
     no_signal = run(flat, 0.01)
     assert not no_signal.converged and "not determined by its channel's signal" in no_signal.message
     pb.set_delay_shift("alpha", m0)

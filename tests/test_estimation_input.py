@@ -403,7 +403,7 @@ def test_a_recorder_dropout_gets_estimate_rows_with_growing_sigmas():
     cut = meas.isel(time=np.nonzero((t < 60.0) | (t >= 100.0))[0])
     res = estimate(cut, example=4)
     assert res.success, res.message
-    assert "40 row(s) without measurements inserted in 1 gap(s)" in res.message
+    assert "40 row(s) without measurements inserted in 1 dropout(s)" in res.message
     e = res.dataset
     te = e.time.values
     gap = (te > 60.0) & (te < 100.0)
@@ -417,22 +417,48 @@ def test_a_recorder_dropout_gets_estimate_rows_with_growing_sigmas():
     assert np.isnan(e["residual_theta"].values[gap]).all()
 
 
-def test_fill_gaps_finds_dropouts_by_the_local_step():
-    """A gap is an interval longer than 3 times the median of its 10 neighbours on each
-    side: a 20 s dropout of a 1 Hz record is filled at 1 s (on its grid); a record whose
-    100 Hz channel stops after 10 s while 1 Hz air data go on has none (against the global
-    median step of 0.01 s every 1 s interval would have been a gap)."""
+def test_fill_gaps_finds_dropouts_where_every_channel_is_silent():
+    """A dropout is where every channel is in one of its own (its samples more than 3 of its
+    own steps apart). Filled on the record's grid: a 20 s dropout of a jittered 1 Hz record
+    gets its missing grid points, and the record stays on its grid (review: filling at a
+    median step knocked a jittered record off it, and its delays lost their re-indexing).
+    Not dropouts: a 100 Hz channel that stops after 10 s while 1 Hz air data go on; three
+    10 Hz channels 1 ms apart (a median row step of 1 ms made every 0.1 s a "gap")."""
     import xarray as xr
 
-    from testbed.estimation.problem import fill_gaps
+    from testbed.estimation.problem import _regular_grid, fill_gaps
 
-    def record(t):
-        return xr.Dataset({"tas": ("time", np.ones(t.size))}, coords={"time": ("time", t, {"units": "s"})})
+    def record(**channels):
+        t = np.unique(np.concatenate(list(channels.values())))
+        return xr.Dataset({c: ("time", np.where(np.isin(t, tc), 1.0, np.nan)) for c, tc in channels.items()},
+                          coords={"time": ("time", t, {"units": "s"})})
 
-    t = np.delete(np.arange(100.0), np.arange(40, 60))
-    out, note = fill_gaps(record(t))
-    np.testing.assert_array_equal(out.time.values, np.arange(100.0))
-    assert np.isnan(out.tas.values[40:60]).all() and out.time.attrs["units"] == "s"
-    assert note.startswith("20 row(s) without measurements inserted in 1 gap(s)")
-    mixed = np.concatenate([np.arange(0.0, 10.0, 0.01), np.arange(10.0, 180.0, 1.0)])
-    assert fill_gaps(record(mixed))[1] is None
+    rng = np.random.default_rng(1)
+    t = np.delete(np.arange(100.0), np.arange(40, 60)) + rng.uniform(-0.2, 0.2, 80)
+    out, note = fill_gaps(record(tas=t))
+    assert out.sizes["time"] == 100 and np.isnan(out.tas.values[40:60]).all() and out.time.attrs["units"] == "s"
+    step, grid = _regular_grid(out.time.values)
+    assert step == pytest.approx(1.0, rel=1e-2) and np.array_equal(grid, np.arange(100))
+    assert note.startswith("20 row(s) without measurements inserted in 1 dropout(s)")
+    assert fill_gaps(record(ax=np.arange(0.0, 10.0, 0.01), tas=np.arange(0.0, 180.0, 1.0)))[1] is None
+    base = np.arange(0.0, 60.0, 0.1)
+    assert fill_gaps(record(phi=base, theta=base + 0.001, psi=base + 0.002))[1] is None
+
+
+def test_the_valid_range_of_a_packed_variable_is_in_packed_units(tmp_path):
+    """CF: a packed variable (int16 with scale_factor) states valid_range in packed units.
+    Applied to the unpacked values, readings of 40,000-59,000 ft fell outside a range of
+    [-500, 30000] counts and became missing (review)."""
+    path = tmp_path / "p.nc"
+    with netCDF4.Dataset(path, "w") as nc:
+        nc.createDimension("time", 5)
+        v = nc.createVariable("time", "f8", ("time",))
+        v.units = "s"
+        v[:] = np.arange(5.0)
+        h = nc.createVariable("h", "i2", ("time",))
+        h.units, h.scale_factor, h.valid_range = "ft", 2.0, np.array([-500, 30000], np.int16)
+        h[:] = np.array([1000.0, 40000.0, 59000.0, 61000.0, 20000.0])      # 61000 ft: 30500 counts, invalid
+    ds = read_flight_data(path)
+    ft = 0.3048
+    np.testing.assert_allclose(ds["h"].values[[0, 1, 2, 4]], np.array([1000.0, 40000.0, 59000.0, 20000.0]) * ft)
+    assert np.isnan(ds["h"].values[3])

@@ -386,3 +386,7 @@ def test_sweep_report_scores_the_rms_error_so_a_bias_shows():
     ds = xr.Dataset({"tas_error_dev": ("seed", [0.5]), "tas_error_rms": ("seed", [1.1])}, attrs={"quantities": "tas"})
     assert [n for n, _ in scored_variables(ds)] == ["tas_error_rms"]
     assert [n for n, _ in scored_variables(ds.drop_vars("tas_error_rms"))] == ["tas_error_dev"]
+    # resumed from older chunks: the RMS only for some estimates -> the deviation for all
+    mixed = xr.Dataset({"tas_error_dev": ("seed", [0.5, 0.6]), "tas_error_rms": ("seed", [1.1, np.nan])},
+                       attrs={"quantities": "tas"})
+    assert [n for n, _ in scored_variables(mixed)] == ["tas_error_dev"]

@@ -285,7 +285,7 @@ def check_heading(report, problem, nominal) -> None:
 #: this fails the verdict: the model does not describe that stretch at all. Maneuver
 #: transients a stiff forcing weight does not follow leave 5-27 on the default flight (both
 #: methods, all five examples); a one-pass EKF-RTS that lost track on a user's mid-turn record
-#: left 215 (roll 25 sigma off, constants 5-8 sigma off) with 2J'/m at 3.0, under its limit.
+#: left 216 (roll 25 sigma off, constants 5-8 sigma off) with 2J'/m at 3.0, under its limit.
 GROSS_LOCAL_MISFIT = 100.0
 
 
@@ -295,7 +295,7 @@ def _gross_local_misfit(bad, t0=0.0) -> str | None:
         return None
     v, c, a, b, n = bad[0]
     return (f"misfit: the fit misses {c} at {_seconds(a - t0, b - t0)} s by a mean squared residual of "
-            f"{v:.0f} sigma^2 over {n} samples (above {GROSS_LOCAL_MISFIT:g}; a stiff forcing weight leaves 5-30 "
+            f"{v:.0f} sigma^2 over {n} samples (above {GROSS_LOCAL_MISFIT:g}; a stiff forcing weight leaves 5-27 "
             "at a maneuver transient): the model does not describe that stretch -- an event it lacks, a "
             "sensor fault, or a method that lost track there -- and the estimates are not to be trusted")
 
@@ -418,7 +418,8 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
         sol = smack.refine_delay_shifts(
             pb, sol, lambda s, x0_: _smack_method(pb, x0_, s.d, check),
-            delay_sigma=lambda s: smack.delay_sigmas(pb, pb.P0_inv + smack.backward_pass(pb, s.X, s.d)[0]))
+            delay_sigma=lambda s: smack.delay_sigmas(pb, smack.initial_information(pb, s.X, s.d)))
+    smack.check_unindexed_delays(pb, sol)          # every method: a long delay off any grid
     if cfg.method == "smack" and sol.converged and needs_heading_profile(pb):
         # the heading's honest sigma where only the wind's variation determines it
         sol.heading_profile = heading_profile(pb, sol)

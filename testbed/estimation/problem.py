@@ -77,8 +77,8 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
 def _global_number(name, value, unit, source) -> float:
     """A numeric global attribute as float; text or a non-finite value is refused."""
     try:
-        if isinstance(value, (str, bytes)):
-            raise ValueError
+        if isinstance(value, (str, bytes, bool, np.bool_)) or np.ndim(value) != 0:
+            raise ValueError        # as the reader refuses them (flightdata._check_numeric_globals)
         out = float(value)
     except (TypeError, ValueError):
         out = np.nan
@@ -108,17 +108,20 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
 GAP_FILL_FACTOR = 3.0
 
 
-def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR, *, around: int = 10):
-    """The record with rows of no measurement inserted in its gaps, and a note (or None).
+def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR):
+    """The record with rows of no measurement inserted in its dropouts, and a note (or None).
 
     A recorder dropout leaves no rows, so the estimate would have none exactly where an
-    investigator needs it. An interval longer than ``factor`` times the local step (the
-    median of the ``around`` intervals on each side: a record whose 100 Hz channel stops
-    while 1 Hz air data go on has no gap) gets rows at that step (on a regular grid with
-    missing samples, its missing grid points; coarser if that would more than double the
-    record). The smoother carries the state across them under its forcing model, and the
-    sigmas there grow as they should. Every variable is NaN on the new rows (a known wind
-    is interpolated over them as over any gap). ``time`` must already be valid.
+    investigator needs it. An interval between two rows is a dropout where every channel
+    (every variable on ``time``) is in one of its own: its previous and next samples more
+    than ``factor`` of its own median steps apart (channels on clocks of their own, a dense
+    channel that stops while others go on, a radar every 10 s: none of these is a dropout).
+    A dropout gets rows at the record's grid step where :func:`_regular_grid` finds one (its
+    missing grid points: the whole-sample re-indexing of delays keeps working), else at the
+    finest channel's step; at a whole multiple of it if that would more than double the
+    record. The smoother carries the state across them under its forcing model, and the
+    sigmas there grow. Every variable is NaN on the new rows (a known wind is interpolated
+    over them as over any gap). ``time`` must already be valid.
 
     Returns
     -------
@@ -129,30 +132,47 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
         return meas, None
     raw = raw.astype(float)
     dt = np.diff(raw)
-    padded = np.concatenate([np.full(around, np.nan), dt, np.full(around, np.nan)])
-    win = np.lib.stride_tricks.sliding_window_view(padded, 2 * around + 1).copy()
-    win[:, around] = np.nan                          # the interval itself is not its own neighbour
-    local = np.nanmedian(win, axis=1)
-    long = np.nonzero(dt > factor * local)[0]
+    gap = np.ones(dt.size, bool)
+    steps = []
+    for name, var in meas.data_vars.items():
+        if "time" not in var.dims or not np.issubdtype(var.dtype, np.number):
+            continue
+        ok = np.isfinite(np.asarray(var.values, float))
+        if ok.ndim > 1:        # a sample anywhere along the other dims (runs) counts
+            ok = np.moveaxis(ok, var.get_axis_num("time"), -1).reshape(-1, raw.size).any(axis=0)
+        ts = raw[ok]
+        if ts.size < 2:
+            continue
+        own = float(np.median(np.diff(ts)))
+        steps.append(own)
+        i_prev = np.searchsorted(ts, raw[:-1], side="right") - 1
+        i_next = np.searchsorted(ts, raw[1:], side="left")
+        prev = np.where(i_prev >= 0, ts[np.clip(i_prev, 0, ts.size - 1)], -np.inf)
+        nxt = np.where(i_next < ts.size, ts[np.clip(i_next, 0, ts.size - 1)], np.inf)
+        gap &= (nxt - prev) > factor * own
+    if not steps:
+        return meas, None
+    grid_step, _ = _regular_grid(raw)
+    base = grid_step if grid_step is not None else min(steps)
+    long = np.nonzero(gap & (dt > factor * base))[0]
     if not long.size:
         return meas, None
-    fill = local[long]
-    total = float(np.sum(dt[long] / fill))
-    if total > raw.size:
-        fill = fill * total / raw.size
-    extra = np.concatenate([raw[i] + f * np.arange(1, int(np.floor(dt[i] / f - 0.5)) + 1)
-                            for i, f in zip(long, fill)])
+    total = float(np.sum(dt[long])) / base
+    # coarser by a whole multiple where the fill would more than double the record
+    fill = base * max(1, int(np.ceil(total / raw.size)))
+    extra = np.concatenate([raw[i] + fill * np.arange(1, int(np.floor(dt[i] / fill - 0.5)) + 1) for i in long])
     if not extra.size:
         return meas, None
     attrs = dict(meas["time"].attrs)
     out = meas.reindex(time=np.sort(np.concatenate([raw, extra])))
     out["time"].attrs.update(attrs)
     widest = long[int(np.argmax(dt[long]))]
-    a, b = raw[widest], raw[widest + 1]
+    a, b = raw[widest] - raw[0], raw[widest + 1] - raw[0]
     unit = attrs.get("units", "s")
-    note = (f"{extra.size} row(s) without measurements inserted in {long.size} gap(s) of the record (the longest "
-            f"{b - a:.3g} {unit}, {a:.6g}-{b:.6g}), so that the estimate covers them; its sigmas there come from "
-            "the forcing model alone")
+    unit = unit.split(" since ")[0] if " since " in str(unit) else unit
+    note = (f"{extra.size} row(s) without measurements inserted in {long.size} dropout(s) of the record (the "
+            f"longest {b - a:.3g} {unit}, {a:.6g}-{b:.6g} {unit} into the record), so that the estimate covers "
+            "them; its sigmas there come from the forcing model alone")
     return out, note
 
 
@@ -374,13 +394,14 @@ class RecordProblem:
     @property
     def heading_seen_by_wind_only(self) -> bool:
         """Whether only the wind's variation along the flight determines the heading: the
-        horizontal velocity is a state, and neither a position state nor a heading or
-        inertial-velocity channel pins it (the inertial velocity is then seen only as the air
+        horizontal velocity is a state, and neither a position state nor a heading (whose
+        bias is not estimated) or inertial-velocity channel pins it (the inertial velocity is then seen only as the air
         data rotated by the attitude, plus the wind; docs/estimation.md, "Example 2: what
         determines the heading")."""
         names = set(self.names)
+        # a psi channel whose bias is estimated does not pin it (heading_references)
         return ({"north_dot", "east_dot"} <= names and "north" not in names
-                and not {"psi", "vn", "ve"} & set(self.channels))
+                and not {"psi", "vn", "ve"} & self.heading_references)
 
     #: Horizontal (north, east) state pairs that a rotation of the whole solution about the
     #: vertical turns (positions about the site, velocities, accelerations, winds).
@@ -1020,7 +1041,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             ok = np.isfinite(vals)
             if not ok.any():
                 raise FlightDataError(f"{source}: known input {w!r} has no finite sample (all NaN)")
-            sg = attrs["sigma"] if attrs["sigma"] is not None else cfg.measurement_sigma.get(w)
+            sg = cfg.measurement_sigma.get(w, attrs["sigma"])        # the estimation file wins, as above
             if sg:
                 # A noisy measured wind is smoothed under the state model's own wind model
                 # (random walk of intensity q) before it is used as a known input.

@@ -68,8 +68,8 @@ from testbed import frames
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem, wind_rate_term
-from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, delay_sigmas, ran_out_message,
-                    refine_delay_shifts, solve_initial_step, weak_directions)
+from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, check_unindexed_delays, delay_sigmas,
+                    ran_out_message, refine_delay_shifts, solve_initial_step, weak_directions)
 from .state_models import LinearStateModel, build_euler_model, euler_chains
 
 __all__ = [
@@ -1044,6 +1044,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
             sol = refine_delay_shifts(qp, sol, lambda s, x0_: solve(
                 qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol),
                 delay_sigma=lambda s: delay_sigmas(qp, initial_information(qp, s.q0, s.x0, s.d)))
+    check_unindexed_delays(qp, sol)                # every method: a long delay off any grid
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0           # the covariance is computed for the dataset

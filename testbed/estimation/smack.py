@@ -40,7 +40,7 @@ from scipy.linalg import lapack
 
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
            "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK", "RAN_OUT",
-           "ran_out_message", "delay_sigmas"]
+           "ran_out_message", "delay_sigmas", "initial_information", "check_unindexed_delays"]
 
 #: Messages of an iteration that no step along its direction improves.
 NO_STEP_CONVERGED = "converged: no step lowers J' further"
@@ -500,6 +500,13 @@ DELAY_CONSISTENCY = 1.0
 DELAY_FLAT = 5.0
 
 
+def initial_information(problem, X, d) -> np.ndarray:
+    """``P0^-1 + M_0`` at the nominal ``(X, d)`` (n, n), by a backward filter that keeps no
+    gains beyond its first chunk (memory O(CHUNK n^2), unlike :func:`backward_pass`)."""
+    disc, inv = _intervals(problem)
+    return problem.P0_inv + _backward_checkpoints(problem, X, d, disc, inv)[0]
+
+
 def delay_sigmas(problem, A) -> dict:
     """``{channel: 1-sigma of its delay}`` from the initial-state information ``A``
     (``P0^-1 + M_0``; a delay is a constant state, so its variance is the same at every
@@ -510,19 +517,25 @@ def delay_sigmas(problem, A) -> dict:
     return {c: float(np.sqrt(max(P[i, i], 0.0))) for c, i in problem.delayed}
 
 
-def _check_unindexed_delays(problem, sol):
+def check_unindexed_delays(problem, sol):
     """On a record on no regular grid a delayed channel is not re-indexed: its model is the
     state extrapolated over the whole delay, ``h(Phi(-tau) x_k)``. Over more than a step of
     the channel's own clock that extrapolation weights the second derivatives by
     ``tau^2 / 2`` and can trade with a bias (seen: an alpha delay of -8 s with its bias 4
     sigma off, at a lower J' than the true 0.3 s would give, reported converged). Such a
-    solution is marked not converged, saying why and what to do."""
+    solution is marked not converged, saying why and what to do. Every method's (SMACK,
+    EKF-RTS, IEKF-RTS): the model is theirs too. It also refuses a correct long delay there
+    (the 2 Hz turn's 1.5 s, recovered to 0.01 s): that is the price of a rule that cannot
+    tell it from the -8 s."""
+    if problem.uniform_step is not None or not problem.delayed or not sol.converged:
+        return
     bad = []
     for c, i in problem.delayed:
         t = problem.t[problem.mask[:, problem.channels.index(c)]]
         step = float(np.median(np.diff(t))) if t.size > 1 else np.inf
-        if abs(sol.x0[i]) > step:
-            bad.append(f"the delay of {c} ({sol.x0[i]:.3g} s) is more than a step of its channel ({step:.3g} s) "
+        tau = float(sol.X[0, i])
+        if abs(tau) > step:
+            bad.append(f"the delay of {c} ({tau:.3g} s) is more than a step of its channel ({step:.3g} s) "
                        "on a record whose samples are on no regular grid (channels on clocks of their own), "
                        "where the channel is modelled by extrapolating the state over the whole delay: a poor "
                        "model over that long, which can trade with a bias. Put the channels on one regular "
@@ -592,8 +605,6 @@ def refine_delay_shifts(problem, sol, resolve, *, delay_sigma, max_moves=4):
     dt = problem.uniform_step
     if not delayed or dt is None or not sol.converged:
         sol.delay_moves = 0
-        if delayed and dt is None and sol.converged:
-            _check_unindexed_delays(problem, sol)
         return sol
     hist = list(sol.cost_history)
     iterations = int(sol.iterations)
@@ -685,8 +696,11 @@ def refine_delay_shifts(problem, sol, resolve, *, delay_sigma, max_moves=4):
             moving[c] = (dev, tau)
     unsettled = problem.unsettled_delays(best.x0)
     wide = {c for c in wide if c not in moving and not sigma[c] <= dt}
-    accepted = [(c, tau, m) for c, tau, m in unsettled if c in wide]
-    unsettled = [u for u in unsettled if u[0] not in wide and u[0] not in moving]
+    # outside its window by no more than its sigma: the indexing is within its uncertainty
+    # (review: one left 8.5 steps away was accepted)
+    accepted = [(c, tau, m) for c, tau, m in unsettled
+                if c in wide and abs(tau - m * dt) <= 0.5 * dt + sigma[c]]
+    unsettled = [u for u in unsettled if u not in accepted and u[0] not in moving]
     failures = [
         f"the delay of {c} is not determined by its channel's signal: re-solved under another whole-sample "
         f"indexing it moves from {tau_best[c]:.3g} to {tau:.3g} s, {dev:.1f} times its sigma of {sigma[c]:.2g} s "

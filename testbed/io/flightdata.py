@@ -219,6 +219,14 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
         unit = var.attrs.get("units")
         values = to_si(var.values, unit, dimension=spec.dimension, name=str(name), source=source)
         attrs = dict(var.attrs)
+        sf, ao = var.encoding.get("scale_factor"), var.encoding.get("add_offset")
+        if sf is not None or ao is not None:
+            # CF: a packed variable's valid range is stated in packed units; the values were
+            # unpacked on reading, so unpack the bounds too
+            for a in ("valid_min", "valid_max", "valid_range"):
+                if a in attrs and not isinstance(attrs[a], (str, bytes)):
+                    attrs[a] = np.asarray(attrs[a], float) * (1.0 if sf is None else float(sf)) + (
+                        0.0 if ao is None else float(ao))
         for a in CONVERTED_ATTRS:
             if a in attrs:
                 if isinstance(attrs[a], (str, bytes)):

@@ -123,12 +123,14 @@ def scored_variables(ds: xr.Dataset) -> list[tuple[str, str]]:
     written before the RMS was scored) and each constant's ``*_error``."""
     out = []
     for q in str(ds.attrs.get("quantities", "")).split():
-        for stat, what in (("rms", "RMS error"), ("dev", "error dev")):
-            name = f"{q}_error_{stat}"
-            if name in ds and np.isfinite(ds[name].values).any():
-                label, unit = QUANTITIES[q][0], ds[name].attrs.get("units", "")
-                out.append((name, f"{label} {what} [{unit}]"))
-                break
+        rms, dev = f"{q}_error_rms", f"{q}_error_dev"
+        counts = {n: int(np.isfinite(ds[n].values).sum()) if n in ds else 0 for n in (rms, dev)}
+        # the RMS where every scored estimate has it (a sweep resumed from chunks scored
+        # before the RMS was has it only for the newer ones: the deviation then, for all)
+        name, what = (rms, "RMS error") if counts[rms] and counts[rms] >= counts[dev] else (dev, "error dev")
+        if counts[name]:
+            label, unit = QUANTITIES[q][0], ds[name].attrs.get("units", "")
+            out.append((name, f"{label} {what} [{unit}]"))
     for name in sorted(ds.data_vars):
         if name.endswith("_error") and np.isfinite(ds[name].values).any():
             out.append((name, f"|{name[:-6]} error| [{ds[name].attrs.get('units', '')}]"))
