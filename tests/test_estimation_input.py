@@ -122,6 +122,14 @@ def test_values_outside_the_cf_valid_range_are_missing(tmp_path, flat_truth):
     assert np.isnan(ds["h"].values[10]) and np.isfinite(ds["h"].values[9])
     res = estimate(ds, example=4)
     assert res.success, res.message
+    # also on a dataset the reader has not seen (in memory, in the file's units)
+    import xarray as xr
+    with xr.open_dataset(path, decode_times=False) as raw:
+        mem = raw.load()
+    assert mem["h"].values[10] == -9999.0
+    mem_res = estimate(mem, example=4)
+    assert mem_res.success, mem_res.message
+    assert np.isnan(mem_res.dataset["residual_h"].values[10])
 
 
 def test_non_finite_numbers_in_an_estimation_file_are_refused(tmp_path):
@@ -415,6 +423,14 @@ def test_a_recorder_dropout_gets_estimate_rows_with_growing_sigmas():
         z = (e[q].values - truth[q].values)[gap] / sig[gap]
         assert np.abs(z).max() < 3.0, (q, np.abs(z).max())
     assert np.isnan(e["residual_theta"].values[gap]).all()
+    # judged by the channels the estimate uses: an unfitted two-sample event marker in the
+    # file (its own step ~100 s) must not veto the dropout (user test: 142 rows, no note)
+    marked = cut.copy()
+    marked["event"] = ("time", np.where(np.isin(np.arange(cut.sizes["time"]), [5, 120]), 1.0, np.nan))
+    assert estimate(marked, example=4).dataset.sizes["time"] == e.sizes["time"]
+    # the EKF-RTS comparison methods get no such rows (their filter crosses a long dropout
+    # with an attitude uncertainty beyond +-180 deg: a barrel roll in the rows, user test)
+    assert estimate(cut, example=4, method="ekf-rts").dataset.sizes["time"] == cut.sizes["time"]
 
 
 def test_fill_gaps_finds_dropouts_where_every_channel_is_silent():

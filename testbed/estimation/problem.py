@@ -36,6 +36,7 @@ import xarray as xr
 
 from testbed import frames
 from testbed.errors import FlightDataError
+from testbed.io.flightdata import mask_outside_valid_range
 from testbed.units import to_si
 
 from .config import EstimationConfig, EstimationConfigError
@@ -108,12 +109,12 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
 GAP_FILL_FACTOR = 3.0
 
 
-def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR):
+def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR, channels=None):
     """The record with rows of no measurement inserted in its dropouts, and a note (or None).
 
     A recorder dropout leaves no rows, so the estimate would have none exactly where an
     investigator needs it. An interval between two rows is a dropout where every channel
-    (every variable on ``time``) is in one of its own: its previous and next samples more
+    (``channels``, default every variable on ``time``) is in one of its own: its previous and next samples more
     than ``factor`` of its own median steps apart (channels on clocks of their own, a dense
     channel that stops while others go on, a radar every 10 s: none of these is a dropout).
     A dropout gets rows at the record's grid step where :func:`_regular_grid` finds one (its
@@ -135,7 +136,8 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
     gap = np.ones(dt.size, bool)
     steps = []
     for name, var in meas.data_vars.items():
-        if "time" not in var.dims or not np.issubdtype(var.dtype, np.number):
+        if "time" not in var.dims or not np.issubdtype(var.dtype, np.number) or (
+                channels is not None and name not in channels):
             continue
         ok = np.isfinite(np.asarray(var.values, float))
         if ok.ndim > 1:        # a sample anywhere along the other dims (runs) counts
@@ -205,7 +207,9 @@ def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict
                               "(estimate one record at a time; a 'run' dim is split by estimate())")
     dim = CHANNELS[name]
     unit = var.attrs.get("units")
-    vals = to_si(var.values, unit, dimension=dim, name=name, source=source)
+    # CF's valid range, in the variable's own units (as read or converted): also for a dataset
+    # built in memory, which the file reader has not seen
+    vals = to_si(mask_outside_valid_range(var), unit, dimension=dim, name=name, source=source)
     sig = var.attrs.get("sigma")
     if sig is not None:
         arr = np.asarray(sig)
@@ -960,11 +964,6 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     if not np.all(np.diff(t) > 0):
         k = int(np.argmin(np.diff(t)))
         raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
-    meas, gap_note = fill_gaps(meas, source)
-    if gap_note:
-        t = np.asarray(meas["time"].values, dtype=float)
-        if np.issubdtype(meas["time"].dtype, np.number):
-            t = to_si(t, tu, dimension="time", name="time", source=source)
     gravity = _global_number("gravity", meas.attrs.get("gravity", frames.G0), "m s-2", source)
     earth = earth_model_of(meas, config.earth_model, source)
 
@@ -981,6 +980,17 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                for w in WIND_STATES):
         wind_fit = WIND_STATES
     fit = tuple(cfg.fit) + wind_fit
+    gap_note = None
+    if cfg.method == "smack":
+        # rows in recorder dropouts, judged by the channels the estimate uses (a sparse event
+        # marker in the file must not veto them). Not for the EKF-RTS comparison methods:
+        # their filter crosses a long dropout with an attitude uncertainty beyond +-180 deg,
+        # and the rows then carried a barrel roll (Euler) or a forcing blow-up (quaternion)
+        meas, gap_note = fill_gaps(meas, source, channels=fit + tuple(w for w in cfg.known_inputs if w in meas))
+        if gap_note:
+            t = np.asarray(meas["time"].values, dtype=float)
+            if np.issubdtype(meas["time"].dtype, np.number):
+                t = to_si(t, tu, dimension="time", name="time", source=source)
     winds_est = not cfg.winds_known or bool(wind_fit)
     air = {"tas", "alpha", "beta"} & set(cfg.fit)
     if winds_est and not air and not ({"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"} & set(fit)):

@@ -34,6 +34,7 @@ __all__ = [
     "VARIABLES",
     "KINDS",
     "CONVERTED_ATTRS",
+    "mask_outside_valid_range",
     "variable_spec",
     "read_flight_data",
     "write_flight_data",
@@ -177,6 +178,28 @@ def _outside_valid_as_missing(values, attrs):
         return np.where((values < lo) | (values > hi), np.nan, values)
 
 
+def _unpacked_valid_bounds(attrs: dict, encoding: dict) -> dict:
+    """``attrs`` with CF's valid bounds unpacked (``v * scale_factor + add_offset``) when the
+    variable was packed: CF states them in packed units, and the values were unpacked on
+    reading."""
+    sf, ao = encoding.get("scale_factor"), encoding.get("add_offset")
+    if sf is None and ao is None:
+        return attrs
+    attrs = dict(attrs)
+    for a in ("valid_min", "valid_max", "valid_range"):
+        if a in attrs and not isinstance(attrs[a], (str, bytes)):
+            attrs[a] = np.asarray(attrs[a], float) * (1.0 if sf is None else float(sf)) + (
+                0.0 if ao is None else float(ao))
+    return attrs
+
+
+def mask_outside_valid_range(var: xr.DataArray) -> np.ndarray:
+    """The values of ``var`` (float) with those outside CF's valid range NaN, the bounds in
+    the variable's own units (unpacked for a packed variable)."""
+    return _outside_valid_as_missing(np.asarray(var.values, float),
+                                     _unpacked_valid_bounds(var.attrs, var.encoding))
+
+
 def _check_numeric_globals(ds: xr.Dataset, source: str) -> None:
     for name, unit in NUMERIC_GLOBALS.items():
         if name not in ds.attrs:
@@ -218,15 +241,7 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
             raise FlightDataError(f"{source}: variable {name!r} has dtype {var.dtype}; expected numbers")
         unit = var.attrs.get("units")
         values = to_si(var.values, unit, dimension=spec.dimension, name=str(name), source=source)
-        attrs = dict(var.attrs)
-        sf, ao = var.encoding.get("scale_factor"), var.encoding.get("add_offset")
-        if sf is not None or ao is not None:
-            # CF: a packed variable's valid range is stated in packed units; the values were
-            # unpacked on reading, so unpack the bounds too
-            for a in ("valid_min", "valid_max", "valid_range"):
-                if a in attrs and not isinstance(attrs[a], (str, bytes)):
-                    attrs[a] = np.asarray(attrs[a], float) * (1.0 if sf is None else float(sf)) + (
-                        0.0 if ao is None else float(ao))
+        attrs = _unpacked_valid_bounds(dict(var.attrs), var.encoding)
         for a in CONVERTED_ATTRS:
             if a in attrs:
                 if isinstance(attrs[a], (str, bytes)):
