@@ -512,3 +512,26 @@ def test_psi_and_bearing_biases_with_estimated_winds_leave_the_heading_undetermi
     res = estimate(meas1, cfg)
     assert not res.success
     assert "not determined: the heading" in res.message and "psi_bias and bearing_bias take up the turn" in res.message
+
+
+def test_an_optimistic_heading_sigma_is_noted(meas1, monkeypatch):
+    """Where turning the solution by +-30 deg raises J' by only ~1 (an upper bound of the
+    profile's rise), a heading sigma of 3 deg claims the data exclude 30 deg at 10 sigma,
+    where they do at no more than sqrt(2 x 1.18) = 1.5: a note says so (user test: psi
+    and bearing biases on the round Earth, 7.8 deg off with a 3 deg sigma). A sigma that
+    claims no more than twice what the rise allows gets none."""
+    import xarray as xr
+
+    cfg = api.example_config(1).with_(bias=("psi", "bearing"))
+    pb = build_problem(meas1, cfg)
+    _, _, X = initial_guess(pb)
+    sol = smack.SmackSolution(x0=X[0], d=pb.forcing_of(X), X=X, cost_history=[0.0], converged=True,
+                              message="converged", iterations=1)
+    monkeypatch.setattr(type(pb), "heading_rotation_rise", lambda self, s, angles: 1.18)
+    ds = xr.Dataset({"psi_sigma": ("time", np.full(5, np.radians(3.0)))})
+    note = api._heading_sigma_note(pb, sol, ds)
+    assert note and "the heading's sigma (3 deg) is optimistic" in note and "1.5 sigma-equivalents" in note
+    sol2 = smack.SmackSolution(x0=X[0], d=pb.forcing_of(X), X=X.copy(), cost_history=[0.0], converged=True,
+                               message="converged", iterations=1)
+    wide = xr.Dataset({"psi_sigma": ("time", np.full(5, np.radians(12.0)))})
+    assert api._heading_sigma_note(pb, sol2, wide) is None

@@ -248,6 +248,47 @@ def _seconds(a: float, b: float) -> str:
 HEADING_TEST_DEG = 30.0
 HEADING_RISE_LIMIT = 0.5
 
+def _heading_rise(problem, sol) -> float | None:
+    """The rise of J' when the solution is turned by +-HEADING_TEST_DEG about the vertical (the
+    larger side), or None where the test does not apply (a channel pins the heading). Cached
+    on ``sol``: the verdict asks twice."""
+    if getattr(sol, "X", None) is None or getattr(sol, "d", None) is None \
+            or not hasattr(problem, "heading_rotation_rise") or problem.heading_references:
+        return None
+    cached = getattr(sol, "_heading_rise", None)
+    if cached is not None and cached[0] is sol.X:
+        return cached[1]
+    a = np.radians(HEADING_TEST_DEG)
+    rise = problem.heading_rotation_rise(sol, (a, -a))
+    try:
+        sol._heading_rise = (sol.X, rise)
+    except AttributeError:
+        pass
+    return rise
+
+
+def _heading_sigma_note(problem, sol, ds) -> str | None:
+    """A note where the reported heading sigma claims more than the rotation test allows.
+
+    Turned by +-HEADING_TEST_DEG, J' rises by at most ``rise`` (an upper bound of the
+    profile's rise), so the data exclude that heading error at no more than ``sqrt(2 rise)``
+    sigma-equivalents; a psi sigma that puts it at more than twice that is optimistic
+    (seen: psi and bearing biases estimated on the round Earth, sigma 3 deg, rise 1.18 at 30
+    deg, the estimate 7.8 deg off). Gauss-Newton's straight-line curvature along a rotation
+    is the cause (see :func:`_undetermined_heading`)."""
+    rise = _heading_rise(problem, sol)
+    if rise is None or not rise >= HEADING_RISE_LIMIT or "psi_sigma" not in ds:
+        return None
+    sig = float(np.nanmean(ds["psi_sigma"].values))
+    claimed, allowed = HEADING_TEST_DEG / np.degrees(sig) if sig > 0 else np.inf, np.sqrt(2.0 * rise)
+    if not claimed > 2.0 * allowed:
+        return None
+    return (f"the heading's sigma ({np.degrees(sig):.2g} deg) is optimistic: turning the whole solution by "
+            f"+-{HEADING_TEST_DEG:g} deg raises J' by at most {rise:.3g}, so the data exclude that at no more than "
+            f"{allowed:.2g} sigma-equivalents, where the sigma claims {claimed:.2g}; the heading is weakly "
+            "determined (estimated psi or bearing biases, or only the wind's variation, take up a turn)")
+
+
 def _undetermined_heading(problem, sol) -> str | None:
     """The message when turning the whole solution about the vertical leaves J' flat.
 
@@ -257,14 +298,10 @@ def _undetermined_heading(problem, sol) -> str | None:
     rates alone, no air data, a 5 deg "sigma" on a heading J' does not see at all). The
     rise of J' along the rotation is an upper bound of the heading's profile rise
     (:meth:`~.problem.RecordProblem.heading_rotation_rise`), so a small one is conclusive."""
-    if getattr(sol, "X", None) is None or getattr(sol, "d", None) is None \
-            or not hasattr(problem, "heading_rotation_rise") or problem.heading_references:
+    rise = _heading_rise(problem, sol)
+    if rise is None or rise >= HEADING_RISE_LIMIT:
         return None
-    a = np.radians(HEADING_TEST_DEG)
     absorbing = [f"{c}_bias" for c in ("psi", "bearing") if c in problem.channels and f"{c}_bias" in problem.names]
-    rise = problem.heading_rotation_rise(sol, (a, -a))
-    if rise >= HEADING_RISE_LIMIT:
-        return None
     return (f"not determined: the heading -- turning the whole solution about the vertical by "
             f"+-{HEADING_TEST_DEG:g} deg raises J' by at most {max(rise, 0.0):.3g} (less than {HEADING_RISE_LIMIT:g}, one "
             "sigma), so the data do not determine it to within that and its sigma is not meaningful. "
@@ -364,6 +401,11 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
+    weak_heading = _heading_sigma_note(problem, sol, ds) if success else None
+    if weak_heading:
+        notes.append(weak_heading)
+        earlier = ds.attrs.get("heading_sigma_note")
+        ds.attrs["heading_sigma_note"] = f"{earlier}; {weak_heading}" if earlier else weak_heading
     local, gross = _local_misfit_note(problem, sol)       # 0.5 ms of a ~30 ms estimate
     if success and gross:
         success, message = False, gross
