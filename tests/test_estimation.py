@@ -529,9 +529,9 @@ def test_an_optimistic_heading_sigma_is_noted(meas1, monkeypatch):
                               message="converged", iterations=1)
     monkeypatch.setattr(type(pb), "heading_rotation_rise", lambda self, s, angles: 1.18)
     ds = xr.Dataset({"psi_sigma": ("time", np.full(5, np.radians(3.0)))})
-    note = api._heading_sigma_note(pb, sol, ds)
+    note = api._heading_sigma_note(api._heading_rise(pb, sol), ds)
     assert note and "the heading's sigma (3 deg) is optimistic" in note and "1.5 sigma-equivalents" in note
     sol2 = smack.SmackSolution(x0=X[0], d=pb.forcing_of(X), X=X.copy(), cost_history=[0.0], converged=True,
                                message="converged", iterations=1)
     wide = xr.Dataset({"psi_sigma": ("time", np.full(5, np.radians(12.0)))})
-    assert api._heading_sigma_note(pb, sol2, wide) is None
+    assert api._heading_sigma_note(api._heading_rise(pb, sol2), wide) is None

@@ -250,24 +250,15 @@ HEADING_RISE_LIMIT = 0.5
 
 def _heading_rise(problem, sol) -> float | None:
     """The rise of J' when the solution is turned by +-HEADING_TEST_DEG about the vertical (the
-    larger side), or None where the test does not apply (a channel pins the heading). Cached
-    on ``sol``: the verdict asks twice."""
+    larger side), or None where the test does not apply (a channel pins the heading)."""
     if getattr(sol, "X", None) is None or getattr(sol, "d", None) is None \
             or not hasattr(problem, "heading_rotation_rise") or problem.heading_references:
         return None
-    cached = getattr(sol, "_heading_rise", None)
-    if cached is not None and cached[0] is sol.X:
-        return cached[1]
     a = np.radians(HEADING_TEST_DEG)
-    rise = problem.heading_rotation_rise(sol, (a, -a))
-    try:
-        sol._heading_rise = (sol.X, rise)
-    except AttributeError:
-        pass
-    return rise
+    return problem.heading_rotation_rise(sol, (a, -a))
 
 
-def _heading_sigma_note(problem, sol, ds) -> str | None:
+def _heading_sigma_note(rise, ds) -> str | None:
     """A note where the reported heading sigma claims more than the rotation test allows.
 
     Turned by +-HEADING_TEST_DEG, J' rises by at most ``rise`` (an upper bound of the
@@ -275,8 +266,7 @@ def _heading_sigma_note(problem, sol, ds) -> str | None:
     sigma-equivalents; a psi sigma that puts it at more than twice that is optimistic
     (seen: psi and bearing biases estimated on the round Earth, sigma 3 deg, rise 1.18 at 30
     deg, the estimate 7.8 deg off). Gauss-Newton's straight-line curvature along a rotation
-    is the cause (see :func:`_undetermined_heading`)."""
-    rise = _heading_rise(problem, sol)
+    is the cause (see :func:`_undetermined_heading`). ``rise`` is :func:`_heading_rise`'s."""
     if rise is None or not rise >= HEADING_RISE_LIMIT or "psi_sigma" not in ds:
         return None
     sig = float(np.nanmean(ds["psi_sigma"].values))
@@ -290,7 +280,13 @@ def _heading_sigma_note(problem, sol, ds) -> str | None:
 
 
 def _undetermined_heading(problem, sol) -> str | None:
-    """The message when turning the whole solution about the vertical leaves J' flat.
+    """The message when turning the whole solution about the vertical leaves J' flat
+    (:func:`_flat_heading_message` of :func:`_heading_rise`)."""
+    return _flat_heading_message(problem, _heading_rise(problem, sol))
+
+
+def _flat_heading_message(problem, rise) -> str | None:
+    """The message when J' rises by less than HEADING_RISE_LIMIT as the solution turns.
 
     A Gauss-Newton covariance can call such a heading determined: along a rotation its
     straight-line model adds the forcing's own energy (the turned jerk history) as
@@ -298,7 +294,6 @@ def _undetermined_heading(problem, sol) -> str | None:
     rates alone, no air data, a 5 deg "sigma" on a heading J' does not see at all). The
     rise of J' along the rotation is an upper bound of the heading's profile rise
     (:meth:`~.problem.RecordProblem.heading_rotation_rise`), so a small one is conclusive."""
-    rise = _heading_rise(problem, sol)
     if rise is None or rise >= HEADING_RISE_LIMIT:
         return None
     absorbing = [f"{c}_bias" for c in ("psi", "bearing") if c in problem.channels and f"{c}_bias" in problem.names]
@@ -394,14 +389,15 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                         f"initial state ({'; '.join(unresolved)}); along them the estimate is the initial "
                         "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
                         "information (P0) in an estimation file")
-    heading = _undetermined_heading(problem, sol) if success and not misfit and not undetermined else None
+    rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
+    heading = _flat_heading_message(problem, rise)
     for bad in (misfit, undetermined, heading):
         if success and bad:
             success, message = False, bad
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
-    weak_heading = _heading_sigma_note(problem, sol, ds) if success else None
+    weak_heading = _heading_sigma_note(rise, ds) if success else None
     if weak_heading:
         notes.append(weak_heading)
         earlier = ds.attrs.get("heading_sigma_note")

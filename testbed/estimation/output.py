@@ -115,10 +115,12 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
     idx = {s: i for i, s in enumerate(problem.names)}
     P0 = {}
 
+    at_cg = problem.geometry.at_cg()
+
     def consume(k0, k1, P):
         k = problem.kinematics(X[k0:k1], slice(k0, k1))
         for q in quantities:
-            qv = channel_value(q, k, problem.geometry.at_cg())
+            qv = channel_value(q, k, at_cg)
             vals[q][k0:k1] = qv.val
             if qv.jac:
                 J = np.zeros((k1 - k0, n))
@@ -179,8 +181,9 @@ def _values(problem, X, quantities):
     """{quantity: values over time} (angles wrapped as in the full dataset), no sigmas."""
     k = problem.kinematics(X, slice(0, problem.N))
     out = {}
+    at_cg = problem.geometry.at_cg()
     for q in quantities:
-        v = channel_value(q, k, problem.geometry.at_cg()).val
+        v = channel_value(q, k, at_cg).val
         out[q] = frames.wrap_angle(v) if q in ("psi", "bearing", "wind_from", "phi") else np.asarray(v, float)
     return out
 

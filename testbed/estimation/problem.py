@@ -36,7 +36,7 @@ import xarray as xr
 
 from testbed import frames
 from testbed.errors import FlightDataError
-from testbed.io.flightdata import mask_outside_valid_range
+from testbed.io.flightdata import global_number, mask_outside_valid_range
 from testbed.units import to_si
 
 from .config import EstimationConfig, EstimationConfigError
@@ -67,25 +67,11 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     if lat is None:
         raise FlightDataError(f"{source}: earth_model = 'round' needs the global attribute 'origin_lat' "
                               "(site latitude, degrees); the file has none")
-    lat = _global_number("origin_lat", lat, "degrees", source)
+    lat = global_number("origin_lat", lat, source)
     if not -90.0 <= lat <= 90.0:
         raise FlightDataError(f"{source}: attribute origin_lat = {lat!r}; expected degrees in [-90, 90]")
-    alt = _global_number("origin_alt", meas.attrs.get("origin_alt", meas.attrs.get("truth_origin_alt", 0.0)),
-                         "m", source)
+    alt = global_number("origin_alt", meas.attrs.get("origin_alt", meas.attrs.get("truth_origin_alt", 0.0)), source)
     return EarthModel.at_site(np.radians(lat), alt)
-
-
-def _global_number(name, value, unit, source) -> float:
-    """A numeric global attribute as float; text or a non-finite value is refused."""
-    try:
-        if isinstance(value, (str, bytes, bool, np.bool_)) or np.ndim(value) != 0:
-            raise ValueError        # as the reader refuses them (flightdata._check_numeric_globals)
-        out = float(value)
-    except (TypeError, ValueError):
-        out = np.nan
-    if not np.isfinite(out):
-        raise FlightDataError(f"{source}: global attribute {name} = {value!r}; expected a finite number ({unit})")
-    return out
 
 
 def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
@@ -938,6 +924,14 @@ def _closure(names_needed: set, include_winds: bool) -> set:
     return keep
 
 
+def _time_si(meas: xr.Dataset, source: str) -> np.ndarray:
+    """The record's ``time`` in seconds (float)."""
+    t = np.asarray(meas["time"].values, dtype=float)
+    if np.issubdtype(meas["time"].dtype, np.number):
+        t = to_si(t, meas["time"].attrs.get("units", "s"), dimension="time", name="time", source=source)
+    return t
+
+
 def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None = None) -> Problem:
     """Build the :class:`Problem` of one measurement record (no ``run`` dim) and a config.
 
@@ -953,10 +947,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     source = source or str(meas.attrs.get("title", "<dataset>"))
     if "time" not in meas.coords and "time" not in meas:
         raise FlightDataError(f"{source}: no 'time' coordinate")
-    t = np.asarray(meas["time"].values, dtype=float)
-    tu = meas["time"].attrs.get("units", "s")
-    if np.issubdtype(meas["time"].dtype, np.number):
-        t = to_si(t, tu, dimension="time", name="time", source=source)
+    t = _time_si(meas, source)
     if t.ndim != 1 or len(t) < 4:
         raise FlightDataError(f"{source}: 'time' must be 1-D with at least 4 samples, got shape {t.shape}")
     if not np.all(np.isfinite(t)):
@@ -964,7 +955,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     if not np.all(np.diff(t) > 0):
         k = int(np.argmin(np.diff(t)))
         raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
-    gravity = _global_number("gravity", meas.attrs.get("gravity", frames.G0), "m s-2", source)
+    gravity = global_number("gravity", meas.attrs.get("gravity", frames.G0), source)
     earth = earth_model_of(meas, config.earth_model, source)
 
     cfg = config
@@ -988,9 +979,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         # and the rows then carried a barrel roll (Euler) or a forcing blow-up (quaternion)
         meas, gap_note = fill_gaps(meas, source, channels=fit + tuple(w for w in cfg.known_inputs if w in meas))
         if gap_note:
-            t = np.asarray(meas["time"].values, dtype=float)
-            if np.issubdtype(meas["time"].dtype, np.number):
-                t = to_si(t, tu, dimension="time", name="time", source=source)
+            t = _time_si(meas, source)
     winds_est = not cfg.winds_known or bool(wind_fit)
     air = {"tas", "alpha", "beta"} & set(cfg.fit)
     if winds_est and not air and not ({"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"} & set(fit)):

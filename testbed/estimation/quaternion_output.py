@@ -61,13 +61,15 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     att_sig = np.empty(N)
     P0 = {}
 
+    at_cg = problem.geometry.at_cg()
+
     def consume(k0, k1, P):
         """The sigmas of samples [k0, k1) from their covariances (the record's P is never held)."""
         sl = slice(k0, k1)
         wi = None if problem.wind_input is None else problem.wind_input[sl]
         kin = QuaternionKinematics(sol.Q[sl], sol.X[sl], problem.names, wind_input=wi)
         for q in names:
-            qv = channel_value(q, kin, problem.geometry.at_cg())
+            qv = channel_value(q, kin, at_cg)
             if qv.jac:
                 J = np.zeros((k1 - k0, n))
                 for s, dd in qv.jac.items():
@@ -91,7 +93,7 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     long = getattr(_euler_output, "_LONG", {})
     data = {}
     for q in names:
-        v = channel_value(q, k, problem.geometry.at_cg()).val
+        v = channel_value(q, k, at_cg).val
         if q in ("psi", "bearing", "wind_from", "phi"):
             v = frames.wrap_angle(v)
         unit = _SI[CHANNELS[q]]

@@ -658,7 +658,8 @@ def refine_delay_shifts(problem, sol, resolve, *, delay_sigma, max_moves=4):
     def usable(m):
         return abs(m) <= problem.N - 2
 
-    wide = {c for c, sg in delay_sigma(best).items() if not sg <= dt}      # NaN counts as wide
+    sigma = delay_sigma(best)
+    wide = {c for c, sg in sigma.items() if not sg <= dt}      # NaN counts as wide
     for c, idl in delayed:
         # a delay left outside its indexing's window (the iteration does not go back to a
         # shift it left): first the shift the delay itself asks for, kept unless clearly worse
@@ -682,7 +683,8 @@ def refine_delay_shifts(problem, sol, resolve, *, delay_sigma, max_moves=4):
                 moved = True
     best.delay_moves = moves_taken
     best.delay_trials = trials
-    sigma = delay_sigma(best) if moves_taken else delay_sigma(sol)
+    if moves_taken:       # the kept solution's (else the first solve's, computed above)
+        sigma = delay_sigma(best)
     tau_best = {c: float(best.x0[i]) for c, i in delayed}
     moving = {}
     for c, _, tau, ok, score in trials:

@@ -35,6 +35,7 @@ __all__ = [
     "KINDS",
     "CONVERTED_ATTRS",
     "mask_outside_valid_range",
+    "global_number",
     "variable_spec",
     "read_flight_data",
     "write_flight_data",
@@ -200,18 +201,25 @@ def mask_outside_valid_range(var: xr.DataArray) -> np.ndarray:
                                      _unpacked_valid_bounds(var.attrs, var.encoding))
 
 
-def _check_numeric_globals(ds: xr.Dataset, source: str) -> None:
-    for name, unit in NUMERIC_GLOBALS.items():
-        if name not in ds.attrs:
-            continue
-        v = ds.attrs[name]
-        ok = not isinstance(v, (str, bytes, bool, np.bool_)) and np.ndim(v) == 0
+def global_number(name: str, value, source: str) -> float:
+    """A numeric global attribute (:data:`NUMERIC_GLOBALS`) as float; text, a boolean, an
+    array or a non-finite value is refused naming ``source`` and the attribute."""
+    out = np.nan
+    if not isinstance(value, (str, bytes, bool, np.bool_)) and np.ndim(value) == 0:
         try:
-            ok = ok and bool(np.isfinite(float(v)))
+            out = float(value)
         except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise FlightDataError(f"{source}: global attribute {name} = {v!r}; expected a finite number ({unit})")
+            pass
+    if not np.isfinite(out):
+        raise FlightDataError(f"{source}: global attribute {name} = {value!r}; expected a finite number "
+                              f"({NUMERIC_GLOBALS[name]})")
+    return out
+
+
+def _check_numeric_globals(ds: xr.Dataset, source: str) -> None:
+    for name in NUMERIC_GLOBALS:
+        if name in ds.attrs:
+            global_number(name, ds.attrs[name], source)
 
 
 def _check_kind(ds: xr.Dataset, source: str, kind: str | None) -> None:

@@ -55,7 +55,7 @@ from testbed.io import VARIABLES, read_flight_data, write_flight_data
 from testbed.sensors import models
 from testbed.sensors.suite import ChannelSpec, SensorConfigError, SensorSuite, load_suite, PRESETS
 
-__all__ = ["sense", "add_parser", "run", "main", "CIRCULAR_CHANNELS"]
+__all__ = ["sense", "add_parser", "run", "main", "CIRCULAR_CHANNELS", "truth_rate", "rate_above_truth"]
 
 #: Angles that wrap: processed unwrapped, written on the truth's branch (measured minus
 #: true is always in [-pi, pi)).
@@ -161,10 +161,17 @@ class _Truth:
         return self.get(name, key)  # rates, attitude, winds: the same anywhere on the airframe
 
 
-def _truth_rate(time: np.ndarray, source: str) -> float:
+def truth_rate(time: np.ndarray, source: str) -> float:
+    """The sample rate of a truth record (1 / its median interval). [Hz]"""
+    time = np.asarray(time, float)
     if time.ndim != 1 or time.size < 2:
         raise FlightDataError(f"{source}: 'time' must be 1-D with at least 2 instants, got shape {time.shape}")
     return 1.0 / float(np.median(np.diff(time)))
+
+
+def rate_above_truth(rate: float | None, truth_hz: float) -> bool:
+    """Whether a sensor rate is above the truth's (which it cannot sample from)."""
+    return rate is not None and rate > truth_hz * (1.0 + _RATE_RTOL)
 
 
 def _channel_attrs(ch: ChannelSpec, sigma: float, truth_rate: float) -> dict:
@@ -268,11 +275,11 @@ def sense(truth: xr.Dataset, suite: SensorSuite, *, seed: int = 0, runs: int | N
         raise ValueError(f"sense: runs must be a positive integer or None, got {runs!r}")
     source = truth_source or str(truth.encoding.get("source", "<truth dataset>"))
     tr = _Truth(truth, source, suite)
-    truth_rate = _truth_rate(tr.time, source)
+    truth_hz = truth_rate(tr.time, source)
     for ch in suite.channels:
-        if ch.rate is not None and ch.rate > truth_rate * (1.0 + _RATE_RTOL):
+        if rate_above_truth(ch.rate, truth_hz):
             raise SensorConfigError(suite.source, ch.key("rate"),
-                                    f"{ch.rate:g} Hz is above the truth rate {truth_rate:g} Hz of {source}; "
+                                    f"{ch.rate:g} Hz is above the truth rate {truth_hz:g} Hz of {source}; "
                                     "a sensor cannot sample faster than the truth it reads")
     k = 1 if runs is None else int(runs)
     measured = [(ch, *_measure_channel(tr, ch, int(seed), k)) for ch in suite.channels]
@@ -286,7 +293,7 @@ def sense(truth: xr.Dataset, suite: SensorSuite, *, seed: int = 0, runs: int | N
         else:
             arr = np.full((k, out_idx.size), np.nan)
             arr[:, np.searchsorted(out_idx, idx)] = values
-        data_vars[ch.name] = (dims, arr[0] if runs is None else arr, _channel_attrs(ch, sigma, truth_rate))
+        data_vars[ch.name] = (dims, arr[0] if runs is None else arr, _channel_attrs(ch, sigma, truth_hz))
     coords = {"time": ("time", tr.time[out_idx], {"units": "s", "long_name": "time from the start of the record",
                                                    "standard_name": "time"})}
     if runs is not None:

@@ -126,15 +126,15 @@ def _check_rates(study: Study, points, truths) -> None:
     runs it was a permanent failed case (status -1) of a sweep that exits 0."""
     import xarray as xr
 
-    from testbed.sensors.sense import _RATE_RTOL, _truth_rate
+    from testbed.sensors.sense import rate_above_truth, truth_rate
 
     rates = {}
     for label, ref in truths.items():
         with xr.open_dataset(ref.path, decode_times=False) as tr:
-            rates[label] = _truth_rate(np.asarray(tr["time"].values, float), ref.path)
+            rates[label] = truth_rate(tr["time"].values, ref.path)
     for p in points:
         for ch in p.suite.channels:
-            if ch.rate is None or ch.rate <= rates[p.maneuver] * (1.0 + _RATE_RTOL):
+            if not rate_above_truth(ch.rate, rates[p.maneuver]):
                 continue
             axis = next((a for a in study.axes if a.kind == "field" and a.field == "rate"
                          and (a.channels is None or ch.name in a.channels)), None)
