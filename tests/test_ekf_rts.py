@@ -193,13 +193,45 @@ def test_euler_singularity_check_stops_the_iteration(truth):
 
 @pytest.mark.parametrize("example", [1, 4, 5])
 def test_single_pass_method_is_the_papers_alternative(truth, example):
-    """``--method ekf-rts`` is one classical EKF pass and its RTS smoother: it completes,
-    and its J' can only be at or above SMACK's minimum of the same cost."""
+    """``--method ekf-rts`` is one classical EKF pass and its RTS smoother: its J' can only be
+    at or above SMACK's minimum of the same cost, and it is converged exactly when one
+    Gauss-Newton step from it moves no state by more than ONE_PASS_MAX_SHIFT of its sigmas
+    (``ekf_rts.judge_one_pass``). That judgement is checked against the minimum itself: where
+    the pass is accepted SMACK's solution is within that many sigmas of it, where it is not
+    (example 5 on this window: measured 9.7 sigmas for the step, J' 301 above the minimum)
+    the minimum lies farther than that."""
     meas = _record(truth, example)
     rs = estimate(meas, example=example)
     re = estimate(meas, example=example, method="ekf-rts")
-    assert re.success, re.message
     assert re.iterations == 1 and "one EKF-RTS pass" in re.message
     assert re.dataset.attrs["method"] == "ekf-rts"
     # SMACK stops within rel_tol 1e-9 of its minimum; the pass cannot go below that
     assert re.cost_history[-1] >= rs.cost_history[-1] * (1 - 1e-8)
+    limit = ekf_rts.ONE_PASS_MAX_SHIFT
+    z_min = np.abs(rs.solution.X - re.solution.X) / _sigmas(re.solution.covariance)
+    assert re.success == (re.solution.one_pass_shift <= limit), re.message
+    if example in (1, 4):                  # the pass lands at the minimum (0.02-0.03 sigma)
+        assert re.success, re.message
+        assert "moves no state by more than" in re.message
+        assert z_min.max() < limit
+    else:
+        assert not re.success and "is not at the minimum of its J'" in re.message, re.message
+        assert "iekf-rts" in re.message
+        assert z_min.max() > limit
+        assert re.cost_history[-1] - rs.cost_history[-1] > 10.0
+    # the judgement leaves the problem as it found it: the estimate file's J' is the pass's
+    assert re.dataset["cost"].values[-1] == pytest.approx(re.cost_history[-1], rel=1e-12)
+
+
+@pytest.mark.parametrize("example", [4, 5])
+def test_single_pass_is_judged_on_the_quaternion_model_too(truth, example):
+    """The quaternion model's one pass gets the same judgement; its attitude change is the
+    rotation between the two attitudes in body axes. Example 4 lands at the minimum (0.03
+    sigmas), example 5 on this window does not (measured 4.1 sigmas, the attitude)."""
+    meas = _record(truth, example)
+    re = estimate(meas, example=example, method="ekf-rts", attitude="quaternion")
+    assert re.success == (re.solution.one_pass_shift <= ekf_rts.ONE_PASS_MAX_SHIFT)
+    assert re.success == (example == 4), re.message
+    if example == 5:
+        rs = estimate(meas, example=example, attitude="quaternion")
+        assert rs.success and re.cost_history[-1] - rs.cost_history[-1] > 10.0

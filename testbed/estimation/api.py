@@ -82,8 +82,10 @@ def _ekf_rts_method(problem, x0, d, check=None):
 
     Linearized about the filter's own predictions and not iterated -- the "much-used"
     method the paper compares SMACK with, an approximate solution of the two-point
-    boundary-value problem.  Completing the pass is its success; the goodness-of-fit check
-    of :func:`estimate` still applies.
+    boundary-value problem. It is converged if one Gauss-Newton step from it moves no state
+    by more than ``ekf_rts.ONE_PASS_MAX_SHIFT`` of its sigmas (:func:`.ekf_rts.judge_one_pass`:
+    else the pass is not at the minimum of the cost it reports); the verdict's checks still
+    apply.
     """
     from . import ekf_rts
 
@@ -91,6 +93,9 @@ def _ekf_rts_method(problem, x0, d, check=None):
     if np.isfinite(sol.cost_history[-1]) and not sol.message.startswith("not converged: the EKF pass gives"):
         sol.converged = True
         sol.message = f"one EKF-RTS pass (not iterated): J' = {sol.cost_history[-1]:.6g}"
+        # is the pass at the minimum of its J'? one Gauss-Newton step from it tells
+        ekf_rts.judge_one_pass(problem, sol, lambda: smack.solve(
+            problem, sol.x0, sol.d, max_iterations=1, rel_tol=problem.config.rel_tol, check=check))
     return sol
 
 

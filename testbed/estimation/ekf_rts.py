@@ -74,10 +74,15 @@ from scipy.linalg import cho_factor, cho_solve
 from .smack import RAN_OUT, SmackSolution, _intervals
 
 __all__ = ["EkfRtsSolution", "solve", "filter_smoother_pass", "diffuse_prior", "decision_variables",
-           "PRIOR_SCALE"]
+           "judge_one_pass", "PRIOR_SCALE", "ONE_PASS_MAX_SHIFT"]
 
 #: Multiple of a state's scale used as the 1-sigma of its diffuse (P0^-1 = 0) start.
 PRIOR_SCALE = 10.0
+
+#: A one-pass EKF-RTS estimate that one Gauss-Newton step from it moves by more than this
+#: many of its own sigmas, in any state at any sample, is not the minimum of the cost it is
+#: reported with (:func:`judge_one_pass`).
+ONE_PASS_MAX_SHIFT = 2.0
 
 
 @dataclass
@@ -99,6 +104,59 @@ class EkfRtsSolution(SmackSolution):
     """
 
     covariance: np.ndarray | None = None
+
+
+def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
+    """Whether a one-pass EKF-RTS estimate is at the minimum of the J' it is reported with.
+
+    The pass linearizes each sample about the filter's own prediction and is not iterated,
+    so its trajectory is the minimum of J' only where those predictions were good. One
+    Gauss-Newton step from it tells: ``gauss_newton_step()`` returns the solution of one
+    SMACK iteration from the estimate on the same problem (``X``, ``cost_history``). The
+    step's change of each state at each sample, over that state's smoothed sigma (the
+    pass's covariance), is the estimate's distance from where its own cost pulls it; above
+    :data:`ONE_PASS_MAX_SHIFT` ``sol`` is marked not converged, naming the state, the time and
+    the J' fall. ``rotation(stepped)``, for an attitude not among the states (quaternion
+    model), returns the step's attitude change (N, 3) in the error state's rotation axes
+    ``problem.rot``, whose rows of ``X`` are then left out. The delayed channels'
+    whole-sample indexing is held during the step and the problem is left as it was.
+    ``sol`` is changed in place (``one_pass_shift``: the largest change in sigmas;
+    ``one_pass_fall``: the fall of J').
+    """
+    J = sol.cost_history[-1] if sol.cost_history else np.nan
+    P = getattr(sol, "covariance", None)
+    if not (sol.converged and np.isfinite(J)) or P is None:
+        return sol
+    frozen, visits = problem.freeze_delay_shifts, {c: dict(v) for c, v in problem._visits.items()}
+    problem.freeze_delay_shifts = True      # the step is taken under the estimate's indexing
+    try:
+        stepped = gauss_newton_step()
+    finally:
+        problem.freeze_delay_shifts, problem._visits = frozen, visits
+    hist = np.asarray(stepped.cost_history, float)
+    fall = float(hist[0] - hist.min()) if hist.size and np.isfinite(hist).all() else np.inf
+    change = np.asarray(stepped.X, float) - np.asarray(sol.X, float)
+    if rotation is not None:
+        change[:, problem.rot] = rotation(stepped)
+    sig = np.sqrt(np.clip(np.diagonal(P, axis1=1, axis2=2), 1e-300, None))
+    z = np.abs(change) / sig
+    z[~np.isfinite(z)] = np.inf
+    k, i = np.unravel_index(int(np.argmax(z)), z.shape)
+    shift = float(z[k, i])
+    sol.one_pass_shift, sol.one_pass_fall = shift, fall
+    name = problem.names[i] if rotation is None or i not in set(np.atleast_1d(problem.rot)) else \
+        f"attitude ({problem.names[i]} axis)"
+    where = f"{name} at t = {problem.t[k]:.6g} s"
+    if shift > ONE_PASS_MAX_SHIFT:
+        sol.converged = False
+        sol.message = (f"not converged: the one EKF-RTS pass (not iterated) is not at the minimum of its J' "
+                       f"(= {J:.6g}): one Gauss-Newton step from it moves {where} by {shift:.3g} of its "
+                       f"sigmas (limit {ONE_PASS_MAX_SHIFT:g}) and lowers J' by {fall:.4g}; the iterated "
+                       f"methods (--method iekf-rts or smack) go on to the minimum")
+    else:
+        sol.message = (f"{sol.message}; one Gauss-Newton step from it moves no state by more than "
+                       f"{shift:.2g} of its sigmas ({where}; limit {ONE_PASS_MAX_SHIFT:g})")
+    return sol
 
 
 def _state_scales(problem, X):

@@ -160,7 +160,8 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
     unit = unit.split(" since ")[0] if " since " in str(unit) else unit
     note = (f"{extra.size} row(s) without measurements inserted in {long.size} dropout(s) of the record (the "
             f"longest {b - a:.3g} {unit}, {a:.6g}-{b:.6g} {unit} into the record), so that the estimate covers "
-            "them; its sigmas there come from the forcing model alone")
+            "them; its sigmas there come from the forcing model alone, which holds while the flight goes on as it "
+            "did around the dropout, not across a maneuver that starts or ends inside it")
     return out, note
 
 

@@ -523,11 +523,12 @@ def check_unindexed_delays(problem, sol):
     the channel's own clock that extrapolation weights the second derivatives by
     ``tau^2 / 2`` and can trade with a bias (seen: an alpha delay of -8 s with its bias 4
     sigma off, at a lower J' than the true 0.3 s would give, reported converged). Such a
-    solution is marked not converged, saying why and what to do. Every method's (SMACK,
+    solution is marked not converged, saying why and what to do (after any reason the solve
+    gave already). Every method's (SMACK,
     EKF-RTS, IEKF-RTS): the model is theirs too. It also refuses a correct long delay there
     (the 2 Hz turn's 1.5 s, recovered to 0.01 s): that is the price of a rule that cannot
     tell it from the -8 s."""
-    if problem.uniform_step is not None or not problem.delayed or not sol.converged:
+    if problem.uniform_step is not None or not problem.delayed:
         return
     bad = []
     for c, i in problem.delayed:
@@ -542,8 +543,9 @@ def check_unindexed_delays(problem, sol):
                        "grid (samples may be missing; each channel is then re-indexed by whole samples), or "
                        "fix the delay")
     if bad:
+        # appended to another reason the solve already gave: both are the user's to fix
+        sol.message = ("not converged: " if sol.converged else f"{sol.message}; also, ") + "; ".join(bad)
         sol.converged = False
-        sol.message = "not converged: " + "; ".join(bad)
 
 
 def refine_delay_shifts(problem, sol, resolve, *, delay_sigma, max_moves=4):
