@@ -76,9 +76,10 @@ def _table() -> dict[str, Unit]:
     length = {"m": 1.0, "meter": 1.0, "meters": 1.0, "metre": 1.0, "metres": 1.0,
               "km": 1000.0, "ft": FOOT, "feet": FOOT, "foot": FOOT,
               "nmi": NAUTICAL_MILE}
-    time = {"s": 1.0, "sec": 1.0, "second": 1.0, "seconds": 1.0, "ms": 1e-3,
-            "min": 60.0, "minute": 60.0, "minutes": 60.0, "h": 3600.0, "hr": 3600.0,
-            "hour": 3600.0, "hours": 3600.0}
+    time = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0,
+            "ms": 1e-3, "msec": 1e-3, "millisecond": 1e-3, "milliseconds": 1e-3,
+            "min": 60.0, "mins": 60.0, "minute": 60.0, "minutes": 60.0, "h": 3600.0, "hr": 3600.0,
+            "hrs": 3600.0, "hour": 3600.0, "hours": 3600.0, "day": 86400.0, "days": 86400.0}
     angle = {"rad": 1.0, "radian": 1.0, "radians": 1.0,
              "deg": DEG, "degree": DEG, "degrees": DEG, "\N{DEGREE SIGN}": DEG}
     t: dict[str, Unit] = {}
@@ -164,6 +165,10 @@ def parse_unit(unit: str) -> Unit | None:
     return UNITS.get(normalize_unit(unit))
 
 
+def _article(word: str) -> str:
+    return "an" if word[:1].lower() in "aeiou" else "a"
+
+
 def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = "<dataset>"):
     """Convert values to SI (angles to radians).
 
@@ -194,7 +199,7 @@ def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = 
     """
     if dimension not in SI_UNITS:
         raise ValueError(f"to_si: unknown dimension {dimension!r}; known: {sorted(SI_UNITS)}")
-    expect = f"a {dimension} unit such as {_EXAMPLES[dimension]}"
+    expect = f"{_article(dimension)} {dimension.replace('_', ' ')} unit such as {_EXAMPLES[dimension]}"
     if unit is None:
         raise FlightDataError(f"{source}: variable {name!r} has no 'units' attribute; expected {expect}")
     u = parse_unit(unit)
@@ -202,7 +207,8 @@ def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = 
         raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, which is not a known unit; "
                               f"expected {expect}")
     if u.dimension != dimension:
-        raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, a {u.dimension} unit; "
+        raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, {_article(u.dimension)} "
+                              f"{u.dimension.replace('_', ' ')} unit; "
                               f"expected {expect}")
     try:
         x = np.asarray(values, dtype=np.float64)

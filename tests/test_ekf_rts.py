@@ -235,3 +235,37 @@ def test_single_pass_is_judged_on_the_quaternion_model_too(truth, example):
     if example == 5:
         rs = estimate(meas, example=example, attitude="quaternion")
         assert rs.success and re.cost_history[-1] - rs.cost_history[-1] > 10.0
+
+
+def test_single_pass_beyond_the_euler_limit_is_not_converged(truth):
+    """Example 5 whose first 40 s are a dropout after one sample (a user's record): the
+    pass's pitch reaches 436 deg at t = 0. The pass's own Euler check says so (the method
+    used to overwrite it with "one EKF-RTS pass" as converged)."""
+    meas = sense(truth, load_suite("example5"), seed=0)
+    t = meas.time.values
+    cut = meas.isel(time=np.nonzero((t <= t[0]) | (t >= t[0] + 40.0))[0])
+    re = estimate(cut, example=5, method="ekf-rts")
+    assert not re.success and "singular" in re.message and "pitch reaches" in re.message, re.message
+    assert estimate(cut, example=5).success       # SMACK goes across the dropout
+
+
+def test_a_pass_that_no_step_can_leave_is_not_shown_at_the_minimum(truth):
+    """Where the Gauss-Newton steps of the judgement cannot be taken at all (and not because
+    the pass is at the minimum), the pass is not converged, with the steps' reason (before:
+    no change, "moves no state")."""
+    from types import SimpleNamespace
+
+    meas = _record(truth, 1)
+    re = estimate(meas, example=1, method="ekf-rts")
+    sol = re.solution
+    sol.converged, sol.message = True, "one EKF-RTS pass (not iterated)"
+    refused = SimpleNamespace(iterations=0, converged=False, message="not converged: test refusal",
+                              cost_history=[sol.cost_history[-1]], X=sol.X)
+    ekf_rts.judge_one_pass(re.problem, sol, lambda k: refused)
+    assert not sol.converged and "no Gauss-Newton step can be taken from it" in sol.message
+    assert sol.message.endswith("test refusal")
+    at_minimum = SimpleNamespace(iterations=0, converged=True, message=smack.NO_STEP_CONVERGED,
+                                 cost_history=[sol.cost_history[-1]], X=sol.X)
+    sol.converged, sol.message = True, "one EKF-RTS pass (not iterated)"
+    ekf_rts.judge_one_pass(re.problem, sol, lambda k: at_minimum)
+    assert sol.converged and sol.one_pass_shift == 0.0

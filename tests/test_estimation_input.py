@@ -478,3 +478,120 @@ def test_the_valid_range_of_a_packed_variable_is_in_packed_units(tmp_path):
     ft = 0.3048
     np.testing.assert_allclose(ds["h"].values[[0, 1, 2, 4]], np.array([1000.0, 40000.0, 59000.0, 20000.0]) * ft)
     assert np.isnan(ds["h"].values[3])
+    # a bound of a floating type on integer packed data is in physical units (netCDF-Java,
+    # the NUG): the same readings with valid_range [-500, 60000] ft as doubles
+    import xarray as xr
+
+    path2 = tmp_path / "p2.nc"
+    xr.Dataset({"h": ("time", np.array([1000.0, 40000.0, 59000.0, 61000.0, 20000.0]),
+                      {"units": "ft", "valid_range": np.array([-500.0, 60000.0])})},
+               coords={"time": ("time", np.arange(5.0), {"units": "s"})}).to_netcdf(
+        path2, encoding={"h": {"dtype": "i2", "scale_factor": 2.0, "_FillValue": np.int16(-32767)}})
+    with netCDF4.Dataset(path2) as nc:      # as written: doubles on int16 data
+        assert nc["h"].getncattr("valid_range").dtype == np.float64 and nc["h"].dtype == np.int16
+    ds2 = read_flight_data(path2)
+    np.testing.assert_allclose(ds2["h"].values[[0, 1, 2, 4]], np.array([1000.0, 40000.0, 59000.0, 20000.0]) * ft)
+    assert np.isnan(ds2["h"].values[3])
+
+
+def _round_earth_example2_record():
+    """Example 2's channels of the analytic turn, with a site (origin_lat) and no 'gravity'."""
+    tr = kinematic_truth(duration=60.0, rate=1.0, turn_deg=30.0)
+    tr.attrs.pop("earth_model", None)
+    tr.attrs.pop("gravity", None)
+    meas = sense(tr, load_suite("example2"), seed=3)
+    for a in ("gravity", "earth_model"):
+        meas.attrs.pop(a, None)
+    meas.attrs.update(origin_lat=37.0, origin_alt=100.0)
+    meas["h"] = tr["h"].copy()               # an altitude record, not fitted by example 2
+    meas["h"].attrs.update(units="m", sigma=5.0)
+    return tr, meas
+
+
+def test_round_earth_without_a_stated_gravity_takes_normal_gravity():
+    """No 'gravity' attribute on the round Earth: a model without a height state (example 2)
+    takes WGS-84 normal gravity at the record's mean altitude (its 'h' channel), else at the
+    site with a note; before, 9.80665 (a user's example-2 record: tas scale factor 0.94 %
+    off, 5.6 sigmas)."""
+    from testbed.estimation import build_problem, example_config
+    from testbed.estimation.measurement import EarthModel
+
+    tr, meas = _round_earth_example2_record()
+    site = EarthModel.at_site(np.radians(37.0), 100.0)
+    pb = build_problem(meas, example_config(2))
+    h_mean = float(np.nanmean(tr["h"].values))
+    assert "h" in meas and pb.geometry.gravity == pytest.approx(float(site.gravity(h_mean)[0]), rel=1e-9)
+    assert not any("states no 'gravity'" in n for n in pb.notes)
+    pb = build_problem(meas.drop_vars("h"), example_config(2))
+    assert pb.geometry.gravity == pytest.approx(float(site.gravity(0.0)[0]), rel=1e-9)
+    assert any("states no 'gravity' and has no altitude 'h'" in n for n in pb.notes)
+    # a stated gravity is the record's, as the contract says
+    pb = build_problem(meas.assign_attrs(gravity=9.79), example_config(2))
+    assert pb.geometry.gravity == 9.79
+
+
+def test_known_winds_with_a_sigma_on_some_only_are_refused():
+    """Some wind channels with a sigma and some without: refused, naming them (before, all
+    three were then taken as exact inputs: the tas sigma fell from 0.22 to 0.094 m/s, z 2.7)."""
+    _, meas = _round_earth_example2_record()
+    meas["wind_d"].attrs.pop("sigma")
+    with pytest.raises(FlightDataError, match=r"wind_n, wind_e have a 'sigma' attribute but wind_d has none"):
+        estimate(meas, example=2)
+    for w in ("wind_n", "wind_e"):
+        meas[w].attrs.pop("sigma")
+    assert estimate(meas, example=2).dataset is not None       # none with a sigma: exact inputs
+
+
+def test_an_unknown_earth_model_attribute_is_refused():
+    _, meas = _round_earth_example2_record()
+    with pytest.raises(FlightDataError, match=r"earth_model = 'spherical'; expected one of"):
+        estimate(meas.assign_attrs(earth_model="spherical"), example=2)
+
+
+def test_a_channel_whose_sigma_is_understated_fails_where_the_record_average_passes():
+    """The record-wide 2J'/m averages the channels: one channel's sigma understated 5x (a
+    user's tas, robust scale 19.4) passed at 1.88 with tas z 2.9. Per channel, a robust scale of the squared
+    residuals above 16 fails; and every sigma 10x too large gets a note (0.059, no word)."""
+    tr = kinematic_truth()
+    for a in ("origin_lat", "origin_lon", "origin_alt"):
+        tr.attrs.pop(a, None)
+    meas = sense(tr, load_suite("example1"), seed=4)
+    good = estimate(meas, example=1)
+    assert good.success and "over the whole record" not in good.message
+    bad = meas.copy(deep=True)
+    # the altitude's sigma understated 5x (measured: scale 23.6, 2J'/m 2.84); where the model
+    # can follow the channel's noise the residuals stay small and the forcing takes the excess
+    # (tas of this record: 2J'/m 1.81, scale under 4) -- not found by this check
+    bad["h"].attrs["sigma"] = meas["h"].attrs["sigma"] / 5.0
+    res = estimate(bad, example=1)
+    assert res.dataset.attrs["reduced_chi2"] < api.MAX_REDUCED_CHI2          # the average passes
+    assert not res.success and "over the whole record the fit does not follow h" in res.message, res.message
+    loose = meas.copy(deep=True)
+    for c in loose.data_vars:
+        if "sigma" in loose[c].attrs:
+            loose[c].attrs["sigma"] = loose[c].attrs["sigma"] * 10.0
+    res = estimate(loose, example=1)
+    assert res.success and "the sigmas look overstated" in res.message, res.message
+
+
+def test_an_unestimated_constant_error_is_found_by_its_score():
+    """A 2 deg heading offset (magnetic against true) with no psi bias estimated passed as a
+    success (a user's record: heading 61 sigmas off, winds 22-33). The score test of a bias
+    per channel (smack.bias_score) finds it and gives its size; a clean record has none."""
+    tr = kinematic_truth()
+    for a in ("origin_lat", "origin_lon", "origin_alt"):
+        tr.attrs.pop(a, None)
+    meas = sense(tr, load_suite("example1"), seed=4)
+    good = estimate(meas, example=1)
+    assert good.success and "unestimated constant error" not in good.message, good.message
+    bad = meas.copy(deep=True)
+    bad["psi"] = bad["psi"] + np.radians(2.0)
+    bad["psi"].attrs.update(meas["psi"].attrs)
+    res = estimate(bad, example=1)
+    assert not res.success and "unestimated constant error: a bias of psi" in res.message, res.message
+    shown = float(res.message.split("a bias of psi ")[1].split(" deg")[0])
+    assert shown == pytest.approx(2.0, abs=0.1)                 # the bias's own sigma is ~0.04 deg
+    # estimated, the bias comes back and the verdict passes
+    fixed = estimate(bad, res.config.with_(bias=("psi",)))
+    assert fixed.success, fixed.message
+    assert float(np.degrees(fixed.dataset["psi_bias"])) == pytest.approx(2.0, abs=0.15)

@@ -65,3 +65,19 @@ def test_a_failed_profile_is_said_in_the_file(monkeypatch):
     res = estimate(sense(kinematic_truth(), load_suite("example2"), seed=3), example=2)
     assert res.success
     assert "Gauss-Newton" in res.dataset.attrs["heading_sigma_note"]
+    assert "could not be computed" in res.dataset.attrs["heading_sigma_note"]
+    assert "psi_sigma is the Gauss-Newton one" in res.message          # also in the message
+
+
+@pytest.mark.parametrize("method, attitude", [("smack", "quaternion"), ("iekf-rts", "euler")])
+def test_estimates_without_the_profile_say_so(method, attitude):
+    """Only SMACK on the Euler model computes the profile. Any other estimate of such a record
+    that passes the verdict says its heading sigma is the optimistic Gauss-Newton one (a user:
+    quaternion example 2, heading 15.3 deg off with a 3.0 deg sigma, z 5.1, as a plain
+    success). On this record both succeed."""
+    res = estimate(sense(kinematic_truth(), load_suite("example2"), seed=3), example=2, method=method,
+                   attitude=attitude)
+    assert res.success, res.message
+    note = res.dataset.attrs["heading_sigma_note"]
+    assert "psi_sigma is the Gauss-Newton one" in note and "--method smack --attitude euler" in note
+    assert note in res.message

@@ -261,3 +261,17 @@ def test_estimate_style_variables_are_converted(tmp_path):
     assert float(back["alpha_bias"]) == pytest.approx(np.radians(0.5))
     assert float(back["residual_h"][0]) == pytest.approx(3.048)
     np.testing.assert_array_equal(back["cost"], [3.0, 2.0, 1.0])
+
+
+def test_a_file_whose_variables_are_in_a_group_says_so(tmp_path):
+    """A recorder export with everything in a NetCDF-4 group: the error names the group
+    (before: only "no 'time' coordinate")."""
+    import netCDF4
+
+    path = tmp_path / "grouped.nc"
+    with netCDF4.Dataset(path, "w") as nc:
+        g = nc.createGroup("fdr")
+        g.createDimension("time", 3)
+        g.createVariable("time", "f8", ("time",))[:] = [0.0, 1.0, 2.0]
+    with pytest.raises(FlightDataError, match=r"only group\(s\) \['fdr'\]; the contract expects 'time'"):
+        read_flight_data(path)

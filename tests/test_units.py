@@ -102,3 +102,19 @@ def test_non_numeric_values():
 def test_unknown_dimension_is_a_programming_error():
     with pytest.raises(ValueError, match="unknown dimension"):
         to_si(1.0, "m", dimension="lenght")
+
+
+@pytest.mark.parametrize("unit, factor", [("ms", 1e-3), ("msec", 1e-3), ("milliseconds", 1e-3), ("days", 86400.0),
+                                          ("day", 86400.0), ("hrs", 3600.0), ("mins", 60.0), ("secs", 1.0)])
+def test_time_units_of_cf_epochs(unit, factor):
+    """The time units of ``<unit> since <epoch>`` that CF/UDUNITS writers use (a user's
+    "milliseconds since 1970-01-01" was "not a known unit")."""
+    assert to_si(np.array([2.0]), unit, dimension="time")[0] == pytest.approx(2.0 * factor)
+
+
+def test_the_expected_unit_is_named_with_its_article():
+    with pytest.raises(FlightDataError, match=r"expected an acceleration unit such as") as err:
+        to_si(np.array([1.0]), "furlong", dimension="acceleration", name="ax")
+    assert "a acceleration" not in str(err.value)
+    with pytest.raises(FlightDataError, match=r"'m', a length unit; expected an angular rate unit"):
+        to_si(np.array([1.0]), "m", dimension="angular_rate", name="p")

@@ -28,6 +28,8 @@ from .init import initial_guess
 from .observability import check_observability
 from .output import estimate_dataset
 from .problem import build_problem
+from .measurement import CHANNELS
+from testbed.units import SI_UNITS
 from . import smack
 from .smack import SmackSolution
 from .profile import heading_profile, needs_heading_profile
@@ -90,12 +92,11 @@ def _ekf_rts_method(problem, x0, d, check=None):
     from . import ekf_rts
 
     sol = ekf_rts.solve(problem, x0, d, max_iterations=1, rel_tol=problem.config.rel_tol, check=check)
-    if np.isfinite(sol.cost_history[-1]) and not sol.message.startswith("not converged: the EKF pass gives"):
-        sol.converged = True
+    if sol.converged:          # the pass completed with a finite J' and passed the check
         sol.message = f"one EKF-RTS pass (not iterated): J' = {sol.cost_history[-1]:.6g}"
-        # is the pass at the minimum of its J'? one Gauss-Newton step from it tells
-        ekf_rts.judge_one_pass(problem, sol, lambda: smack.solve(
-            problem, sol.x0, sol.d, max_iterations=1, rel_tol=problem.config.rel_tol, check=check))
+        # is the pass at the minimum of its J'? Gauss-Newton steps from it tell
+        ekf_rts.judge_one_pass(problem, sol, lambda k: smack.solve(
+            problem, sol.x0, sol.d, max_iterations=k, rel_tol=problem.config.rel_tol, check=check))
     return sol
 
 
@@ -221,6 +222,102 @@ def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[floa
     return chi2, None
 
 
+#: A channel whose mean squared whitened residual over the whole record exceeds this fails
+#: the verdict (residuals 4x its stated sigma throughout: the sigma is wrong or the model does
+#: not describe the channel); above MAX_REDUCED_CHI2 it is a note. The record-wide 2J'/m
+#: averages the channels and hid both: a user's tas sigma understated 5x left tas at 20.4 with
+#: 2J'/m at 1.88 (tas z 2.9, wind_n z 2.3; robust scale 19.4). Measured over whole records
+#: (SMACK, seeds 0-2, all five examples; the robust scale of :func:`_channel_misfits`): at most
+#: 1.3 on the default flight, 1.5-3.1 on the C172x turn, 3.8-7.4 on the MD-11 turbulence turn
+#: (the forcing does not follow the turbulence).
+CHANNEL_MISFIT_FAIL = 16.0
+
+#: Below this 2J'/m (residuals half their stated sigmas) the sigmas look overstated: a note
+#: (the estimate's sigmas are then overstated too). A consistent fit gives about 1; a user's
+#: record with every sigma 10x too large gave 0.059 without a word.
+MIN_REDUCED_CHI2 = 0.25
+
+
+#: Median of the chi-square distribution with one degree of freedom: ``median(r^2) / this``
+#: estimates a unit-variance residual's variance robustly.
+_CHI2_1_MEDIAN = 0.454936
+
+
+def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
+    """``[(squared residual scale, channel, samples)]`` over the whole record, worst first, of
+    the channels above :data:`MAX_REDUCED_CHI2` with at least ``min_samples``. The scale is
+    robust, ``median(r^2) / 0.455`` (1 for unit-variance residuals), so that it measures the
+    channel throughout: a stretch the fit misses is the local misfit's (a 10 s slip of theta
+    by 3 deg: mean of r^2 18.2 over the record, this 1.3)."""
+    r = np.asarray(problem.whitened_residuals(sol) if resid is None else resid, float)
+    mask = np.asarray(problem.mask, bool)
+    out = []
+    for j, c in enumerate(problem.channels):
+        n = int(mask[:, j].sum())
+        if n >= min_samples:
+            v = float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN)
+            if v > MAX_REDUCED_CHI2:
+                out.append((v, c, n))
+    return sorted(out, reverse=True)
+
+
+def _channel_misfit_verdict(bad) -> tuple[str | None, str | None]:
+    """(failure message or None, note or None) of :func:`_channel_misfits`."""
+    if not bad:
+        return None, None
+    listed = ", ".join(f"{c} ({v:.3g} over {n} samples)" for v, c, n in bad)
+    what = (f"over the whole record the fit does not follow {listed} (squared residual in sigmas, its median "
+            "over the record / 0.455; a consistent fit gives about 1)")
+    if bad[0][0] > CHANNEL_MISFIT_FAIL:
+        return (f"not converged: the fit does not describe the data -- {what}; above {CHANNEL_MISFIT_FAIL:g} the "
+                "channel's stated sigma is too small or the model does not describe it (an instrument error not "
+                "estimated, wrong units): the other estimates are pulled by it"), None
+    return None, (f"{what}: its stated sigma may be too small, or the forcing weights (Q) too stiff for this "
+                  "flight (turbulence); the estimates' sigmas are then optimistic")
+
+
+#: The verdict's score test of an unestimated constant bias per channel (``smack.bias_score``,
+#: Euler model): a bias the record determines to better than one sample's sigma whose score
+#: exceeds BIAS_SCORE_NOTE sigmas gets a note naming it; above BIAS_SCORE_FAIL, where
+#: estimating it would move a state by more than BIAS_SHIFT_FAIL of its sigmas, the estimate
+#: fails. Measured (SMACK, seeds 0-1, all five examples; determined biases only): |z| at most
+#: 2.2 on the default flight at 1 and 10 Hz, 2.0 on the C172x turn, 4.1 on the MD-11
+#: turbulence turn; a user's example-1 record with psi 2 deg off (magnetic against true
+#: heading): z 54, the bias 2.04 deg, psi moved by 32 of its sigmas (heading 61 sigmas off,
+#: winds 22-33, as a success before).
+BIAS_SCORE_NOTE = 6.0
+BIAS_SCORE_FAIL = 20.0
+BIAS_SHIFT_FAIL = 3.0
+
+
+def _bias_score_verdict(problem, sol, attitude: str) -> tuple[str | None, str | None]:
+    """(failure message or None, note or None) of the per-channel bias score test."""
+    if attitude != "euler" or not hasattr(problem, "P0_inv"):
+        return None, None
+    cand = [c for c in problem.channels if f"{c}_bias" not in problem.names]
+    found = [e for e in smack.bias_score(problem, sol.X, sol.d, cand)
+             if abs(e["z"]) > BIAS_SCORE_NOTE and abs(e["bias_sigmas"]) < abs(e["z"])]   # sigma_b < 1 sample's
+    if not found:
+        return None, None
+    found.sort(key=lambda e: -abs(e["z"]))
+    sig = dict(zip(problem.channels, np.atleast_1d(problem.sigma)))
+    parts = []
+    for e in found[:3]:
+        c = e["channel"]
+        b = e["bias_sigmas"] * float(sig[c])
+        unit = SI_UNITS[CHANNELS[c]]
+        shown = f"{np.degrees(b):.3g} deg" if unit == "rad" else f"{b:.3g} {unit}"
+        parts.append(f"{c} {shown} (score {abs(e['z']):.0f} sigmas: J' would fall by about {e['z'] ** 2 / 2:.3g}; "
+                     f"estimated, it would move {e['state']} by {e['shift']:.2g} of its sigmas)")
+    what = ("the data show an unestimated constant error: a bias of " + "; or of ".join(parts) +
+            ". Estimate it (parameters.bias in an estimation file) or correct the channel (e.g. magnetic "
+            "against true heading, a vane's misalignment)")
+    top = found[0]
+    if abs(top["z"]) > BIAS_SCORE_FAIL and top["shift"] > BIAS_SHIFT_FAIL:
+        return f"not converged: the fit does not describe the data -- {what}", None
+    return None, what
+
+
 def _undetermined_directions(problem, sol, attitude: str) -> list:
     """Named directions of the initial-state information the data do not determine.
 
@@ -261,6 +358,22 @@ def _heading_rise(problem, sol) -> float | None:
         return None
     a = np.radians(HEADING_TEST_DEG)
     return problem.heading_rotation_rise(sol, (a, -a))
+
+
+def _no_heading_profile_note(problem, sol, ds, attitude: str) -> str | None:
+    """Where only the wind's variation determines the heading, its Gauss-Newton sigma
+    understates the uncertainty several times (``profile.py``); an estimate without the
+    profile's sigma says so -- never a silent optimistic sigma."""
+    if not getattr(problem, "heading_seen_by_wind_only", False) or getattr(sol, "heading_profile", None) is not None:
+        return None
+    if ds.attrs.get("method") == "smack" and attitude == "euler":
+        why = "its profile likelihood could not be computed (a pinned solve did not converge)"
+    else:
+        why = (f"the profile likelihood is computed by SMACK on the Euler model only (this is {ds.attrs.get('method')} "
+               f"on the {attitude} model): estimate with --method smack --attitude euler for an honest heading sigma")
+    return ("psi_sigma is the Gauss-Newton one, which understates the heading's uncertainty where only the wind's "
+            "variation determines it (no heading, position or radar channel; example 2 on the default flight: "
+            f"3 deg against the profile likelihood's 13-17 deg): {why}")
 
 
 def _heading_sigma_note(rise, ds) -> str | None:
@@ -337,12 +450,12 @@ def _gross_local_misfit(bad, t0=0.0) -> str | None:
             "sensor fault, or a method that lost track there -- and the estimates are not to be trusted")
 
 
-def _local_misfit_note(problem, sol, top: int = 3) -> tuple[str | None, str | None]:
+def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | None, str | None]:
     """The note of :meth:`~.problem.RecordProblem.local_misfit` at a solution, and the
     verdict's message if the worst window is gross (:data:`GROSS_LOCAL_MISFIT`)."""
     if getattr(sol, "X", None) is None:
         return None, None
-    bad = problem.local_misfit(problem.whitened_residuals(sol))
+    bad = problem.local_misfit(problem.whitened_residuals(sol) if resid is None else resid)
     if not bad:
         return None, None
     t0, unit = 0.0, "s"
@@ -394,6 +507,13 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                         f"initial state ({'; '.join(unresolved)}); along them the estimate is the initial "
                         "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
                         "information (P0) in an estimation file")
+    resid = problem.whitened_residuals(sol) if getattr(sol, "X", None) is not None else None
+    channel_fail, channel_note = (_channel_misfit_verdict(_channel_misfits(problem, sol, resid=resid))
+                                  if resid is not None else (None, None))
+    misfit = misfit or channel_fail
+    bias_fail, bias_note = (_bias_score_verdict(problem, sol, attitude) if success and not misfit
+                            else (None, None))
+    misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
     heading = _flat_heading_message(problem, rise)
     for bad in (misfit, undetermined, heading):
@@ -402,12 +522,24 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
+    if channel_note:
+        notes.append(channel_note)
+    if bias_note:
+        notes.append(bias_note)
+    if chi2 < MIN_REDUCED_CHI2 and not misfit:
+        notes.append(f"the residuals are smaller than their stated sigmas (2J'/m = {chi2:.3g}; a consistent fit gives "
+                     f"about 1, below {MIN_REDUCED_CHI2:g} the sigmas look overstated): the estimate's sigmas are "
+                     "then overstated too")
+    no_profile = _no_heading_profile_note(problem, sol, ds, attitude) if success else None
+    if no_profile:
+        notes.append(no_profile)
+        ds.attrs["heading_sigma_note"] = no_profile
     weak_heading = _heading_sigma_note(rise, ds) if success else None
     if weak_heading:
         notes.append(weak_heading)
         earlier = ds.attrs.get("heading_sigma_note")
         ds.attrs["heading_sigma_note"] = f"{earlier}; {weak_heading}" if earlier else weak_heading
-    local, gross = _local_misfit_note(problem, sol)       # 0.5 ms of a ~30 ms estimate
+    local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
     if success and gross:
         success, message = False, gross
         ds.attrs["converged"] = 0
@@ -472,12 +604,6 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     ds = estimate_dataset(pb, sol, method=cfg.method, attitude=cfg.attitude,
                           covariance=getattr(sol, "covariance", None), lean=lean)
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
-    if (cfg.method == "smack" and sol.converged and needs_heading_profile(pb)
-            and getattr(sol, "heading_profile", None) is None):
-        # never a silent optimistic sigma: say that the profile could not be had
-        ds.attrs["heading_sigma_note"] = ("the heading's profile likelihood could not be computed (a pinned "
-                                          "solve did not converge): psi_sigma is the Gauss-Newton one, which "
-                                          "understates the heading's uncertainty here (docs/estimation.md)")
     success, message = verdict(pb, sol, ds, cfg.attitude)
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
                           cfg, pb, sol, time.perf_counter() - t0, {"solve_time_s": t_solve})

@@ -74,7 +74,7 @@ from scipy.linalg import cho_factor, cho_solve
 from .smack import RAN_OUT, SmackSolution, _intervals
 
 __all__ = ["EkfRtsSolution", "solve", "filter_smoother_pass", "diffuse_prior", "decision_variables",
-           "judge_one_pass", "PRIOR_SCALE", "ONE_PASS_MAX_SHIFT"]
+           "judge_one_pass", "PRIOR_SCALE", "ONE_PASS_MAX_SHIFT", "VALLEY_STEPS"]
 
 #: Multiple of a state's scale used as the 1-sigma of its diffuse (P0^-1 = 0) start.
 PRIOR_SCALE = 10.0
@@ -83,6 +83,12 @@ PRIOR_SCALE = 10.0
 #: many of its own sigmas, in any state at any sample, is not the minimum of the cost it is
 #: reported with (:func:`judge_one_pass`).
 ONE_PASS_MAX_SHIFT = 2.0
+
+#: Gauss-Newton steps of the judgement where only the wind's variation determines the heading
+#: (example 2): Gauss-Newton creeps along that valley, so one step moves a pass far from the
+#: minimum by little (a review: 1.55 sigmas in one step, 2.6 in two, 21 in five, for a pass
+#: 333 sigmas from it, heading 171 deg off, that one step let through).
+VALLEY_STEPS = 5
 
 
 @dataclass
@@ -106,13 +112,18 @@ class EkfRtsSolution(SmackSolution):
     covariance: np.ndarray | None = None
 
 
+def _steps(k: int) -> str:
+    return "one Gauss-Newton step" if k == 1 else f"{k} Gauss-Newton steps"
+
+
 def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
     """Whether a one-pass EKF-RTS estimate is at the minimum of the J' it is reported with.
 
     The pass linearizes each sample about the filter's own prediction and is not iterated,
     so its trajectory is the minimum of J' only where those predictions were good. One
-    Gauss-Newton step from it tells: ``gauss_newton_step()`` returns the solution of one
-    SMACK iteration from the estimate on the same problem (``X``, ``cost_history``). The
+    Gauss-Newton step from it tells (:data:`VALLEY_STEPS` where only the wind's variation
+    determines the heading): ``gauss_newton_step(k)`` returns the solution of ``k`` SMACK
+    iterations from the estimate on the same problem (``X``, ``cost_history``). The
     step's change of each state at each sample, over that state's smoothed sigma (the
     pass's covariance), is the estimate's distance from where its own cost pulls it; above
     :data:`ONE_PASS_MAX_SHIFT` ``sol`` is marked not converged, naming the state, the time and
@@ -130,9 +141,19 @@ def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
     frozen, visits = problem.freeze_delay_shifts, {c: dict(v) for c, v in problem._visits.items()}
     problem.freeze_delay_shifts = True      # the step is taken under the estimate's indexing
     try:
-        stepped = gauss_newton_step()
+        steps = VALLEY_STEPS if getattr(problem, "heading_seen_by_wind_only", False) else 1
+        stepped = gauss_newton_step(steps)
     finally:
         problem.freeze_delay_shifts, problem._visits = frozen, visits
+    if stepped.iterations == 0 and not stepped.converged:
+        # no step taken, and not because the pass is at the minimum: the reason is the
+        # pass's (seen: the Euler check refusing its pitch of 436 deg before a dropout)
+        reason = str(stepped.message).removeprefix("not converged: ")
+        sol.one_pass_shift, sol.one_pass_fall = np.inf, np.nan
+        sol.converged = False
+        sol.message = (f"not converged: the one EKF-RTS pass (not iterated) ends at J' = {J:.6g}, and no "
+                       f"Gauss-Newton step can be taken from it to check that this is the minimum: {reason}")
+        return sol
     hist = np.asarray(stepped.cost_history, float)
     fall = float(hist[0] - hist.min()) if hist.size and np.isfinite(hist).all() else np.inf
     change = np.asarray(stepped.X, float) - np.asarray(sol.X, float)
@@ -146,15 +167,15 @@ def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
     sol.one_pass_shift, sol.one_pass_fall = shift, fall
     name = problem.names[i] if rotation is None or i not in set(np.atleast_1d(problem.rot)) else \
         f"attitude ({problem.names[i]} axis)"
-    where = f"{name} at t = {problem.t[k]:.6g} s"
+    where = f"{name} at {problem.t[k] - problem.t[0]:.6g} s into the record"
     if shift > ONE_PASS_MAX_SHIFT:
         sol.converged = False
         sol.message = (f"not converged: the one EKF-RTS pass (not iterated) is not at the minimum of its J' "
-                       f"(= {J:.6g}): one Gauss-Newton step from it moves {where} by {shift:.3g} of its "
-                       f"sigmas (limit {ONE_PASS_MAX_SHIFT:g}) and lowers J' by {fall:.4g}; the iterated "
+                       f"(= {J:.6g}): {_steps(steps)} from it move{'s' if steps == 1 else ''} {where} by {shift:.3g} of its "
+                       f"sigmas (limit {ONE_PASS_MAX_SHIFT:g}) and lower{'s' if steps == 1 else ''} J' by {fall:.4g}; the iterated "
                        f"methods (--method iekf-rts or smack) go on to the minimum")
     else:
-        sol.message = (f"{sol.message}; one Gauss-Newton step from it moves no state by more than "
+        sol.message = (f"{sol.message}; {_steps(steps)} from it move{'s' if steps == 1 else ''} no state by more than "
                        f"{shift:.2g} of its sigmas ({where}; limit {ONE_PASS_MAX_SHIFT:g})")
     return sol
 

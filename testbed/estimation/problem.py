@@ -37,7 +37,7 @@ import xarray as xr
 from testbed import frames
 from testbed.errors import FlightDataError
 from testbed.io.flightdata import global_number, mask_outside_valid_range
-from testbed.units import to_si
+from testbed.units import SI_UNITS, to_si
 
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import (ANGLE_CHANNELS, CHANNELS, EarthModel, EulerKinematics, Geometry, channel_states,
@@ -51,6 +51,11 @@ __all__ = ["Problem", "RecordProblem", "build_problem", "channel_si", "Lineariza
 _BLOCK = 4096
 
 
+#: Values of a record's ``earth_model`` attribute: "flat" declares its relations flat;
+#: "wgs84" (truth files) and "round" say they are the round, rotating Earth's.
+EARTH_MODEL_VALUES = ("", "flat", "wgs84", "round")
+
+
 def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | None:
     """The specific-force Earth model a record and a config choice call for (None: flat).
 
@@ -62,6 +67,9 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     """
     lat = meas.attrs.get("origin_lat", meas.attrs.get("truth_origin_lat"))
     declared = str(meas.attrs.get("earth_model", "")).strip().lower()
+    if declared not in EARTH_MODEL_VALUES:
+        raise FlightDataError(f"{source}: global attribute earth_model = {meas.attrs.get('earth_model')!r}; "
+                              f"expected one of {sorted(v for v in EARTH_MODEL_VALUES if v)} (or no attribute)")
     if choice == "flat" or (choice == "auto" and (lat is None or declared == "flat")):
         return None
     if lat is None:
@@ -955,9 +963,26 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         raise FlightDataError(f"{source}: 'time' has non-finite values")
     if not np.all(np.diff(t) > 0):
         k = int(np.argmin(np.diff(t)))
-        raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}")
-    gravity = global_number("gravity", meas.attrs.get("gravity", frames.G0), source)
+        raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={float(t[k]):.10g} >= "
+                              f"t[{k+1}]={float(t[k+1]):.10g}")
+    stated_g = meas.attrs.get("gravity")
+    gravity = global_number("gravity", frames.G0 if stated_g is None else stated_g, source)
     earth = earth_model_of(meas, config.earth_model, source)
+    gravity_note = None
+    if stated_g is None and earth is not None:
+        # round Earth and no stated g: a model without a height state takes normal gravity
+        # at the record's mean altitude, not the flat relation's 9.80665 (0.2-0.4 % more at
+        # altitude, which an airspeed scale factor took up: +0.94 +- 0.16 % on a user's
+        # example-2 record)
+        h_mean = 0.0
+        if "h" in meas.data_vars:
+            h_vals = channel_si(meas, "h", source)[0]
+            h_mean = float(np.nanmean(h_vals)) if np.isfinite(h_vals).any() else 0.0
+        else:
+            gravity_note = ("the record states no 'gravity' and has no altitude 'h': normal gravity at the site's "
+                            "origin_alt is taken for the accelerometers, less by 3.1e-6 m/s^2 per m of the flight's "
+                            "height above it (0.06 % per 2000 m, which an airspeed scale factor takes up)")
+        gravity = float(earth.gravity(h_mean)[0])
 
     cfg = config
     if cfg.attitude != "euler":
@@ -968,9 +993,19 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     # smoothed covariance of everything they feed (air data, attitude). Winds without a
     # sigma are exact known inputs.
     wind_fit = ()
-    if cfg.winds_known and all(w in meas and (meas[w].attrs.get("sigma") is not None or w in cfg.measurement_sigma)
-                               for w in WIND_STATES):
-        wind_fit = WIND_STATES
+    if cfg.winds_known:
+        with_sigma = [w for w in WIND_STATES
+                      if w in meas and (meas[w].attrs.get("sigma") is not None or w in cfg.measurement_sigma)]
+        if with_sigma and len(with_sigma) < len(WIND_STATES) and all(w in meas for w in WIND_STATES):
+            # half of each would be a silent wrong answer: the ones with a sigma taken as exact
+            lacking = [w for w in WIND_STATES if w not in with_sigma]
+            raise FlightDataError(
+                f"{source}: the known winds {', '.join(with_sigma)} have a 'sigma' attribute but "
+                f"{', '.join(lacking)} has none; known winds are either all fitted as measurements (each with "
+                "a sigma) or all exact inputs (none with a sigma): give every wind channel a sigma (the "
+                "attribute, or [measurement_sigma] in an estimation file) or none")
+        if with_sigma:
+            wind_fit = WIND_STATES
     fit = tuple(cfg.fit) + wind_fit
     gap_note = None
     if cfg.method == "smack":
@@ -1027,7 +1062,8 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                   f"config ({cfg.source}) gives no [measurement_sigma] {c}; the fit needs "
                                   "a 1-sigma weight for every fitted channel")
         if not (np.isfinite(s) and s > 0):
-            raise FlightDataError(f"{source}: variable {c!r} has sigma {s!r}; expected a positive number")
+            raise FlightDataError(f"{source}: variable {c!r} has sigma {float(s):.6g} (in SI, "
+                                  f"{SI_UNITS[CHANNELS[c]]}); expected a positive number")
         z[:, j] = vals
         sigma[j] = s
         raw[c] = attrs
@@ -1063,4 +1099,5 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model) + ([gap_note] if gap_note else []))
+                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model) + ([gap_note] if gap_note else [])
+                   + ([gravity_note] if gravity_note and not model.has("h") and {"ax", "ay", "az"} & set(fit) else []))

@@ -1040,7 +1040,7 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         from .ekf_rts import judge_one_pass
 
         sol = solve_single_pass(qp, q0, x0, d)       # carries its RTS covariance
-        judge_one_pass(qp, sol, lambda: solve(qp, sol.q0, sol.x0, sol.d, max_iterations=1, rel_tol=cfg.rel_tol),
+        judge_one_pass(qp, sol, lambda k: solve(qp, sol.q0, sol.x0, sol.d, max_iterations=k, rel_tol=cfg.rel_tol),
                        rotation=lambda s: frames.rotation_vector_from_quat(
                            _qmul(frames.quat_conjugate(sol.Q), s.Q)))      # body axes, as the error state
     else:

@@ -919,3 +919,80 @@ def negative_log_likelihood(problem, sol: SmackSolution) -> float:
     uniq, counts = np.unique(np.round(problem.dts, 12), return_counts=True)
     ld_Q = sum(c * np.linalg.slogdet(problem.model.discretize(u)[1])[1] for u, c in zip(uniq, counts))
     return float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
+
+
+def bias_score(problem, X, d, channels):
+    """Score test of an unestimated constant bias on each of ``channels`` at a converged solution.
+
+    The problem is augmented with one constant bias per channel (in units of the channel's
+    sigma: its whitened Jacobian column is 1 where the channel has a sample); one backward
+    pass at ``(X, d)`` gives the augmented initial-state information ``A`` and gradient ``b``.
+    For channel ``c`` alone (the other biases left out), with ``I`` the problem's own states::
+
+        S_c = A_cc - A_cI A_II^+ A_Ic,   g_c = b_c - A_cI A_II^+ b_I,
+        bias_c = -g_c / S_c (sigma units),   z_c = g_c / sqrt(S_c),
+        dx0 = -A_II^+ A_Ic bias_c            (the initial state's change if it were estimated)
+
+    ``z_c^2 / 2`` is the fall of J' one Gauss-Newton step with the bias would give.
+
+    Returns
+    -------
+    list of dict
+        Per channel: ``channel``, ``z``, ``bias_sigmas`` (bias over the channel's sigma),
+        ``shift`` (the largest ``|dx0_i|`` over state i's sigma ``sqrt((A_II^+)_ii)``) and
+        ``state`` (its name).
+    """
+    n, nd, N = problem.n, problem.nd, problem.N
+    chans = [c for c in channels if c in problem.channels]
+    if not chans:
+        return []
+    cols = [problem.channels.index(c) for c in chans]
+    nb = len(chans)
+    na = n + nb
+    disc, inv = _intervals(problem)
+    disc_a = []
+    for Phi, Qd, Qd_inv, *rest in disc:
+        Pa = np.eye(na)
+        Pa[:n, :n] = Phi
+        disc_a.append((Pa, Qd, Qd_inv, *rest))
+    shape = type("Augmented", (), {"n": na, "nd": nd})()
+    M = a = None
+    for k0, k1 in _chunks_backward(N):
+        lin = problem.linearize(X, slice(k0, k1))
+        Ha = np.zeros((k1 - k0, lin.H.shape[1], na))
+        Ha[:, :, :n] = lin.H
+        for i, j in enumerate(cols):
+            Ha[:, j, n + i] = problem.mask[k0:k1, j]
+        Ht = np.swapaxes(Ha, 1, 2)
+        info = (Ht @ Ha, (Ht @ lin.r[:, :, None])[:, :, 0])
+        M, a, _ = _sweep_back(shape, X, d, disc_a, inv, k0, k1, M, a, info=info)
+    A = M.copy()
+    A[:n, :n] += problem.P0_inv
+    b = a.copy()
+    b[:n] += problem.P0_inv @ (X[0] - problem.x0_prior)
+    AII = A[:n, :n]
+    lam, V, D = _scaled_eig(AII)
+    ok = lam > 1e-12 * max(lam.max(), 1e-300)
+
+    def pinv_apply(v):
+        vs = v / D if v.ndim == 1 else v / D[:, None]
+        out = V[:, ok] @ ((V[:, ok].T @ vs) / (lam[ok] if v.ndim == 1 else lam[ok][:, None]))
+        return out / D if v.ndim == 1 else out / D[:, None]
+
+    var = np.diag(pinv_apply(np.eye(n)))
+    sig = np.sqrt(np.where(var > 0, var, np.inf))
+    out = []
+    for i, c in enumerate(chans):
+        Aic = A[:n, n + i]
+        w = pinv_apply(Aic)
+        S = float(A[n + i, n + i] - Aic @ w)
+        g = float(b[n + i] - w @ b[:n])
+        if not S > 1e-12 * max(float(A[n + i, n + i]), 1e-300):
+            continue                      # a bias the states already take up entirely
+        bias = -g / S
+        dx0 = -w * bias
+        ratio = np.abs(dx0) / sig
+        k = int(np.argmax(ratio))
+        out.append({"channel": c, "z": g / np.sqrt(S), "bias_sigmas": bias, "shift": float(ratio[k]),
+                    "state": problem.names[k]})
+    return out

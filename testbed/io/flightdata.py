@@ -148,7 +148,7 @@ def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
         if bad.size:
             i = int(bad[0])
             raise FlightDataError(f"{source}: variable 'time' is not strictly increasing "
-                                  f"(index {i + 1}: {values[i + 1]!r} s after {values[i]!r} s)")
+                                  f"(index {i + 1}: {float(values[i + 1]):.10g} s after {float(values[i]):.10g} s)")
     if convert:
         attrs = dict(t.attrs, units="s")
         if origin:
@@ -179,16 +179,30 @@ def _outside_valid_as_missing(values, attrs):
         return np.where((values < lo) | (values > hi), np.nan, values)
 
 
+def _in_packed_units(value, encoding: dict) -> bool:
+    """Whether a valid bound of a packed variable is in packed units. NetCDF's convention (as
+    netCDF-Java and the NUG read it): a bound of the packed data's type is packed, one of a
+    floating type where the packed data are integers is in the unpacked (physical) units."""
+    packed = encoding.get("dtype")
+    kind = np.asarray(value).dtype
+    if packed is None:
+        return True
+    packed = np.dtype(packed)
+    if kind == packed:
+        return True
+    return not (np.issubdtype(kind, np.floating) and np.issubdtype(packed, np.integer))
+
+
 def _unpacked_valid_bounds(attrs: dict, encoding: dict) -> dict:
     """``attrs`` with CF's valid bounds unpacked (``v * scale_factor + add_offset``) when the
-    variable was packed: CF states them in packed units, and the values were unpacked on
-    reading."""
+    variable was packed and the bounds are in packed units (:func:`_in_packed_units`); the
+    values were unpacked on reading."""
     sf, ao = encoding.get("scale_factor"), encoding.get("add_offset")
     if sf is None and ao is None:
         return attrs
     attrs = dict(attrs)
     for a in ("valid_min", "valid_max", "valid_range"):
-        if a in attrs and not isinstance(attrs[a], (str, bytes)):
+        if a in attrs and not isinstance(attrs[a], (str, bytes)) and _in_packed_units(attrs[a], encoding):
             attrs[a] = np.asarray(attrs[a], float) * (1.0 if sf is None else float(sf)) + (
                 0.0 if ao is None else float(ao))
     return attrs
@@ -348,7 +362,24 @@ def read_flight_data(path, kind: str | None = None) -> xr.Dataset:
         ds = xr.load_dataset(path, decode_times=False, decode_timedelta=False)
     except Exception as exc:  # netCDF4/h5py/scipy raise OSError, ValueError, KeyError... by backend
         raise FlightDataError(f"{source}: not a readable NetCDF file ({type(exc).__name__}: {exc})") from None
+    if "time" not in ds.variables and not ds.data_vars:
+        groups = _group_names(path)
+        if groups:
+            raise FlightDataError(f"{source}: no variables in the root group, only group(s) {groups}; the contract "
+                                  "expects 'time' and the channels in the root group (move them there, e.g. "
+                                  "xarray.open_dataset(path, group=...).to_netcdf(new_path))")
     return convert_to_si(ds, source=source, kind=kind)
+
+
+def _group_names(path) -> list:
+    """Names of a NetCDF-4 file's top-level groups ([] if none or unreadable)."""
+    try:
+        import netCDF4
+
+        with netCDF4.Dataset(path) as nc:
+            return sorted(nc.groups)
+    except Exception:  # noqa: BLE001 -- only a hint for an error message
+        return []
 
 
 def _history_line() -> str:
