@@ -535,7 +535,7 @@ def test_known_winds_with_a_sigma_on_some_only_are_refused():
     three were then taken as exact inputs: the tas sigma fell from 0.22 to 0.094 m/s, z 2.7)."""
     _, meas = _round_earth_example2_record()
     meas["wind_d"].attrs.pop("sigma")
-    with pytest.raises(FlightDataError, match=r"wind_n, wind_e have a 'sigma' attribute but wind_d has none"):
+    with pytest.raises(FlightDataError, match=r"of the known winds, wind_n, wind_e have a sigma \(a 'sigma' attribute or \[measurement_sigma\].*and wind_d has none"):
         estimate(meas, example=2)
     for w in ("wind_n", "wind_e"):
         meas[w].attrs.pop("sigma")
@@ -577,7 +577,9 @@ def test_a_channel_whose_sigma_is_understated_fails_where_the_record_average_pas
 def test_an_unestimated_constant_error_is_found_by_its_score():
     """A 2 deg heading offset (magnetic against true) with no psi bias estimated passed as a
     success (a user's record: heading 61 sigmas off, winds 22-33). The score test of a bias
-    per channel (smack.bias_score) finds it and gives its size; a clean record has none."""
+    per channel (smack.bias_score) finds it and gives its size; a clean record has none.
+    Measured on this record: score 23, bias 1.96 deg, psi moved by 27 sigmas; with theta
+    nearly absent (a review) the bias is less well determined (1.3 sample sigmas), still found."""
     tr = kinematic_truth()
     for a in ("origin_lat", "origin_lon", "origin_alt"):
         tr.attrs.pop(a, None)
@@ -590,8 +592,15 @@ def test_an_unestimated_constant_error_is_found_by_its_score():
     res = estimate(bad, example=1)
     assert not res.success and "unestimated constant error: a bias of psi" in res.message, res.message
     shown = float(res.message.split("a bias of psi ")[1].split(" deg")[0])
-    assert shown == pytest.approx(2.0, abs=0.1)                 # the bias's own sigma is ~0.04 deg
+    assert shown == pytest.approx(2.0, abs=0.15)                # the bias's own sigma is ~0.09 deg
     # estimated, the bias comes back and the verdict passes
     fixed = estimate(bad, res.config.with_(bias=("psi",)))
     assert fixed.success, fixed.message
     assert float(np.degrees(fixed.dataset["psi_bias"])) == pytest.approx(2.0, abs=0.15)
+    # theta nearly absent: the psi bias is determined to only ~1.3 sample sigmas, still named
+    sparse = bad.copy(deep=True)
+    theta = sparse["theta"].values.copy()
+    theta[np.r_[:5, 8:theta.size]] = np.nan
+    sparse["theta"] = ("time", theta, sparse["theta"].attrs)
+    res = estimate(sparse, example=1)
+    assert not res.success and "a bias of psi" in res.message, res.message

@@ -27,7 +27,7 @@ from .examples import example_config
 from .init import initial_guess
 from .observability import check_observability
 from .output import estimate_dataset
-from .problem import build_problem
+from .problem import LOCAL_WINDOW_S, build_problem
 from .measurement import CHANNELS
 from testbed.units import SI_UNITS
 from . import smack
@@ -277,26 +277,51 @@ def _channel_misfit_verdict(bad) -> tuple[str | None, str | None]:
 
 
 #: The verdict's score test of an unestimated constant bias per channel (``smack.bias_score``,
-#: Euler model): a bias the record determines to better than one sample's sigma whose score
-#: exceeds BIAS_SCORE_NOTE sigmas gets a note naming it; above BIAS_SCORE_FAIL, where
-#: estimating it would move a state by more than BIAS_SHIFT_FAIL of its sigmas, the estimate
-#: fails. Measured (SMACK, seeds 0-1, all five examples; determined biases only): |z| at most
-#: 2.2 on the default flight at 1 and 10 Hz, 2.0 on the C172x turn, 4.1 on the MD-11
-#: turbulence turn; a user's example-1 record with psi 2 deg off (magnetic against true
-#: heading): z 54, the bias 2.04 deg, psi moved by 32 of its sigmas (heading 61 sigmas off,
-#: winds 22-33, as a success before).
-BIAS_SCORE_NOTE = 6.0
-BIAS_SCORE_FAIL = 20.0
+#: Euler model). Candidates are biases the record determines to within BIAS_SIGMA_MAX sample
+#: sigmas (one that trades with a state is not: a range bias against the position, 164; a tas
+#: bias against its scale factor, 63). A score above BIAS_SCORE_LIMIT sigmas fails the
+#: estimate where estimating the bias would move a state by more than BIAS_SHIFT_FAIL of its
+#: sigmas, else it is a note. Measured (SMACK, seeds 0-1, all five examples): |z| at most 2.2
+#: on the default flight at 1 and 10 Hz, 2.1 on the C172x turn, 4.1 on the MD-11 turbulence
+#: turn. A 2 deg psi offset (magnetic against true heading; as a success before): z 54 on a
+#: user's 4 Hz example-1 record (heading 61 sigmas off, winds 22-33), 23 on the analytic 1 Hz
+#: turn; with theta nearly absent, z 13.8 at a bias sigma of 1.34 sample sigmas (review).
+BIAS_SIGMA_MAX = 5.0
+BIAS_SCORE_LIMIT = 6.0
 BIAS_SHIFT_FAIL = 3.0
 
 
-def _bias_score_verdict(problem, sol, attitude: str) -> tuple[str | None, str | None]:
+def _is_constant(name: str) -> bool:
+    return name.endswith(("_bias", "_scale_factor", "_delay"))
+
+
+def _score_outside_worst_window(problem, resid, e) -> float:
+    """The score ``z`` of :func:`smack.bias_score` without the 10-s window (or 10 samples of
+    a sparser channel) that contributes most to it. At the solution the score's numerator is
+    the sum of the channel's whitened residuals, so a window's share is its residuals' sum: a
+    constant error spreads over the record, a stretch the fit misses (a 10 s slip of theta
+    by 3 deg: range, psi and ax scores 8-10 from that window alone) does not."""
+    j = problem.channels.index(e["channel"])
+    m = np.asarray(problem.mask[:, j], bool)
+    t, r = problem.t[m], np.asarray(resid, float)[m, j]
+    total = float(np.sum(r))
+    if t.size < 2 or total == 0.0:
+        return e["z"]
+    width = max(float(LOCAL_WINDOW_S), 10.0 * float(np.median(np.diff(t))))
+    bins = np.floor((t - t[0]) / width).astype(int)
+    sums = np.bincount(bins, weights=r)
+    worst = float(sums[np.argmax(sums * np.sign(total))])
+    return e["z"] * (total - worst) / total
+
+
+def _bias_score_verdict(problem, sol, attitude: str, resid=None) -> tuple[str | None, str | None]:
     """(failure message or None, note or None) of the per-channel bias score test."""
-    if attitude != "euler" or not hasattr(problem, "P0_inv"):
+    if attitude != "euler" or not hasattr(problem, "P0_inv") or resid is None:
         return None, None
     cand = [c for c in problem.channels if f"{c}_bias" not in problem.names]
-    found = [e for e in smack.bias_score(problem, sol.X, sol.d, cand)
-             if abs(e["z"]) > BIAS_SCORE_NOTE and abs(e["bias_sigmas"]) < abs(e["z"])]   # sigma_b < 1 sample's
+    found = [e for e in smack.bias_score(problem, sol.X, sol.d, cand)           # sigma_b = bias / z
+             if abs(e["z"]) > BIAS_SCORE_LIMIT and abs(e["bias_sigmas"]) < BIAS_SIGMA_MAX * abs(e["z"])
+             and abs(_score_outside_worst_window(problem, resid, e)) > BIAS_SCORE_LIMIT]
     if not found:
         return None, None
     found.sort(key=lambda e: -abs(e["z"]))
@@ -312,8 +337,7 @@ def _bias_score_verdict(problem, sol, attitude: str) -> tuple[str | None, str | 
     what = ("the data show an unestimated constant error: a bias of " + "; or of ".join(parts) +
             ". Estimate it (parameters.bias in an estimation file) or correct the channel (e.g. magnetic "
             "against true heading, a vane's misalignment)")
-    top = found[0]
-    if abs(top["z"]) > BIAS_SCORE_FAIL and top["shift"] > BIAS_SHIFT_FAIL:
+    if max(e["shift"] for e in found) > BIAS_SHIFT_FAIL:
         return f"not converged: the fit does not describe the data -- {what}", None
     return None, what
 
@@ -511,8 +535,10 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     channel_fail, channel_note = (_channel_misfit_verdict(_channel_misfits(problem, sol, resid=resid))
                                   if resid is not None else (None, None))
     misfit = misfit or channel_fail
-    bias_fail, bias_note = (_bias_score_verdict(problem, sol, attitude) if success and not misfit
-                            else (None, None))
+    local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
+    # a stretch the model does not describe at all explains what a bias score would see there
+    bias_fail, bias_note = (_bias_score_verdict(problem, sol, attitude, resid) if success and not misfit
+                            and not gross else (None, None))
     misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
     heading = _flat_heading_message(problem, rise)
@@ -539,7 +565,6 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
         notes.append(weak_heading)
         earlier = ds.attrs.get("heading_sigma_note")
         ds.attrs["heading_sigma_note"] = f"{earlier}; {weak_heading}" if earlier else weak_heading
-    local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
     if success and gross:
         success, message = False, gross
         ds.attrs["converged"] = 0

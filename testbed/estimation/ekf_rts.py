@@ -167,7 +167,8 @@ def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
     sol.one_pass_shift, sol.one_pass_fall = shift, fall
     name = problem.names[i] if rotation is None or i not in set(np.atleast_1d(problem.rot)) else \
         f"attitude ({problem.names[i]} axis)"
-    where = f"{name} at {problem.t[k] - problem.t[0]:.6g} s into the record"
+    constant = name.endswith(("_bias", "_scale_factor", "_delay"))
+    where = name if constant else f"{name} at {problem.t[k] - problem.t[0]:.6g} s into the record"
     if shift > ONE_PASS_MAX_SHIFT:
         sol.converged = False
         sol.message = (f"not converged: the one EKF-RTS pass (not iterated) is not at the minimum of its J' "

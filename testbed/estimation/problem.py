@@ -1000,10 +1000,11 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             # half of each would be a silent wrong answer: the ones with a sigma taken as exact
             lacking = [w for w in WIND_STATES if w not in with_sigma]
             raise FlightDataError(
-                f"{source}: the known winds {', '.join(with_sigma)} have a 'sigma' attribute but "
-                f"{', '.join(lacking)} has none; known winds are either all fitted as measurements (each with "
-                "a sigma) or all exact inputs (none with a sigma): give every wind channel a sigma (the "
-                "attribute, or [measurement_sigma] in an estimation file) or none")
+                f"{source}: of the known winds, {', '.join(with_sigma)} {'has' if len(with_sigma) == 1 else 'have'} "
+                f"a sigma (a 'sigma' attribute or [measurement_sigma] in the estimation file) and "
+                f"{', '.join(lacking)} {'has' if len(lacking) == 1 else 'have'} none; known winds are either all "
+                "fitted as measurements (each with a sigma) or all exact inputs (none with a sigma): give every "
+                "wind channel a sigma or none")
         if with_sigma:
             wind_fit = WIND_STATES
     fit = tuple(cfg.fit) + wind_fit
