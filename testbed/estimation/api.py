@@ -314,12 +314,12 @@ def _score_outside_worst_window(problem, resid, e) -> float:
     return e["z"] * (total - worst) / total
 
 
-def _bias_score_verdict(problem, sol, attitude: str, resid=None) -> tuple[str | None, str | None]:
+def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None) -> tuple[str | None, str | None]:
     """(failure message or None, note or None) of the per-channel bias score test."""
     if attitude != "euler" or not hasattr(problem, "P0_inv") or resid is None:
         return None, None
     cand = [c for c in problem.channels if f"{c}_bias" not in problem.names]
-    found = [e for e in smack.bias_score(problem, sol.X, sol.d, cand)           # sigma_b = bias / z
+    found = [e for e in smack.bias_score(problem, sol.X, sol.d, cand, lin=lin)  # sigma_b = bias / z
              if abs(e["z"]) > BIAS_SCORE_LIMIT and abs(e["bias_sigmas"]) < BIAS_SIGMA_MAX * abs(e["z"])
              and abs(_score_outside_worst_window(problem, resid, e)) > BIAS_SCORE_LIMIT]
     if not found:
@@ -531,13 +531,20 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                         f"initial state ({'; '.join(unresolved)}); along them the estimate is the initial "
                         "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
                         "information (P0) in an estimation file")
-    resid = problem.whitened_residuals(sol) if getattr(sol, "X", None) is not None else None
+    lin = None
+    if getattr(sol, "X", None) is None:
+        resid = None
+    elif attitude == "euler" and hasattr(problem, "P0_inv") and problem.N <= smack.CHUNK:
+        lin = problem.linearize(sol.X)      # its r is the whitened residuals; the bias score takes H too
+        resid = lin.r
+    else:
+        resid = problem.whitened_residuals(sol)
     channel_fail, channel_note = (_channel_misfit_verdict(_channel_misfits(problem, sol, resid=resid))
                                   if resid is not None else (None, None))
     misfit = misfit or channel_fail
     local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
     # a stretch the model does not describe at all explains what a bias score would see there
-    bias_fail, bias_note = (_bias_score_verdict(problem, sol, attitude, resid) if success and not misfit
+    bias_fail, bias_note = (_bias_score_verdict(problem, sol, attitude, resid, lin) if success and not misfit
                             and not gross else (None, None))
     misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None

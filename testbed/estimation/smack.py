@@ -191,6 +191,10 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
         G_all = np.empty((m, nd, n + 1)) if K is not None else None
     Pbt = np.ascontiguousarray(np.swapaxes(Pb, 1, 2))
     spd = _spd_solve
+    matmul, add, sub = np.matmul, np.add, np.subtract
+    T = np.empty((n + 1, n + 1))                       # work arrays: the same arithmetic in place
+    U = np.empty((n + 1, n + 1))
+    V = np.empty((n + 1, n + 1))
     for k in range(k, k0 - 1, -1):
         j = k - k0
         if forcing:
@@ -198,13 +202,17 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
             G = spd(S, B[:nd, :])                      # S^-1 [E'M, E'a]
             if G_all is not None:
                 G_all[j] = G
-            B = B - B[:, :nd] @ G                      # [[M~, a~], [a~', .]] before d_k
+            sub(B, matmul(B[:, :nd], G, out=T), out=U)  # [[M~, a~], [a~', .]] before d_k
             if logdet:
                 lds += np.linalg.slogdet(S)[1]
-        B = Pbt[j] @ B @ Pb[j]
+        else:
+            U[...] = B
+        matmul(matmul(Pbt[j], U, out=T), Pb[j], out=U)
         # symmetrize every step: re-symmetrizing only every 32 steps broke convergence of
         # delay and noiseless records (the information spans ~1e12; asymmetry feeds back)
-        B = 0.5 * (B + B.T) + Yb[j]
+        add(U, U.T, out=T)
+        T *= 0.5
+        B = add(T, Yb[j], out=V)
         if record_M is not None:
             record_M[j] = B[:n, :n]
     if forcing and K is not None:
@@ -921,7 +929,7 @@ def negative_log_likelihood(problem, sol: SmackSolution) -> float:
     return float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
 
 
-def bias_score(problem, X, d, channels):
+def bias_score(problem, X, d, channels, lin=None):
     """Score test of an unestimated constant bias on each of ``channels`` at a converged solution.
 
     The problem is augmented with one constant bias per channel (in units of the channel's
@@ -933,7 +941,8 @@ def bias_score(problem, X, d, channels):
         bias_c = -g_c / S_c (sigma units),   z_c = g_c / sqrt(S_c),
         dx0 = -A_II^+ A_Ic bias_c            (the initial state's change if it were estimated)
 
-    ``z_c^2 / 2`` is the fall of J' one Gauss-Newton step with the bias would give.
+    ``z_c^2 / 2`` is the fall of J' one Gauss-Newton step with the bias would give. ``lin``,
+    optional: ``problem.linearize(X)`` of the whole record, if the caller has it.
 
     Returns
     -------
@@ -958,13 +967,17 @@ def bias_score(problem, X, d, channels):
     shape = type("Augmented", (), {"n": na, "nd": nd})()
     M = a = None
     for k0, k1 in _chunks_backward(N):
-        lin = problem.linearize(X, slice(k0, k1))
-        Ha = np.zeros((k1 - k0, lin.H.shape[1], na))
-        Ha[:, :, :n] = lin.H
+        if lin is not None and len(lin.r) == N:
+            H, r = lin.H[k0:k1], lin.r[k0:k1]
+        else:
+            part = problem.linearize(X, slice(k0, k1))
+            H, r = part.H, part.r
+        Ha = np.zeros((k1 - k0, H.shape[1], na))
+        Ha[:, :, :n] = H
         for i, j in enumerate(cols):
             Ha[:, j, n + i] = problem.mask[k0:k1, j]
         Ht = np.swapaxes(Ha, 1, 2)
-        info = (Ht @ Ha, (Ht @ lin.r[:, :, None])[:, :, 0])
+        info = (Ht @ Ha, (Ht @ r[:, :, None])[:, :, 0])
         M, a, _ = _sweep_back(shape, X, d, disc_a, inv, k0, k1, M, a, info=info)
     A = M.copy()
     A[:n, :n] += problem.P0_inv
