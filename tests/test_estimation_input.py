@@ -586,6 +586,9 @@ def test_an_unestimated_constant_error_is_found_by_its_score():
     meas = sense(tr, load_suite("example1"), seed=4)
     good = estimate(meas, example=1)
     assert good.success and "unestimated constant error" not in good.message, good.message
+    assert good.dataset.attrs["bias_score"].startswith("largest score of a determined unestimated bias")
+    quat = estimate(meas, example=1, attitude="quaternion")
+    assert quat.dataset.attrs["bias_score"].startswith("largest score of a determined unestimated bias")
     bad = meas.copy(deep=True)
     bad["psi"] = bad["psi"] + np.radians(2.0)
     bad["psi"].attrs.update(meas["psi"].attrs)
@@ -597,6 +600,10 @@ def test_an_unestimated_constant_error_is_found_by_its_score():
     fixed = estimate(bad, res.config.with_(bias=("psi",)))
     assert fixed.success, fixed.message
     assert float(np.degrees(fixed.dataset["psi_bias"])) == pytest.approx(2.0, abs=0.15)
+    # the quaternion model's test only notes it (its clean-data scores run closer to the limit);
+    # its psi bias is the channel's alone, not the model's heading-reference bias (score 7.9)
+    quat = estimate(bad, example=1, attitude="quaternion")
+    assert quat.success and "unestimated constant error: a bias of" in quat.message, quat.message
     # theta nearly absent: the psi bias is determined to only ~1.3 sample sigmas, still named
     sparse = bad.copy(deep=True)
     theta = sparse["theta"].values.copy()

@@ -314,13 +314,27 @@ def _score_outside_worst_window(problem, resid, e) -> float:
     return e["z"] * (total - worst) / total
 
 
-def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None) -> tuple[str | None, str | None]:
-    """(failure message or None, note or None) of the per-channel bias score test."""
-    if attitude != "euler" or not hasattr(problem, "P0_inv") or resid is None:
+def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=None) -> tuple[str | None, str | None]:
+    """(failure message or None, note or None) of the per-channel bias score test; ``ds``
+    gets the attribute ``bias_score`` (the largest determined score, or why none was made)."""
+    if resid is None or not hasattr(problem, "P0_inv") or getattr(sol, "d", None) is None:
+        if ds is not None:
+            ds.attrs["bias_score"] = "not made (no state history to test)"
         return None, None
     cand = [c for c in problem.channels if f"{c}_bias" not in problem.names]
-    found = [e for e in smack.bias_score(problem, sol.X, sol.d, cand, lin=lin)  # sigma_b = bias / z
-             if abs(e["z"]) > BIAS_SCORE_LIMIT and abs(e["bias_sigmas"]) < BIAS_SIGMA_MAX * abs(e["z"])
+    if attitude == "quaternion":
+        from .quaternion import bias_score as quaternion_bias_score
+
+        raw = quaternion_bias_score(problem, sol, cand)
+    else:
+        raw = smack.bias_score(problem, sol.X, sol.d, cand, lin=lin)
+    scored = [e for e in raw if abs(e["bias_sigmas"]) < BIAS_SIGMA_MAX * abs(e["z"])]     # sigma_b = bias / z
+    if ds is not None:
+        top = max(scored, key=lambda e: abs(e["z"]), default=None)
+        ds.attrs["bias_score"] = ("no channel's bias is determined" if top is None else
+                                  f"largest score of a determined unestimated bias: {abs(top['z']):.3g} sigmas "
+                                  f"({top['channel']}; limit {BIAS_SCORE_LIMIT:g})")
+    found = [e for e in scored if abs(e["z"]) > BIAS_SCORE_LIMIT
              and abs(_score_outside_worst_window(problem, resid, e)) > BIAS_SCORE_LIMIT]
     if not found:
         return None, None
@@ -337,7 +351,9 @@ def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None) -> tu
     what = ("the data show an unestimated constant error: a bias of " + "; or of ".join(parts) +
             ". Estimate it (parameters.bias in an estimation file) or correct the channel (e.g. magnetic "
             "against true heading, a vane's misalignment)")
-    if max(e["shift"] for e in found) > BIAS_SHIFT_FAIL:
+    if attitude == "euler" and max(e["shift"] for e in found) > BIAS_SHIFT_FAIL:
+        # the quaternion model's scores run closer to the limit on clean data (4.5 against
+        # the Euler model's 2.2 on the C172x turn): a note there, never a failure
         return f"not converged: the fit does not describe the data -- {what}", None
     return None, what
 
@@ -544,8 +560,11 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     misfit = misfit or channel_fail
     local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
     # a stretch the model does not describe at all explains what a bias score would see there
-    bias_fail, bias_note = (_bias_score_verdict(problem, sol, attitude, resid, lin) if success and not misfit
-                            and not gross else (None, None))
+    if success and not misfit and not gross and not undetermined:
+        bias_fail, bias_note = _bias_score_verdict(problem, sol, attitude, resid, lin, ds)
+    else:
+        bias_fail, bias_note = None, None
+        ds.attrs["bias_score"] = "not made (the estimate failed an earlier check)"
     misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
     heading = _flat_heading_message(problem, rise)

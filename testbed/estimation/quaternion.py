@@ -792,6 +792,44 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
                               wall_time_s=time.perf_counter() - t_start)
 
 
+def bias_score(problem: QuaternionProblem, sol: QuaternionSolution, channels):
+    """:func:`testbed.estimation.smack.bias_score` on the quaternion model: the same score
+    test of an unestimated constant bias per channel, from one backward pass of the error
+    state augmented with the biases (constant: identity transition, no forcing)."""
+    from .smack import CHUNK, bias_statistics
+
+    n, nd, N = problem.n, problem.nd, problem.N
+    chans = [c for c in channels if c in problem.channels]
+    if not chans:
+        return []
+    cols = [problem.channels.index(c) for c in chans]
+    na = n + len(chans)
+    rho = np.diff(sol.X[:, problem.rot], axis=0)
+    M = a = None
+    k1 = N
+    while k1 > 0:
+        k0 = max(0, k1 - CHUNK)
+        r, H = problem.linearize(sol.Q, sol.X, sl=slice(k0, k1))
+        Ha = np.zeros((k1 - k0, H.shape[1], na))
+        Ha[:, :, :n] = H
+        for i, j in enumerate(cols):
+            Ha[:, j, n + i] = problem.mask[k0:k1, j]
+        Ht = np.swapaxes(Ha, 1, 2)
+        Phi, E = transitions(problem, rho[k0:min(k1, N - 1)], k0)
+        Pa = np.zeros((len(Phi), na, na))
+        Pa[:, :n, :n] = Phi
+        Pa[:, np.arange(n, na), np.arange(n, na)] = 1.0
+        Ea = np.zeros((len(E), na, nd))
+        Ea[:, :n, :] = E
+        M, a, _ = _sweep(problem, (Ht @ Ha, (Ht @ r[:, :, None])[:, :, 0], Pa, Ea), sol.d, k0, k1, M, a)
+        k1 = k0
+    A = M.copy()
+    A[:n, :n] += problem.P0_inv
+    b = a.copy()
+    b[:n] += problem.P0_inv @ (sol.x0 - problem.x0_prior)
+    return bias_statistics(A, b, n, chans, problem.names)
+
+
 def smoothed_covariance(problem: QuaternionProblem, sol: QuaternionSolution, consumer=None):
     """Error-state covariance of the smoothed solution, ``P_k = (Lambda_k + M_k)^-1``.
 

@@ -983,6 +983,13 @@ def bias_score(problem, X, d, channels, lin=None):
     A[:n, :n] += problem.P0_inv
     b = a.copy()
     b[:n] += problem.P0_inv @ (X[0] - problem.x0_prior)
+    return bias_statistics(A, b, n, chans, problem.names)
+
+
+def bias_statistics(A, b, n, chans, names):
+    """The per-channel statistics of :func:`bias_score` from the augmented initial-state
+    information ``A`` (n + m, n + m) and gradient ``b`` (the problem's ``n`` states first,
+    then one bias per channel of ``chans``, in sigma units); ``names`` the ``n`` states'."""
     AII = A[:n, :n]
     lam, V, D = _scaled_eig(AII)
     ok = lam > 1e-12 * max(lam.max(), 1e-300)
@@ -1007,5 +1014,5 @@ def bias_score(problem, X, d, channels, lin=None):
         ratio = np.abs(dx0) / sig
         k = int(np.argmax(ratio))
         out.append({"channel": c, "z": g / np.sqrt(S), "bias_sigmas": bias, "shift": float(ratio[k]),
-                    "state": problem.names[k]})
+                    "state": names[k]})
     return out
