@@ -281,14 +281,22 @@ def _channel_misfit_verdict(bad) -> tuple[str | None, str | None]:
 #: sigmas (one that trades with a state is not: a range bias against the position, 164; a tas
 #: bias against its scale factor, 63). A score above BIAS_SCORE_LIMIT sigmas fails the
 #: estimate where estimating the bias would move a state by more than BIAS_SHIFT_FAIL of its
-#: sigmas, else it is a note. Measured (SMACK, seeds 0-1, all five examples): |z| at most 2.2
-#: on the default flight at 1 and 10 Hz, 2.1 on the C172x turn, 4.1 on the MD-11 turbulence
-#: turn. A 2 deg psi offset (magnetic against true heading; as a success before): z 54 on a
+#: sigmas, else it is a note. Measured (SMACK, examples 1-5; a review: seeds 0-9 at 1 Hz and
+#: 2-20 Hz, gaps): |z| at most 3.8-4.1 on the default and analytic flights, 2.8 on the C172x
+#: turn, 5.4 on the MD-11 turbulence turn at 1 Hz and 9.6 at 10-20 Hz (see BIAS_SHARE_FAIL). A 2 deg psi offset (magnetic against true heading; as a success before): z 54 on a
 #: user's 4 Hz example-1 record (heading 61 sigmas off, winds 22-33), 23 on the analytic 1 Hz
 #: turn; with theta nearly absent, z 13.8 at a bias sigma of 1.34 sample sigmas (review).
 BIAS_SIGMA_MAX = 5.0
 BIAS_SCORE_LIMIT = 6.0
 BIAS_SHIFT_FAIL = 3.0
+
+#: ... and only where the bias would explain at least this share of J' above a consistent
+#: fit's (``(z^2 / 2) / (J' - m / 2)``, m fitted samples). A model wrong elsewhere makes score
+#: tests unreliable: on the MD-11 turbulence turn at 10-20 Hz, az and tas "biases" scored 6-9.6
+#: while explaining 0.0-0.3 % of the misfit, and estimating them made tas and phi worse
+#: (review); real offsets explain 16-100 % (psi 1-2 deg, theta 0.5-1 deg, default and analytic
+#: flights, 1 and 10 Hz). Below it the finding is a note saying so.
+BIAS_SHARE_FAIL = 0.05
 
 
 def _is_constant(name: str) -> bool:
@@ -311,7 +319,8 @@ def _score_outside_worst_window(problem, resid, e) -> float:
     bins = np.floor((t - t[0]) / width).astype(int)
     sums = np.bincount(bins, weights=r)
     worst = float(sums[np.argmax(sums * np.sign(total))])
-    return e["z"] * (total - worst) / total
+    # a window holding more than the whole sum: the score is that window's (0, not a sign flip)
+    return e["z"] * max((total - worst) / total, 0.0)
 
 
 def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=None) -> tuple[str | None, str | None]:
@@ -339,6 +348,10 @@ def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=No
     if not found:
         return None, None
     found.sort(key=lambda e: -abs(e["z"]))
+    excess = float(sol.cost_history[-1]) - 0.5 * int(np.count_nonzero(problem.mask))
+    for e in found:
+        fall = 0.5 * e["z"] ** 2
+        e["share"] = min(1.0, fall / max(excess, fall))
     sig = dict(zip(problem.channels, np.atleast_1d(problem.sigma)))
     parts = []
     for e in found[:3]:
@@ -346,12 +359,19 @@ def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=No
         b = e["bias_sigmas"] * float(sig[c])
         unit = SI_UNITS[CHANNELS[c]]
         shown = f"{np.degrees(b):.3g} deg" if unit == "rad" else f"{b:.3g} {unit}"
-        parts.append(f"{c} {shown} (score {abs(e['z']):.0f} sigmas: J' would fall by about {e['z'] ** 2 / 2:.3g}; "
-                     f"estimated, it would move {e['state']} by {e['shift']:.2g} of its sigmas)")
+        parts.append(f"{c} {shown} (score {abs(e['z']):.0f} sigmas: J' would fall by about {e['z'] ** 2 / 2:.3g}, "
+                     f"{100 * e['share']:.2g} % of its excess over a consistent fit's; estimated, it would move "
+                     f"{e['state']} by {e['shift']:.2g} of its sigmas)")
+    real = [e for e in found if e["share"] >= BIAS_SHARE_FAIL]
+    if not real:
+        return None, ("a score test finds the residuals leaning like a constant error, a bias of " +
+                      "; or of ".join(parts) + f", but it would explain under {100 * BIAS_SHARE_FAIL:g} % of the "
+                      "misfit: more likely errors the model does not describe elsewhere (turbulence, forcing "
+                      "weights too stiff) than a bias, and estimating one may make the estimate worse")
     what = ("the data show an unestimated constant error: a bias of " + "; or of ".join(parts) +
             ". Estimate it (parameters.bias in an estimation file) or correct the channel (e.g. magnetic "
             "against true heading, a vane's misalignment)")
-    if attitude == "euler" and max(e["shift"] for e in found) > BIAS_SHIFT_FAIL:
+    if attitude == "euler" and max(e["shift"] for e in real) > BIAS_SHIFT_FAIL:
         # the quaternion model's scores run closer to the limit on clean data (4.5 against
         # the Euler model's 2.2 on the C172x turn): a note there, never a failure
         return f"not converged: the fit does not describe the data -- {what}", None
