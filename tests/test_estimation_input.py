@@ -611,3 +611,30 @@ def test_an_unestimated_constant_error_is_found_by_its_score():
     sparse["theta"] = ("time", theta, sparse["theta"].attrs)
     res = estimate(sparse, example=1)
     assert not res.success and "a bias of psi" in res.message, res.message
+
+
+def test_a_bias_score_that_explains_little_of_the_misfit_is_only_a_note(monkeypatch):
+    """A score test is only as good as the model: on the MD-11 turbulence turn at 10-20 Hz az
+    and tas "biases" scored 6-9.6 while explaining 0.3 % of J' above a consistent fit's, and
+    estimating them made the estimate worse (review). A failure needs a share of at least
+    BIAS_SHARE_FAIL; below it the finding is a note that says why."""
+    from testbed.estimation import smack
+
+    tr = kinematic_truth(duration=60.0, rate=1.0, turn_deg=30.0)
+    for a in ("origin_lat", "origin_lon", "origin_alt"):
+        tr.attrs.pop(a, None)
+    res = estimate(sense(tr, load_suite("example1"), seed=2), example=1)
+    pb, sol = res.problem, res.solution
+    m = int(np.count_nonzero(pb.mask))
+    fake = [{"channel": "tas", "z": 8.0, "bias_sigmas": 4.0, "shift": 10.0, "state": "wind_n"}]
+    monkeypatch.setattr(smack, "bias_score", lambda *a, **k: [dict(e) for e in fake])
+    resid = pb.whitened_residuals(sol)
+    monkeypatch.setattr(api, "_score_outside_worst_window", lambda problem, r, e: e["z"])
+    # J' far above a consistent fit's: the bias's fall of 32 is a sliver of it
+    sol.cost_history = list(sol.cost_history) + [0.5 * m + 32.0 / 0.003]
+    fail, note = api._bias_score_verdict(pb, sol, "euler", resid)
+    assert fail is None and "would explain under 5 % of the misfit" in note, note
+    # J' about a consistent fit's plus the bias's own fall: it is the misfit, and fails
+    sol.cost_history[-1] = 0.5 * m + 40.0
+    fail, note = api._bias_score_verdict(pb, sol, "euler", resid)
+    assert note is None and "unestimated constant error: a bias of tas" in fail, fail
