@@ -22,12 +22,12 @@ import xarray as xr
 from threadpoolctl import ThreadpoolController
 
 
-from .config import EstimationConfig, EstimationConfigError, load_config
+from .config import EstimationConfig, EstimationConfigError, is_parameter, load_config
 from .examples import example_config
 from .init import initial_guess
 from .observability import check_observability
 from .output import estimate_dataset
-from .problem import LOCAL_WINDOW_S, build_problem
+from .problem import build_problem, misfit_window
 from .measurement import CHANNELS
 from testbed.units import SI_UNITS
 from . import smack
@@ -299,10 +299,6 @@ BIAS_SHIFT_FAIL = 3.0
 BIAS_SHARE_FAIL = 0.05
 
 
-def _is_constant(name: str) -> bool:
-    return name.endswith(("_bias", "_scale_factor", "_delay"))
-
-
 def _score_outside_worst_window(problem, resid, e) -> float:
     """The score ``z`` of :func:`smack.bias_score` without the 10-s window (or 10 samples of
     a sparser channel) that contributes most to it. At the solution the score's numerator is
@@ -315,7 +311,7 @@ def _score_outside_worst_window(problem, resid, e) -> float:
     total = float(np.sum(r))
     if t.size < 2 or total == 0.0:
         return e["z"]
-    width = max(float(LOCAL_WINDOW_S), 10.0 * float(np.median(np.diff(t))))
+    width = misfit_window(t)
     bins = np.floor((t - t[0]) / width).astype(int)
     sums = np.bincount(bins, weights=r)
     worst = float(sums[np.argmax(sums * np.sign(total))])
@@ -525,7 +521,7 @@ def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | No
     where = ", ".join(f"{c} at {_seconds(a - t0, b - t0)} {unit if i == 0 else 's'} ({v:.1f} over {n} samples)"
                       for i, (v, c, a, b, n) in enumerate(bad[:top]))
     more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
-    consts = [nm for nm in problem.names if nm.endswith(("_bias", "_scale_factor", "_delay"))]
+    consts = [nm for nm in problem.names if is_parameter(nm)]
     also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
             "everywhere (seen: an alpha delay of 1 s, 5 sigma, absorbing a climb onset the stiff pitch weight "
             "cannot follow): re-estimate with looser weights there, or without the window, and compare"

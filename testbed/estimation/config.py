@@ -180,6 +180,15 @@ def _vec3(t: Table, key: str):
     return tuple(float(v) for v in raw)
 
 
+#: Name suffixes of the constant parameters appended to the states (``alpha_bias``, ...).
+PARAMETER_SUFFIXES = ("_bias", "_scale_factor", "_delay")
+
+
+def is_parameter(name: str) -> bool:
+    """Whether a state name is a constant parameter (a bias, scale factor or delay)."""
+    return str(name).endswith(PARAMETER_SUFFIXES)
+
+
 def _float_map(t: Table, allowed, positive=True):
     out = {}
     for k in list(t.data):

@@ -71,6 +71,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
+from .config import is_parameter
 from .smack import RAN_OUT, SmackSolution, _intervals
 
 __all__ = ["EkfRtsSolution", "solve", "filter_smoother_pass", "diffuse_prior", "decision_variables",
@@ -167,8 +168,7 @@ def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
     sol.one_pass_shift, sol.one_pass_fall = shift, fall
     name = problem.names[i] if rotation is None or i not in set(np.atleast_1d(problem.rot)) else \
         f"attitude ({problem.names[i]} axis)"
-    constant = name.endswith(("_bias", "_scale_factor", "_delay"))
-    where = name if constant else f"{name} at {problem.t[k] - problem.t[0]:.6g} s into the record"
+    where = name if is_parameter(name) else f"{name} at {problem.t[k] - problem.t[0]:.6g} s into the record"
     if shift > ONE_PASS_MAX_SHIFT:
         sol.converged = False
         sol.message = (f"not converged: the one EKF-RTS pass (not iterated) is not at the minimum of its J' "

@@ -302,6 +302,12 @@ def _regular_grid(t) -> tuple:
     return step, grid - grid[0]
 
 
+def misfit_window(ts, window_s: float = LOCAL_WINDOW_S, min_samples: int = 10) -> float:
+    """Width of the misfit windows of a channel sampled at ``ts``: ``window_s``, or
+    ``min_samples`` sample intervals of a sparser channel (an ATC radar every 10 s: 100 s). [s]"""
+    return max(window_s, min_samples * float(np.median(np.diff(ts))))
+
+
 @dataclass
 class RecordProblem:
     """The data and sizes every attitude model's problem shares (the Euler :class:`Problem`,
@@ -576,7 +582,7 @@ class RecordProblem:
             ts = t[m]
             if len(ts) < min_samples:
                 continue
-            width = max(window_s, min_samples * float(np.median(np.diff(ts))))
+            width = misfit_window(ts, window_s, min_samples)
             if ts[-1] - ts[0] <= width:
                 starts = np.array([ts[0]])
             else:

@@ -68,7 +68,8 @@ from testbed import frames
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import EulerKinematics, Geometry, Quantity, _skew, channel_value
 from .problem import RecordProblem, build_problem, wind_rate_term
-from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, check_unindexed_delays, delay_sigmas,
+from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, _chunks_backward, _with_prior,
+                    bias_augmented_information, bias_statistics, check_unindexed_delays, delay_sigmas,
                     ran_out_message, refine_delay_shifts, solve_initial_step, weak_directions)
 from .state_models import LinearStateModel, build_euler_model, euler_chains
 
@@ -796,8 +797,6 @@ def bias_score(problem: QuaternionProblem, sol: QuaternionSolution, channels):
     """:func:`testbed.estimation.smack.bias_score` on the quaternion model: the same score
     test of an unestimated constant bias per channel, from one backward pass of the error
     state augmented with the biases (constant: identity transition, no forcing)."""
-    from .smack import CHUNK, bias_statistics
-
     n, nd, N = problem.n, problem.nd, problem.N
     chans = [c for c in channels if c in problem.channels]
     if not chans:
@@ -806,28 +805,17 @@ def bias_score(problem: QuaternionProblem, sol: QuaternionSolution, channels):
     na = n + len(chans)
     rho = np.diff(sol.X[:, problem.rot], axis=0)
     M = a = None
-    k1 = N
-    while k1 > 0:
-        k0 = max(0, k1 - CHUNK)
+    for k0, k1 in _chunks_backward(N):
         r, H = problem.linearize(sol.Q, sol.X, sl=slice(k0, k1))
-        Ha = np.zeros((k1 - k0, H.shape[1], na))
-        Ha[:, :, :n] = H
-        for i, j in enumerate(cols):
-            Ha[:, j, n + i] = problem.mask[k0:k1, j]
-        Ht = np.swapaxes(Ha, 1, 2)
         Phi, E = transitions(problem, rho[k0:min(k1, N - 1)], k0)
         Pa = np.zeros((len(Phi), na, na))
         Pa[:, :n, :n] = Phi
         Pa[:, np.arange(n, na), np.arange(n, na)] = 1.0
         Ea = np.zeros((len(E), na, nd))
         Ea[:, :n, :] = E
-        M, a, _ = _sweep(problem, (Ht @ Ha, (Ht @ r[:, :, None])[:, :, 0], Pa, Ea), sol.d, k0, k1, M, a)
-        k1 = k0
-    A = M.copy()
-    A[:n, :n] += problem.P0_inv
-    b = a.copy()
-    b[:n] += problem.P0_inv @ (sol.x0 - problem.x0_prior)
-    return bias_statistics(A, b, n, chans, problem.names)
+        Y, yv = bias_augmented_information(H, r, problem.mask[k0:k1], cols)
+        M, a, _ = _sweep(problem, (Y, yv, Pa, Ea), sol.d, k0, k1, M, a)
+    return bias_statistics(*_with_prior(problem, M, a, sol.x0), n, chans, problem.names)
 
 
 def smoothed_covariance(problem: QuaternionProblem, sol: QuaternionSolution, consumer=None):

@@ -972,18 +972,32 @@ def bias_score(problem, X, d, channels, lin=None):
         else:
             part = problem.linearize(X, slice(k0, k1))
             H, r = part.H, part.r
-        Ha = np.zeros((k1 - k0, H.shape[1], na))
-        Ha[:, :, :n] = H
-        for i, j in enumerate(cols):
-            Ha[:, j, n + i] = problem.mask[k0:k1, j]
-        Ht = np.swapaxes(Ha, 1, 2)
-        info = (Ht @ Ha, (Ht @ r[:, :, None])[:, :, 0])
+        info = bias_augmented_information(H, r, problem.mask[k0:k1], cols)
         M, a, _ = _sweep_back(shape, X, d, disc_a, inv, k0, k1, M, a, info=info)
-    A = M.copy()
+    return bias_statistics(*_with_prior(problem, M, a, X[0]), n, chans, problem.names)
+
+
+def bias_augmented_information(H, r, mask, cols):
+    """Sample information ``(Y, y)`` of a block with one constant bias per channel ``cols``
+    appended to the states (in sigma units: its whitened Jacobian column is the channel's
+    mask). ``H`` (Nb, m, n) and ``r`` (Nb, m) are the block's whitened linearization."""
+    n = H.shape[2]
+    Ha = np.zeros(H.shape[:2] + (n + len(cols),))
+    Ha[:, :, :n] = H
+    for i, j in enumerate(cols):
+        Ha[:, j, n + i] = mask[:, j]
+    Ht = np.swapaxes(Ha, 1, 2)
+    return Ht @ Ha, (Ht @ r[:, :, None])[:, :, 0]
+
+
+def _with_prior(problem, M, a, x0):
+    """The augmented initial-state information and gradient: the problem's a-priori term on
+    its own states, none on the appended biases."""
+    n = problem.n
+    A, b = M.copy(), a.copy()
     A[:n, :n] += problem.P0_inv
-    b = a.copy()
-    b[:n] += problem.P0_inv @ (X[0] - problem.x0_prior)
-    return bias_statistics(A, b, n, chans, problem.names)
+    b[:n] += problem.P0_inv @ (x0 - problem.x0_prior)
+    return A, b
 
 
 def bias_statistics(A, b, n, chans, names):
