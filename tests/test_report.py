@@ -422,3 +422,21 @@ def test_tall_figure_and_its_caption_share_one_page(tmp_path):
         cap = next(t for t in texts if t.startswith("A tall figure."))
         assert cap.replace("\n", " ").strip() == caption.strip()  # the whole caption on this page
         pg.flush()
+
+
+def test_failure_banner_puts_the_verdict_first_and_the_notes_below():
+    """The red banner's bold headline is the verdict alone; the notes the estimator appended
+    (``"; note: "``, api.verdict) follow in normal weight, in HTML and in the PDF's order."""
+    from testbed.report.document import Banner, _html_block
+    from testbed.report.run_report import _split_notes
+
+    msg = "not converged: J' rose; note: local misfit: theta at 10-20 s; the constants (x_bias) may carry it"
+    head, notes = _split_notes(msg)
+    assert head == "not converged: J' rose"
+    assert notes == "local misfit: theta at 10-20 s; the constants (x_bias) may carry it"
+    assert _split_notes("converged: J' fell by 1e-10") == ("converged: J' fell by 1e-10", "")
+    out = _html_block(Banner("Example 1, SMACK: the estimate DID NOT CONVERGE: " + head, "error", "Notes: " + notes))
+    headline = re.match(r'<div class="banner error" role="alert">([^<]*)<div class="detail">([^<]*)</div></div>$', out)
+    assert headline, out
+    assert "note" not in headline.group(1) and "local misfit" in headline.group(2)
+    assert "detail" not in _html_block(Banner("plain"))

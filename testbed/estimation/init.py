@@ -43,7 +43,14 @@ def _cubic_window(win: int, h: float):
 
 def _cubic_derivative(c, x, d):
     """Derivative ``d`` of the cubics with coefficients ``c`` (4,) at ``x``."""
-    return sum(np.prod(np.arange(j - d + 1, j + 1)) * c[j] * x ** (j - d) for j in range(d, 4))
+    if d > 3:
+        return np.zeros_like(x)
+    # the derivative's coefficients, then Horner: c_j j!/(j-d)! x^(j-d), j = d..3
+    cd = [c[j] * math.factorial(j) / math.factorial(j - d) for j in range(d, 4)]
+    v = np.full_like(x, cd[-1])
+    for cj in cd[-2::-1]:
+        v = v * x + cj
+    return v
 
 
 #: Above this window the interior is an FFT (overlap-add) convolution, O(N log win) instead
@@ -113,11 +120,14 @@ def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
     h = float(np.median(np.diff(t)))
     ng = int(round((t[-1] - t[0]) / h)) + 1
     grid = t[0] + h * np.arange(ng)
-    yg = np.interp(grid, tt, yy)
+    # a series without gaps on a regular clock is its own grid: no interpolation either way
+    on_grid = len(tt) == len(t) == ng and float(np.max(np.abs(grid - t))) <= 1e-9 * h
+    yg = yy if on_grid else np.interp(grid, tt, yy)
     win = max(7, int(round(window_s / h)) | 1)
     win = min(win, ng if ng % 2 else ng - 1)
     if win >= 5:
-        return [np.interp(t, grid, v) for v in _savgol(yg, win, h, derivatives)]
+        out = _savgol(yg, win, h, derivatives)
+        return out if on_grid else [np.interp(t, grid, v) for v in out]
     out = [yg]
     for _ in range(derivatives):
         out.append(np.gradient(out[-1], t))
@@ -233,7 +243,8 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
     """Initial Euler angles that make the rotated accelerometers integrate to the velocity."""
     sel = np.unique(np.linspace(0, len(t) - 1, min(len(t), 600)).astype(int))
     ts = t[sel]
-    C = _relative_attitude(t, rates)[sel]
+    C_all = _relative_attitude(t, rates)
+    C = C_all[sel]
     fb = f_body[sel]
     g = np.array([0.0, 0.0, gravity])
     dts = np.diff(ts)
@@ -268,7 +279,7 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
         return ((resid(prm[None, :] + np.diag(h)) - r0) / h[:, None]).T
 
     sol = least_squares(lambda p_: resid(p_)[0], x, jac=jac, method="lm", max_nfev=200)
-    L = _relative_attitude(t, rates) @ frames.dcm_ned_to_body(*sol.x[:3])
+    L = C_all @ frames.dcm_ned_to_body(*sol.x[:3])
     ang = np.stack(frames.euler_from_dcm(L), 1)
     ang[:, 2] = np.unwrap(ang[:, 2])
     return ang

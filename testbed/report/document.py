@@ -55,10 +55,12 @@ class Paragraph:
 
 @dataclass
 class Banner:
-    """A prominent box: ``kind`` "error" (red) or "note" (amber)."""
+    """A prominent box: ``kind`` "error" (red) or "note" (amber). ``text`` is its headline
+    (bold); ``detail``, optional, follows it in normal weight (the notes behind a verdict)."""
 
     text: str
     kind: str = "error"
+    detail: str = ""
 
 
 @dataclass
@@ -129,6 +131,7 @@ h3 { font-size: 1.1em; margin-top: 1.2em; }
 .banner { padding: 0.7em 1em; margin: 1em 0; border-radius: 4px; font-weight: bold; }
 .banner.error { background: #fde2e2; border: 2px solid #c00; color: #700; }
 .banner.note { background: #fff4d6; border: 2px solid #c90; color: #640; }
+.banner .detail { font-weight: normal; font-size: 0.88em; margin-top: 0.45em; }
 figure { margin: 1em 0; }
 figure img { width: 100%; height: auto; display: block; }
 figcaption { font-size: 0.9em; color: #333; margin-top: 0.3em; }
@@ -160,7 +163,8 @@ def _html_block(b) -> str:
     if isinstance(b, Paragraph):
         return f"<p>{_esc(b.text)}</p>"
     if isinstance(b, Banner):
-        return f'<div class="banner {_esc(b.kind)}" role="alert">{_esc(b.text)}</div>'
+        detail = f'<div class="detail">{_esc(b.detail)}</div>' if b.detail else ""
+        return f'<div class="banner {_esc(b.kind)}" role="alert">{_esc(b.text)}{detail}</div>'
     if isinstance(b, FigureBlock):
         data = base64.b64encode(b.png).decode("ascii")
         ident = f' id="{_esc(b.ident)}"' if b.ident else ""
@@ -375,7 +379,10 @@ def _pdf_block(pg: _Pager, b):
         color = {"error": ("#fde2e2", "#cc0000", "#770000"), "note": ("#fff4d6", "#cc9900", "#664400")}[
             b.kind if b.kind in ("error", "note") else "error"]
         pg.text(textwrap.fill(b.text, 80), size=10.5, weight="bold", color=color[2], x=_MARGIN_IN + 0.1,
-                box=dict(boxstyle="round,pad=0.5", fc=color[0], ec=color[1], lw=2), gap=0.2)
+                box=dict(boxstyle="round,pad=0.5", fc=color[0], ec=color[1], lw=2), gap=0.2 if not b.detail else 0.1)
+        if b.detail:
+            # the notes in normal weight under the box, so the headline reads at a glance
+            pg.text(textwrap.fill(b.detail, 118), size=8, color=color[2], x=_MARGIN_IN + 0.1, gap=0.2)
     elif isinstance(b, FigureBlock):
         pg.image(b.png, b.size_in, b.caption)
     elif isinstance(b, Table):

@@ -367,9 +367,10 @@ def _banners(rf: RunFiles) -> list:
     bad = [e for e in rf.estimates.values() if e.status in FAILED_STATUSES + ("missing",)]
     for e in bad:
         what = {"not converged": "DID NOT CONVERGE", "error": "FAILED", "missing": "IS MISSING"}[e.status]
+        why, notes = _split_notes(_why(e))
         out.append(Banner(f"Example {e.example}, {F.method_label(e.method)}: the estimate {what}"
                           + (f" (after {e.iterations} iterations)" if e.status == "not converged" else "")
-                          + f": {_why(e)}", "error"))
+                          + f": {why}", "error", f"Notes: {notes}" if notes else ""))
     if rf.manifest.get("examples"):
         missing = [n for n in rf.manifest["examples"] if n not in rf.measurements]
         if missing:
@@ -380,6 +381,13 @@ def _banners(rf: RunFiles) -> list:
         out.append(Banner(f"Method {F.method_label(m)} was not available in this installation: {msg}. Its columns "
                           "are empty.", "note"))
     return out
+
+
+def _split_notes(msg: str) -> tuple[str, str]:
+    """``(verdict, notes)`` of an estimate's message: the estimator appends its notes after
+    ``"; note: "`` (:func:`testbed.estimation.api.verdict`)."""
+    head, sep, notes = str(msg).partition("; note: ")
+    return (head, notes) if sep else (str(msg), "")
 
 
 def _why(e: EstimateEntry) -> str:
