@@ -119,14 +119,20 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
 
     def consume(k0, k1, P):
         k = problem.kinematics(X[k0:k1], slice(k0, k1))
-        for q in quantities:
+        rows = []                                        # quantities with partials: one batched J P J'
+        J = np.zeros((k1 - k0, len(quantities), n))
+        for iq, q in enumerate(quantities):
             qv = channel_value(q, k, at_cg)
             vals[q][k0:k1] = qv.val
             if qv.jac:
-                J = np.zeros((k1 - k0, n))
                 for s, dd in qv.jac.items():
-                    J[:, idx[s]] = dd
-                sig[q][k0:k1] = np.sqrt(np.maximum(np.sum((J[:, None, :] @ P)[:, 0, :] * J, axis=1), 0.0))
+                    J[:, iq, idx[s]] = dd
+                rows.append(iq)
+        if rows:
+            Jr = J[:, rows, :]
+            var = np.sum((Jr @ P) * Jr, axis=2)          # diag(J P J') per instant, (k1-k0, len(rows))
+            for col, iq in enumerate(rows):
+                sig[quantities[iq]][k0:k1] = np.sqrt(np.maximum(var[:, col], 0.0))
         if k0 == 0:
             P0["P"] = P[0]
 

@@ -87,9 +87,9 @@ class SmackSolution:
         Named directions of the initial-state information that the data do not determine.
     wall_time_s : float
     backward_info : tuple of ndarray or None
-        ``(Y, M)``, shapes (N, n, n): sample information and backward-filter information of
-        the last iteration's linearization (one-chunk records), for
-        :func:`smoothed_covariance`.
+        ``(Y, M, S, K)``: sample information and backward-filter information (N, n, n), the
+        forcing information (N, nd, nd) and the gains (N, nd, n) of the last iteration's
+        linearization (one-chunk records), for :func:`smoothed_covariance`.
     heading_profile : HeadingProfile or None
         The profile likelihood of the heading (:mod:`.profile`), where only the wind's
         variation determines it; set by :func:`testbed.estimation.estimate`. It widens the
@@ -142,14 +142,15 @@ def _info_blocks(problem, X, k0, k1):
 
 
 def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None, kappa=None,
-                logdet=False, info=None, record_M=None):
+                logdet=False, info=None, record_M=None, record_S=None):
     """Backward information filter over samples ``k1-1 ... k0``.
 
     ``(M, a)`` is the information of the samples from ``k1`` on (None when ``k1 == N``).
     ``K``/``kappa`` (shape (k1-k0, nd, n) / (k1-k0, nd)), when given, receive the gains of the
     intervals ``k0 ... k1-1`` (the last one, ``k1-1 -> k1``, only if ``k1 < N``).
     Returns ``(M, a, sum log det S)`` at sample ``k0``. ``record_M`` (k1-k0, n, n), when
-    given, receives ``M_k`` of every sample of the block (the smoothed covariance reuses it).
+    given, receives ``M_k`` of every sample of the block (the smoothed covariance reuses it);
+    ``record_S`` (k1-k0, nd, nd), the forcing information ``S_k`` of every interval.
 
     The pair ``(M, a)`` is carried as one bordered matrix ``[[M, a], [a', .]]`` (n+1, n+1):
     one Cholesky solve then gives gain and offset together, one product ``M E S^-1 [E'M, E'a]``
@@ -199,6 +200,8 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
         j = k - k0
         if forcing:
             S = Qd_invs[inv[k]] + B[:nd, :nd]
+            if record_S is not None:
+                record_S[j] = S
             G = spd(S, B[:nd, :])                      # S^-1 [E'M, E'a]
             if G_all is not None:
                 G_all[j] = G
@@ -249,8 +252,9 @@ def _backward_checkpoints(problem, X, d, disc, inv):
     """Backward filter storing only the information at chunk starts, and the gains of the
     first chunk (the forward pass needs them first). Memory O(CHUNK n^2 + N/CHUNK n^2).
 
-    A record of one chunk also keeps its sample information ``Y_k`` and the filter's
-    ``M_k`` (``ck["info"] = (Y, M)``): the smoothed covariance needs both at the solution."""
+    A record of one chunk also keeps its sample information ``Y_k``, the filter's ``M_k``, the
+    forcing information ``S_k`` and the gains ``K_k`` (``ck["info"] = (Y, M, S, K)``): the
+    smoothed covariance is made from them at the solution."""
     N = problem.N
     ck = {}
     M = a = None
@@ -260,15 +264,16 @@ def _backward_checkpoints(problem, X, d, disc, inv):
         if k0 == 0:
             K = np.zeros((k1, problem.nd, problem.n))
             kap = np.zeros((k1, problem.nd))
-            rec = info = None
+            rec = rec_S = info = None
             if k1 == N:
                 info = _info_blocks(problem, X, k0, k1)
                 rec = np.empty((N, problem.n, problem.n))
+                rec_S = np.empty((N, problem.nd, problem.nd))
             M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap, info=info,
-                                  record_M=rec)
+                                  record_M=rec, record_S=rec_S)
             first = (k1, K, kap)
             if rec is not None:
-                ck["info"] = (info[0], rec)
+                ck["info"] = (info[0], rec, rec_S, K)
         else:
             M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a)
     return M, a, ck, first
@@ -297,18 +302,38 @@ def _forward_chunked(problem, X, d, disc, inv, dx0, ck, first):
 
 
 def _forward_steps(problem, disc, inv, dx, d, K, kappa, k0, k1, dX, dd, forcing=True):
-    nd = problem.nd
-    for k in range(k0, k1):
-        Phi = disc[inv[k]][0]
-        y = Phi @ dx
-        if forcing:
-            y[:nd] -= d[k]
-            W = -(K[k - k0] @ y + kappa[k - k0])
-            dd[k] = W - d[k]
-            y[:nd] += W
-        dx = y
-        dX[k + 1] = dx
-    return dx
+    """Steps ``k0 ... k1-1`` of the forward pass from ``dx`` at ``k0``; fills ``dX[k0+1:k1+1]``
+    and ``dd[k0:k1]``, returns ``dx`` at ``k1``.
+
+    With the feedback ``W_k = -(K_k y_k + kappa_k)`` on ``y_k = Phi_k dx_k - E d_k``, the step is
+    the affine map ``dx_{k+1} = (I - E K_k) y_k - E kappa_k = A_k dx_k + c_k``: ``A_k`` and
+    ``c_k`` are built for all steps at once, the loop is one product and one sum per step
+    (this pass is call-overhead bound), and ``dd_k = W_k - d_k`` is batched afterwards."""
+    nd, n = problem.nd, problem.n
+    m = k1 - k0
+    if m <= 0:
+        return dx
+    uniq = np.unique(inv[k0:k1])
+    Phi_all = np.stack([disc[i][0] for i in uniq])[np.searchsorted(uniq, inv[k0:k1])]
+    if forcing:
+        Kb = K[:m]
+        A = Phi_all.copy()
+        A[:, :nd, :] -= Kb @ Phi_all                                  # (I - E K) Phi
+        c = np.zeros((m, n))
+        c[:, :nd] = (Kb[:, :, :nd] @ d[k0:k1, :, None])[:, :, 0] - d[k0:k1] - kappa[:m]
+    else:
+        A, c = Phi_all, None
+    out = dX[k0 + 1:k1 + 1]
+    matmul = np.matmul
+    for j in range(m):
+        dx = matmul(A[j], dx, out=out[j])
+        if c is not None:
+            dx += c[j]
+    if forcing:
+        Y = (Phi_all @ dX[k0:k1, :, None])[:, :, 0]
+        Y[:, :nd] -= d[k0:k1]
+        dd[k0:k1] = -((Kb @ Y[:, :, None])[:, :, 0] + kappa[:m]) - d[k0:k1]
+    return dx.copy()
 
 
 def forward_pass(problem, dx0, d, K, kappa, *, forcing=True):
@@ -793,6 +818,54 @@ def _widen(P, widen, k0, k1):
     return P
 
 
+#: :func:`_forward_covariance` propagates the smoothed covariance from the first instant's
+#: only where the Jacobi-scaled ``P0^-1 + M_0`` has its eigenvalues within this ratio: an
+#: undetermined direction's huge variance would otherwise spread rounding errors into the
+#: determined states' (the per-instant inversion keeps each instant's separate).
+FORWARD_COVARIANCE_MAX_COND = 1e8
+
+
+def _forward_covariance(problem, disc, inv, Y, Mk, S, K):
+    """Smoothed covariances ``P_k`` (N, n, n) propagated from ``P_0 = (P0^-1 + M_0)^-1`` with
+    the backward filter's gains, or None where ``P0^-1 + M_0`` is ill conditioned.
+
+    Given ``x_k`` and all the data, the forcing of interval k is ``W_k = -(K_k y_k + kappa_k)``
+    with ``y_k = Phi_k x_k - E d_k``, plus an error of covariance ``S_k^-1`` independent of
+    ``x_k``'s (the backward filter holds everything after k; nothing before k informs
+    ``W_k`` given ``x_k``). So ``x_{k+1} = (I - E K_k) Phi_k x_k + ...`` and::
+
+        P_{k+1} = A_k P_k A_k' + E S_k^-1 E',   A_k = (I - E K_k) Phi_k,
+
+    the forward pass's own map (:func:`_forward_steps`). Equal to ``(Lambda_k + M_k)^-1`` of
+    the two-filter form to rounding (1e-14 relative on the five examples), at half its cost.
+    """
+    N, n, nd = problem.N, problem.n, problem.nd
+    A0 = problem.P0_inv + Mk[0]
+    lam, _, _ = _scaled_eig(A0)
+    if not lam.min() > lam.max() / FORWARD_COVARIANCE_MAX_COND:
+        return None
+    P = np.empty((N, n, n))
+    P[0] = _robust_inv(A0)
+    if N == 1:
+        return P
+    m = N - 1
+    uniq = np.unique(inv[:m])
+    Phi_all = np.stack([disc[i][0] for i in uniq])[np.searchsorted(uniq, inv[:m])]
+    A = Phi_all.copy()
+    A[:, :nd, :] -= K[:m] @ Phi_all
+    At = np.ascontiguousarray(np.swapaxes(A, 1, 2))
+    S_inv = np.linalg.inv(S[:m])
+    W = np.empty((n, n))
+    T = np.empty((n, n))
+    matmul, add = np.matmul, np.add
+    for k in range(m):
+        matmul(matmul(A[k], P[k], out=W), At[k], out=T)
+        T[:nd, :nd] += S_inv[k]
+        add(T, T.T, out=P[k + 1])
+        P[k + 1] *= 0.5
+    return P
+
+
 def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, backward=None):
     """Covariance of the smoothed states, ``P_k = (Lambda_k + M_k)^-1``, at a solution ``X``.
 
@@ -811,10 +884,13 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
     widen : tuple (U, gain), optional
         A rank-one widening ``P_k + gain U_k U_k'`` (U shape (N, n)): the heading profile's
         (:class:`~.profile.HeadingProfile`).
-    backward : tuple (Y, M) of ndarray, shape (N, n, n), optional
-        The solver's last backward filter (``SmackSolution.backward_info``): only the
-        forward filter is then run. That linearization is the last nominal's, which
-        differs from ``X`` by the last accepted step (relative fall of J' below rel_tol).
+    backward : tuple (Y, M, S, K) of ndarray, optional
+        The solver's last backward filter (``SmackSolution.backward_info``). Its
+        linearization is the last nominal's, which differs from ``X`` by the last accepted
+        step (relative fall of J' below rel_tol). Where its initial-state information
+        ``P0^-1 + M_0`` is well conditioned, the covariances are then propagated forward
+        from ``P_0 = (P0^-1 + M_0)^-1`` with the filter's own gains (:func:`_forward_covariance`:
+        no forward filter, no inversion per instant); else only the forward filter is run.
 
     Returns
     -------
@@ -852,8 +928,16 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
             Lm = 0.5 * (G + G.T)
         return Lm
 
+    if backward is not None and forcing and len(chunks) == 1 and len(backward) == 4:
+        P = _forward_covariance(problem, disc, inv, *backward)
+        if P is not None:
+            P = _widen(P, widen, 0, N)
+            if consumer is None:
+                return P
+            consumer(0, N, P)
+            return None
     if backward is not None and forcing and len(chunks) == 1:
-        Y, Mk = backward
+        Y, Mk = backward[:2]
         Lam = np.empty((N, n, n))
         forward(0, N, problem.P0_inv.copy(), Lam, (Y, None))
         P = _widen(_robust_inv_batch(Lam + Mk), widen, 0, N)
