@@ -287,7 +287,8 @@ def test_iterations_used_up_while_reindexing_say_so():
     plain = ran_out_message(50, hist, 0)
     assert plain.startswith(RAN_OUT) and "re-indexed" not in plain
     msg = ran_out_message(50, hist, 24)
-    assert msg.startswith(RAN_OUT) and "re-indexed 24 time(s)" in msg and "2053 to 5e+08" in msg
+    # the range is the iterations' (a user read "J' 7769.59 to 2.16137e+11": the initial guess's J')
+    assert msg.startswith(RAN_OUT) and "re-indexed 24 time(s)" in msg and "between 2053 and 2202 over the last 4" in msg
 
 
 def test_delay_search_rules_on_a_stubbed_resolve(turn):
@@ -345,3 +346,40 @@ def test_delay_search_rules_on_a_stubbed_resolve(turn):
     no_signal = run(flat, 0.01)
     assert not no_signal.converged and "not determined by its channel's signal" in no_signal.message
     pb.set_delay_shift("alpha", m0)
+
+
+def test_regular_grid_of_channels_at_rates_of_their_own():
+    """A recorder's channels at 20 and 8 Hz (or 10 and 4) share a 40 Hz (20 Hz) grid whose
+    median interval is two steps: found (before, such a record was "on no regular grid", and
+    even a delay fixed at its truth was refused there), and the grid indices are exact."""
+    from testbed.estimation.problem import _regular_grid
+
+    for fast, slow, step in ((20, 8, 0.025), (10, 4, 0.05), (10, 5, 0.1), (50, 8, 0.005)):
+        t = np.union1d(np.round(np.arange(0, 180 + 1e-9, 1 / fast), 9), np.round(np.arange(0, 180 + 1e-9, 1 / slow), 9))
+        got, grid = _regular_grid(100.0 + t)
+        assert got == pytest.approx(step, rel=1e-9), (fast, slow)
+        np.testing.assert_array_equal(grid, np.round(t / step).astype(int))
+    # two clocks without a common grid (a 10 Hz one and a 3.7 Hz one offset by 13 ms) stay off-grid
+    t = np.union1d(np.arange(0, 60, 0.1), 0.013 + np.arange(0, 60, 1 / 3.7))
+    assert _regular_grid(t)[0] is None
+
+
+def test_airspeed_and_sideslip_delays_need_the_horizontal_wind(turn):
+    """With the winds estimated and no horizontal wind channel fitted, the wind's history
+    absorbs a tas or beta delay (a user's 0.25 s came back 1.3-2.7 s, 10 sigmas off,
+    "converged"): refused, naming the fixes; allowed with the winds known, with a wind
+    channel fitted, or with the delay fixed by an a-priori sigma; an alpha delay is allowed."""
+    from testbed.estimation.config import EstimationConfigError
+
+    ds = _record(turn, "tas", 0.2, 10)
+    estimated = EstimationConfig(fit=CHANNELS_FIT, delay=("tas", "beta"), forcing=FORCING, source="est.toml")
+    with pytest.raises(EstimationConfigError, match=r"est\.toml: parameters\.delay: the delay of tas and beta cannot "
+                                                    r"be estimated with the winds estimated .*known_inputs.*"
+                                                    r"a-priori sigma"):
+        build_problem(ds, estimated)
+    build_problem(ds, estimated.with_(known_inputs=WINDS))
+    build_problem(ds, estimated.with_(prior_sigma={"tas_delay": 0.01, "beta_delay": 0.01}))
+    build_problem(ds, estimated.with_(delay=("alpha",)))
+    with_wind = ds.assign(wind_speed=np.hypot(ds["wind_n"], ds["wind_e"]))
+    with_wind["wind_speed"].attrs.update(units="m s-1", sigma=0.5)
+    build_problem(with_wind, estimated.with_(fit=CHANNELS_FIT + ("wind_speed",)))

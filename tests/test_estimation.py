@@ -535,3 +535,45 @@ def test_an_optimistic_heading_sigma_is_noted(meas1, monkeypatch):
                                message="converged", iterations=1)
     wide = xr.Dataset({"psi_sigma": ("time", np.full(5, np.radians(12.0)))})
     assert api._heading_sigma_note(api._heading_rise(pb, sol2), wide) is None
+
+
+def test_sensor_positions_come_from_the_file_unless_stated(truth):
+    """``testbed sense`` records each located channel's ``sensor_location``. An estimation file
+    (or ``--example N``) that states no position takes the file's, so a boom left out of the
+    config no longer biases alpha and beta silently (measured by a user: 4-9 sigmas, with the
+    same J'); a stated position that differs gets a note naming both; channels the file
+    places apart, where the model has one position per group, are refused."""
+    from testbed.estimation.problem import build_problem
+    from testbed.sensors import ChannelSpec, SensorSuite
+    from testbed.sensors.suite import RadarSite
+
+    r_air, r_acc = (8.0, 0.0, 0.0), (2.0, 0.0, 0.5)
+    chans = ("phi", "theta", "psi", "ax", "ay", "az", "tas", "alpha", "beta", "range", "bearing", "h")
+    loc = {c: r_air for c in ("tas", "alpha", "beta")} | {c: r_acc for c in ("ax", "ay", "az")}
+    suite = SensorSuite(channels=tuple(ChannelSpec(c, location=loc.get(c)) for c in chans), site=RadarSite())
+    meas = sense(truth, suite)
+    for c in chans:
+        meas[c].attrs["sigma"] = 1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05
+    pb = build_problem(meas, EstimationConfig(fit=chans), "rec")
+    np.testing.assert_array_equal(pb.geometry.r_air, r_air)
+    np.testing.assert_array_equal(pb.geometry.r_acc, r_acc)
+    assert pb.config.air_data_position == r_air          # the estimate's config attribute records it
+    assert not any("sensor_location" in n for n in pb.notes)
+    pb = build_problem(meas, example_config(1), "rec")
+    np.testing.assert_array_equal(pb.geometry.r_air, r_air)
+    flipped = build_problem(meas, EstimationConfig(fit=chans, air_data_position=(-8.0, 0.0, 0.0)), "rec")
+    np.testing.assert_array_equal(flipped.geometry.r_air, (-8.0, 0.0, 0.0))
+    note = [n for n in flipped.notes if "sensor_location" in n]
+    assert len(note) == 1 and "[-8.0, 0.0, 0.0] m" in note[0] and "[8.0, 0.0, 0.0] m (tas, alpha, beta)" in note[0]
+    assert not any("accelerometers" in n and "sensor_location" in n for n in flipped.notes)
+    apart = meas.copy()
+    apart["tas"] = apart["tas"].copy()
+    apart["tas"].attrs["sensor_location"] = np.array([6.0, 0.0, 0.0])
+    with pytest.raises(FlightDataError, match=r"place the air data apart .*tas at \[6.0, 0.0, 0.0\].*"
+                                               r"\[geometry\] air_data_position"):
+        build_problem(apart, EstimationConfig(fit=chans), "rec")
+    build_problem(apart, EstimationConfig(fit=chans, air_data_position=r_air), "rec")   # stated: a note only
+    apart["tas"].attrs["sensor_location"] = "8 m ahead"
+    with pytest.raises(FlightDataError, match=r"rec: variable 'tas' has sensor_location '8 m ahead'; expected 3 "
+                                               r"finite numbers"):
+        build_problem(apart, EstimationConfig(fit=chans), "rec")

@@ -638,3 +638,32 @@ def test_a_bias_score_that_explains_little_of_the_misfit_is_only_a_note(monkeypa
     sol.cost_history[-1] = 0.5 * m + 40.0
     fail, note = api._bias_score_verdict(pb, sol, "euler", resid)
     assert note is None and "unestimated constant error: a bias of tas" in fail, fail
+
+
+def test_sigma_messages_name_the_source_and_the_file_units(tmp_path, flat_truth):
+    """A sigma for a channel the fit does not use is a typo (it weighs nothing): refused,
+    naming the key. A zero sigma is reported in the file's own unit, and on a known wind the
+    message says how to make it an exact input."""
+    from testbed.estimation import EstimationConfig, build_problem
+    from testbed.estimation.config import config_from_dict
+
+    with pytest.raises(ConfigError, match=r"e\.toml: measurement_sigma\.beta: 'beta' is neither fitted nor a known "
+                                          r"input, so its sigma would weigh nothing"):
+        config_from_dict({"channels": {"fit": ["phi", "tas"]}, "measurement_sigma": {"beta": 0.1}}, "e.toml")
+    config_from_dict({"channels": {"fit": ["phi"], "known_inputs": ["wind_n", "wind_e", "wind_d"]},
+                      "measurement_sigma": {"wind_n": 0.5, "wind_e": 0.5, "wind_d": 0.5}}, "e.toml")
+    ds = flat_truth[["phi", "theta", "psi", "range", "bearing", "h", "wind_n", "wind_e", "wind_d"]].copy()
+    for c in ("phi", "theta", "psi", "range", "bearing", "h"):
+        ds[c].attrs["sigma"] = 0.01
+    ds["theta"] = ds["theta"] * 180 / np.pi
+    ds["theta"].attrs.update(units="deg", sigma=0.0)
+    cfg = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"), known_inputs=("wind_n", "wind_e", "wind_d"))
+    with pytest.raises(FlightDataError, match=r"rec: variable 'theta' has sigma 0\.0 deg \(0 rad\); expected a positive "
+                                              r"number$"):
+        build_problem(ds, cfg, "rec")
+    ds["theta"].attrs["sigma"] = 0.1
+    for w in ("wind_n", "wind_e", "wind_d"):
+        ds[w].attrs["sigma"] = 0.0
+    with pytest.raises(FlightDataError, match=r"variable 'wind_n' has sigma 0\.0 m s-1; expected a positive number "
+                                              r"\(a known wind without noise is an exact input: remove its 'sigma'"):
+        build_problem(ds, cfg, "rec")

@@ -28,8 +28,8 @@ An estimation file (TOML) states, for any measurement set::
     [measurement_sigma]           # 1-sigma of a channel, SI: overrides the file's `sigma`
     tas = 0.5
 
-    [geometry]                    # sensor positions from the c.g., body axes, m
-    air_data_position = [0.0, 0.0, 0.0]
+    [geometry]                    # sensor positions from the c.g., body axes, m (x fwd, y right, z down);
+    air_data_position = [8.0, 0.0, 0.0]       # absent: the file's `sensor_location`, else the c.g.
     accelerometer_position = [0.0, 0.0, 0.0]
 
     [stopping]
@@ -111,8 +111,10 @@ class EstimationConfig:
     measurement_sigma : dict
         1-sigma of channels, overriding the file variable's ``sigma`` attribute (or standing
         in where it has none). [SI]
-    air_data_position, accelerometer_position : tuple of 3 float
-        Sensor positions from the c.g., body axes. [m]
+    air_data_position, accelerometer_position : tuple of 3 float or None
+        Sensor positions from the c.g., body axes. [m] None: not stated; the estimate
+        then takes the measurement file's ``sensor_location`` of the fitted channels, or
+        the c.g. (``problem.resolve_geometry``).
     max_iterations : int
     rel_tol : float
     earth_model : {"auto", "round", "flat"}
@@ -139,8 +141,8 @@ class EstimationConfig:
     prior_sigma: dict = field(default_factory=dict)
     prior_mean: dict = field(default_factory=dict)
     measurement_sigma: dict = field(default_factory=dict)
-    air_data_position: tuple = (0.0, 0.0, 0.0)
-    accelerometer_position: tuple = (0.0, 0.0, 0.0)
+    air_data_position: tuple | None = None
+    accelerometer_position: tuple | None = None
     max_iterations: int = 50
     rel_tol: float = 1e-9
     earth_model: str = "auto"
@@ -173,6 +175,8 @@ def _names(t: Table, key: str, allowed, default=()):
 
 
 def _vec3(t: Table, key: str):
+    if key not in t.data:
+        return None                      # not stated: the measurement file's sensor_location, else the c.g.
     raw = t.get(key, list, [0.0, 0.0, 0.0])
     if len(raw) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                 for v in raw):
@@ -260,7 +264,14 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
         prior_sigma = _float_map(pr.table("sigma", {}), allowed_prior)
         prior_mean = _float_map(pr.table("mean", {}), allowed_prior, positive=False)
         pr.done()
-        ms = _float_map(top.table("measurement_sigma", {}), CHANNELS)
+        ms_tab = top.table("measurement_sigma", {})
+        for k in ms_tab.data:
+            if k in CHANNELS and k not in fit and k not in known:
+                # a sigma of a channel the fit does not use weighs nothing: most likely a typo
+                raise EstimationConfigError(ms_tab.source, ms_tab.key(k), (
+                    f"{k!r} is neither fitted nor a known input, so its sigma would weigh nothing; fitted: "
+                    f"{list(fit)}" + (f", known inputs: {list(known)}" if known else "")))
+        ms = _float_map(ms_tab, CHANNELS)
         geo = top.table("geometry", {})
         r_air = _vec3(geo, "air_data_position")
         r_acc = _vec3(geo, "accelerometer_position")
@@ -317,7 +328,8 @@ def config_to_toml(cfg: EstimationConfig) -> str:
     lines += ["", "[prior]", f"sigma = {_toml_value(cfg.prior_sigma)}", f"mean = {_toml_value(cfg.prior_mean)}",
               "", "[measurement_sigma]"]
     lines += [f"{k} = {float(v)!r}" for k, v in cfg.measurement_sigma.items()]
-    lines += ["", "[geometry]", f"air_data_position = {_toml_value(list(cfg.air_data_position))}",
-              f"accelerometer_position = {_toml_value(list(cfg.accelerometer_position))}", "",
-              "[stopping]", f"max_iterations = {cfg.max_iterations}", f"rel_tol = {float(cfg.rel_tol)!r}", ""]
+    lines += ["", "[geometry]"] + [f"{k} = {_toml_value(list(v))}" for k, v in (
+        ("air_data_position", cfg.air_data_position), ("accelerometer_position", cfg.accelerometer_position))
+        if v is not None]
+    lines += ["", "[stopping]", f"max_iterations = {cfg.max_iterations}", f"rel_tol = {float(cfg.rel_tol)!r}", ""]
     return "\n".join(lines)

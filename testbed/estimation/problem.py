@@ -173,6 +173,67 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
     return out, note
 
 
+#: The sensor groups of the measurement model's geometry: one position per group.
+SENSOR_GROUPS = {"air_data_position": ("air data", ("tas", "alpha", "beta")),
+                 "accelerometer_position": ("accelerometers", ("ax", "ay", "az"))}
+
+
+def _file_location(meas, c, source):
+    """The ``sensor_location`` attribute of variable ``c`` ([x, y, z] body axes from the
+    c.g., m), or None if it has none."""
+    raw = meas[c].attrs.get("sensor_location")
+    if raw is None:
+        return None
+    try:
+        v = np.asarray(raw, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        v = np.array([])
+    if v.size != 3 or not np.all(np.isfinite(v)):
+        raise FlightDataError(f"{source}: variable {c!r} has sensor_location {raw!r}; expected 3 finite numbers "
+                              "[x, y, z] in m, body axes from the c.g. (x forward, y right, z down)")
+    return v
+
+
+def resolve_geometry(meas, cfg, fit, source):
+    """``(cfg, notes)``: the configuration with its sensor positions resolved.
+
+    A position the estimation file states is used. One it does not state is taken from the
+    measurement file's ``sensor_location`` attributes of the group's fitted channels (what
+    ``testbed sense`` writes, and a hand-written file may carry), else the c.g. A stated
+    position that differs from the file's gets a note naming both (an aft-positive fuselage
+    station typed as x, or a geometry left out, biases alpha and beta by many sigmas with no
+    other sign: J' cannot tell). A group whose channels the file places apart is refused
+    where the estimation file states no position: the model has one per group."""
+    updates, notes = {}, []
+    for key, (label, chans) in SENSOR_GROUPS.items():
+        stated = getattr(cfg, key)
+        located = {c: _file_location(meas, c, source) for c in chans if c in fit}
+        located = {c: v for c, v in located.items() if v is not None}
+        if stated is None:
+            if not located:
+                updates[key] = (0.0, 0.0, 0.0)
+                continue
+            first = next(iter(located.values()))
+            apart = [c for c, v in located.items() if np.max(np.abs(v - first)) > 1e-6]
+            if apart:
+                where = ", ".join(f"{c} at {list(map(float, v))}" for c, v in located.items())
+                raise FlightDataError(f"{source}: the sensor_location attributes place the {label} apart ({where} m); "
+                                      f"the estimator models one position for them: state it as [geometry] {key} "
+                                      f"in an estimation file ({cfg.source})")
+            updates[key] = tuple(float(x) for x in first)
+            continue
+        differ = {c: v for c, v in located.items() if np.max(np.abs(v - np.asarray(stated))) > 1e-6}
+        if differ:
+            by_place = {}
+            for c, v in differ.items():
+                by_place.setdefault(tuple(float(x) for x in v), []).append(c)
+            where = "; ".join(f"{list(v)} m ({', '.join(cs)})" for v, cs in by_place.items())
+            notes.append(f"the estimation file ({cfg.source}) places the {label} at {list(stated)} m, but the "
+                         f"measurement file's sensor_location says {where}: the estimation file's is used (a "
+                         "wrong lever arm biases the estimates with no other sign)")
+    return (cfg.with_(**updates) if updates else cfg), notes
+
+
 def _notes(meas, cfg, fit, earth, model) -> list:
     """The notes of :attr:`RecordProblem.notes` for a record read with a config."""
     notes = [earth_model_note(meas, cfg.earth_model, fit)]
@@ -276,9 +337,26 @@ def _regular_grid(t) -> tuple:
     if N < 3:
         return None, plain
     d = np.diff(t)
-    step = float(np.median(d))
-    if not step > 0:
+    median = float(np.median(d))
+    if not median > 0:
         return None, plain
+    # Channels at rates of their own share a finer grid than the median interval: 20 Hz with
+    # 8 Hz (or 10 with 4) is a 40 Hz (20 Hz) grid, whose median interval is 2 steps. So the
+    # median and then its fractions are tried, the coarsest grid that holds every sample wins.
+    for parts in range(1, MAX_GRID_DIVISIONS + 1):
+        fitted = _fit_grid(t, d, median / parts)
+        if fitted is not None:
+            return fitted
+    return None, plain
+
+
+#: :func:`_regular_grid` tries steps down to the median interval over this.
+MAX_GRID_DIVISIONS = 12
+
+
+def _fit_grid(t, d, step):
+    """``(step, grid)`` of the times ``t`` (intervals ``d``) on a grid of about ``step``, or None."""
+    N = len(t)
     # the mean of the single steps: a median is biased by missing samples (their 2 or 3 step
     # intervals) and by a clock quantized coarser than the jitter (float32 times)
     one = d[(d > 0.5 * step) & (d < 1.5 * step)]
@@ -289,7 +367,7 @@ def _regular_grid(t) -> tuple:
     while True:
         g = np.round((t[:k] - t[0]) / step)
         if np.any(np.diff(g) < 1):
-            return None, plain
+            return None
         gm, tm = g.mean(), t[:k].mean()
         step = float(np.sum((g - gm) * (t[:k] - tm)) / np.sum((g - gm) ** 2))
         a = tm - gm * step
@@ -298,7 +376,7 @@ def _regular_grid(t) -> tuple:
         k = min(N, 2 * k)
     grid = np.round((t - a) / step).astype(np.int64)
     if np.any(np.diff(grid) < 1) or np.max(np.abs(t - a - grid * step)) > GRID_JITTER * step:
-        return None, plain
+        return None
     return step, grid - grid[0]
 
 
@@ -1038,6 +1116,20 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             raise EstimationConfigError(cfg.source, f"parameters.{kind}",
                                         f"{orphans} not fitted: a {kind.replace('_', ' ')} is estimated only for a "
                                         f"fitted channel (fitted: {list(fit)})")
+    # An airspeed or sideslip delay with the horizontal wind estimated and not measured: the
+    # wind's history absorbs the delayed channel's shift, and J' does not determine the delay
+    # (a user's 0.25 s came back 1.3-2.7 s with 1-sigma 0.12-0.46 s, "converged"). Refused
+    # unless the estimation file gives the delay an a-priori sigma (a known delay, fixed).
+    horizontal_wind_seen = not winds_est or bool({"wind_n", "wind_e", "wind_speed", "wind_from"} & set(fit))
+    loose = [c for c in cfg.delay if c in ("tas", "beta") and f"{c}_delay" not in cfg.prior_sigma]
+    if loose and not horizontal_wind_seen:
+        raise EstimationConfigError(cfg.source, "parameters.delay",
+                                    f"the delay of {' and '.join(loose)} cannot be estimated with the winds estimated "
+                                    "and no horizontal wind channel fitted: the wind's history absorbs the delayed "
+                                    "channel's shift, so J' does not determine the delay (seen: 0.25 s estimated as "
+                                    "1.3-2.7 s, 10 sigmas off, 'converged'). Give the measured winds as known_inputs "
+                                    "or fit a wind channel (wind_n/wind_e or wind_speed/wind_from), or fix the delay "
+                                    f"with an a-priori sigma ([prior] sigma = {{ {loose[0]}_delay = 0.01 }})")
     # Which states does the fit see? (full model names, then closure along the chains)
     full = [s for ch in euler_chains(winds_est) for s in ch]
     needed = set()
@@ -1069,8 +1161,15 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                   f"config ({cfg.source}) gives no [measurement_sigma] {c}; the fit needs "
                                   "a 1-sigma weight for every fitted channel")
         if not (np.isfinite(s) and s > 0):
-            raise FlightDataError(f"{source}: variable {c!r} has sigma {float(s):.6g} (in SI, "
-                                  f"{SI_UNITS[CHANNELS[c]]}); expected a positive number")
+            if c in cfg.measurement_sigma:
+                raise EstimationConfigError(cfg.source, f"measurement_sigma.{c}",
+                                            f"{float(s):.6g} {SI_UNITS[CHANNELS[c]]}; expected a positive number")
+            exact = (" (a known wind without noise is an exact input: remove its 'sigma' attribute, from every "
+                     "wind channel)" if c in wind_fit else "")
+            unit = str(meas[c].attrs.get("units", ""))
+            si = f" ({float(s):.6g} {SI_UNITS[CHANNELS[c]]})" if unit != SI_UNITS[CHANNELS[c]] else ""
+            raise FlightDataError(f"{source}: variable {c!r} has sigma {meas[c].attrs.get('sigma')!r} {unit}{si}; "
+                                  f"expected a positive number{exact}")
         z[:, j] = vals
         sigma[j] = s
         raw[c] = attrs
@@ -1102,9 +1201,11 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     for s, mu in cfg.prior_mean.items():
         if model.has(s):
             x0_prior[model.index(s)] = mu
+    cfg, geometry_notes = resolve_geometry(meas, cfg, fit, source)
     geometry = Geometry(r_air=np.array(cfg.air_data_position, float),
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model) + ([gap_note] if gap_note else [])
+                   source=source, raw=raw, notes=_notes(meas, cfg, fit, earth, model) + geometry_notes
+                   + ([gap_note] if gap_note else [])
                    + ([gravity_note] if gravity_note and not model.has("h") and {"ax", "ay", "az"} & set(fit) else []))

@@ -57,9 +57,11 @@ def ran_out_message(max_iterations, hist, reindexed, unit="iterations") -> str:
     fall = (hist[-2] - hist[-1]) / max(hist[-1], 1e-300) if len(hist) > 1 else float("nan")
     msg = f"{RAN_OUT} {max_iterations} {unit} (last relative fall {fall:.1e})"
     if reindexed:
-        msg += (f"; the delayed channels were re-indexed {reindexed} time(s) on the way, J' "
-                f"{min(hist):.6g} to {max(hist):.6g}: a delay the data barely determine moves the "
-                "whole-sample indexing (fix it, or check that its channel has a signal)")
+        # the range over the late iterations, where the indexing moves (not the initial guess's J')
+        late = hist[1:][-max(10, 2 * reindexed):] or hist
+        msg += (f"; the delayed channels were re-indexed {reindexed} time(s) on the way, J' between "
+                f"{min(late):.6g} and {max(late):.6g} over the last {len(late)} values: a delay the data barely "
+                "determine moves the whole-sample indexing (fix it, or check that its channel has a signal)")
     return msg
 
 

@@ -411,8 +411,9 @@ def _suite_from_table(data: dict, source: str, text: str) -> SensorSuite:
             defaults[key] = (value, def_tab.key(key))
     for key in def_tab.data:
         if key not in _DEFAULT_KEYS:
-            problem = (f"'{key}' is in each channel's own units; set it per channel"
-                       if key in _UNIT_KEYS + ("units", "location") else "unknown key")
+            problem = (f"'{key}' is in each channel's own units; set it per channel" if key in _UNIT_KEYS + ("units",)
+                       else "'location' is a sensor's own place (body axes, m); set it per channel"
+                       if key == "location" else "unknown key")
             raise SensorConfigError(source, def_tab.key(key), f"{problem}; [defaults] may set "
                                                               f"{', '.join(_DEFAULT_KEYS)}")
     ch_tab = top.table("channels")
