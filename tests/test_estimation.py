@@ -573,6 +573,17 @@ def test_sensor_positions_come_from_the_file_unless_stated(truth):
                                                r"\[geometry\] air_data_position"):
         build_problem(apart, EstimationConfig(fit=chans), "rec")
     build_problem(apart, EstimationConfig(fit=chans, air_data_position=r_air), "rec")   # stated: a note only
+    winds = meas.assign({w: truth[w].interp(time=meas.time) for w in ("wind_n", "wind_e", "wind_d")})
+    for w in ("wind_n", "wind_e", "wind_d"):
+        winds[w].attrs = {"units": "m s-1"}
+    no_air = build_problem(winds, EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"),
+                                                  known_inputs=("wind_n", "wind_e", "wind_d"),
+                                                  air_data_position=r_air), "rec")
+    assert any("air_data_position" in n and "does not use" in n for n in no_air.notes)
+    gps = meas.copy()
+    gps["h"] = gps["h"].copy()
+    gps["h"].attrs["sensor_location"] = [1.0, 0.0, -1.5]
+    assert any("places h off the c.g." in n for n in build_problem(gps, EstimationConfig(fit=chans), "rec").notes)
     apart["tas"].attrs["sensor_location"] = "8 m ahead"
     with pytest.raises(FlightDataError, match=r"rec: variable 'tas' has sensor_location '8 m ahead'; expected 3 "
                                                r"finite numbers"):

@@ -231,6 +231,18 @@ def resolve_geometry(meas, cfg, fit, source):
             notes.append(f"the estimation file ({cfg.source}) places the {label} at {list(stated)} m, but the "
                          f"measurement file's sensor_location says {where}: the estimation file's is used (a "
                          "wrong lever arm biases the estimates with no other sign)")
+    unused = [key for key, (_, chans) in SENSOR_GROUPS.items()
+              if getattr(cfg, key) is not None and any(getattr(cfg, key)) and not set(chans) & set(fit)]
+    if unused:
+        notes.append(f"[geometry] {' and '.join(unused)} of the estimation file ({cfg.source}) place(s) sensors "
+                     "the fit does not use (no channel of theirs is fitted)")
+    grouped = {c for _, chans in SENSOR_GROUPS.values() for c in chans}
+    elsewhere = [c for c in fit if c not in grouped and c in meas and _file_location(meas, c, source) is not None
+                 and np.any(_file_location(meas, c, source))]
+    if elsewhere:
+        notes.append(f"the measurement file places {', '.join(elsewhere)} off the c.g. (sensor_location); the "
+                     "estimator models only the air-data and accelerometer positions, so these are taken at the "
+                     "c.g. (an error of up to the lever arm)")
     return (cfg.with_(**updates) if updates else cfg), notes
 
 
