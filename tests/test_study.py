@@ -367,6 +367,21 @@ def test_sensitivity_table_hand_values(tmp_path):
     assert [r[0] for r in table.rows].count("noise_scale") == 2  # one row per method
 
 
+def test_sensitivity_ends_average_the_same_points(tmp_path):
+    """On an incomplete sweep the two ends of an axis must average the same points of the
+    other axes: with noise_scale 4 missing at the last radar rate, radar_rate's high end
+    would average the lower noise scales only and show a fall that is not there."""
+    ds = _synthetic_result(tmp_path)
+    rate_axis = ds["radar_rate"].values
+    last = {"radar_rate": rate_axis[np.argmax(rate_axis.astype(float))], "noise_scale": ds["noise_scale"].values.max()}
+    ds["status"].loc[last] = store.STATUS_NOT_RUN
+    rows = {(r["axis"], r["method"]): r for r in sensitivity_rows(ds) if r["quantity"] == "wind_speed_error_dev"}
+    rate = rows[("radar_rate", "smack")]
+    # both ends over noise scales 1 and 2 only: 0.3 * 3 / 2 each, ratio exactly 1
+    assert rate["error_first"] == pytest.approx(0.45) and rate["error_last"] == pytest.approx(0.45)
+    assert rate["ratio"] == pytest.approx(1.0)
+
+
 def test_cli_parser_and_bad_study(tmp_path):
     from testbed.study.cli import add_parser, run
 
@@ -518,3 +533,31 @@ def test_a_rate_above_the_truth_rate_is_refused_before_the_sweep(tmp_path):
         _check_rates(s, points(s), truths)
     ok = study(text.replace("100.0", "20.0"))
     _check_rates(ok, points(ok), truths)
+
+
+def test_a_sweep_estimates_as_the_maneuver_asks(monkeypatch):
+    """``f16_loop``'s ``[estimation]`` table asks for the quaternion model (pitch through +-90
+    deg) and its own forcing: a sweep estimates it so, as ``testbed run`` does (it used the Euler
+    model and advised "--attitude quaternion", an option a sweep did not have); a study's own
+    ``attitude`` overrides it and is part of the point key."""
+    from testbed.sim.maneuver import load_maneuver
+    from testbed.study import tasks
+
+    est = tasks._estimation_of(load_maneuver("f16_loop"))
+    assert est["attitude"] == "quaternion" and dict(est["forcing"])
+    assert tasks._estimation_of(load_maneuver("rising_turn_180"))["attitude"] is None
+    seen = {}
+
+    def fake_estimate(meas, cfg, attitude=None, lean=False):
+        seen.update(attitude=attitude, forcing=dict(cfg.forcing))
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr("testbed.estimation.api.estimate", fake_estimate)
+    row = tasks._one_estimate(None, None, 1, "smack", (), False, "quaternion", est["forcing"])
+    assert row[2] == tasks.STATUS_ERROR and seen["attitude"] == "quaternion"
+    assert all(seen["forcing"][k] == v for k, v in est["forcing"])
+    s = study(STUDY.replace('seeds = 3', 'seeds = 3\nattitude = "quaternion"'))
+    assert s.attitude == "quaternion"
+    assert {p.key for p in points(s)}.isdisjoint(p.key for p in points(study()))
+    with pytest.raises(ConfigError, match=r"t\.toml: attitude: expected one of"):
+        study(STUDY.replace('seeds = 3', 'seeds = 3\nattitude = "dcm"'))

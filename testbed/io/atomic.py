@@ -50,6 +50,10 @@ def atomic_path(path):
     try:
         os.chmod(tmp, public_mode())
         yield Path(tmp)
+        # on disk before it takes the name: after a crash the name holds the whole file or
+        # the old one, never an empty or truncated file that looks finished
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -115,7 +115,10 @@ def plan(study: Study, cache_dir: Path | None = None):
             raise  # the cache's fault (--cache-dir), not the study's
         except ConfigError as exc:
             raise ConfigError(study.source, "maneuvers", str(exc)) from None
-    points = expand(study, {k: t.key for k, t in truths.items()})
+    # the truth's key, and how its maneuver asks to be estimated (its [estimation] table is
+    # not part of the flight's cache key)
+    points = expand(study, {k: t.key if t.attitude is None and not t.forcing else f"{t.key}|{t.attitude}|{t.forcing}"
+                            for k, t in truths.items()})
     _check_rates(study, points, truths)
     return points, truths
 
@@ -189,7 +192,7 @@ def pending_tasks(study: Study, points, truths, done: dict, methods, seeds_per_t
                 batch = tuple(run[i:i + size])
                 tasks.append(TaskSpec(point_key=p.key, truth=truths[p.maneuver], suite=p.suite,
                                       example=p.example, methods=ms, seeds=batch, quantities=study.quantities,
-                                      score_sigmas=study.score_sigmas))
+                                      score_sigmas=study.score_sigmas, attitude=study.attitude))
                 left -= len(batch) * len(ms)
                 i += len(batch)
     return tasks
@@ -386,6 +389,39 @@ def check_sweep_directory(study: Study, out_dir: str | Path, option: str = "-o")
                           f"its results would be mixed with this study's; expected {expected}")
 
 
+@contextlib.contextmanager
+def sweep_lock(out_dir: Path, option: str = "-o"):
+    """Hold the lock of sweep directory ``out_dir`` for this process, or refuse
+    (:class:`ConfigError`) when another sweep holds it: two sweeps into one directory would
+    both compute every estimate. The lock is an ``flock`` on a file in the temporary
+    directory named by the directory's absolute path (nothing is written beside the sweep;
+    the operating system releases it when the process ends, however it ends)."""
+    import fcntl
+    import hashlib
+    import tempfile
+
+    where = str(Path(out_dir).resolve())
+    path = Path(tempfile.gettempdir()) / f"testbed-sweep-{hashlib.sha1(where.encode()).hexdigest()[:16]}.lock"
+    f = open(path, "a+")
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise ConfigError("<command line>", option,
+                              f"another `testbed sweep` (pid {holder}) is running into {where}; expected no other "
+                              "sweep there at once (both would compute every estimate): wait for it, or stop it "
+                              "and run this command again to resume") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
+    finally:
+        f.close()
+
+
 def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None, client=None,
               n_workers: int | None = None, seeds: int | None = None, seeds_per_task: int | None = None,
               cache_dir: str | Path | None = None, progress: bool | None = None, on_chunk=None,
@@ -442,6 +478,13 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
         study = study.with_seeds(seeds)
     out_dir = Path(out_dir)
     check_sweep_directory(study, out_dir)
+    with sweep_lock(out_dir):
+        return _run_sweep_locked(study, out_dir, scheduler, client, n_workers, seeds_per_task, cache_dir,
+                                 progress, on_chunk, log, timeout)
+
+
+def _run_sweep_locked(study, out_dir, scheduler, client, n_workers, seeds_per_task, cache_dir, progress,
+                      on_chunk, log, timeout):
     # Everything that can be refused (the maneuvers, the sensors, every point's settings, the
     # scheduler) is refused before the sweep directory is written: a bad study leaves nothing.
     points, truths = plan(study, Path(cache_dir) if cache_dir is not None else None)
@@ -454,7 +497,17 @@ def run_sweep(study: Study, out_dir: str | Path, *, scheduler: str | None = None
     methods = [m for m in study.methods if m in have]
     outcome = SweepOutcome(out_dir=out_dir, result_path=out_dir / store.RESULT_NAME,
                            missing_methods=missing_methods)
+    keys = {p.key for p in points}
+    bad = store.set_aside_unreadable(out_dir, keys)
+    if bad:
+        print(f"testbed sweep: note: {len(bad)} chunk file(s) in {out_dir / store.CHUNK_DIR} cannot be read (cut "
+              f"short by a crash?), e.g. {bad[0]}: renamed to *.unreadable; their estimates are computed again",
+              file=log)
     done = store.scan_done(out_dir)  # reads only: no directory yet is no chunk yet
+    foreign = sum(1 for (k, _m) in done if k not in keys)
+    if foreign:
+        print(f"testbed sweep: note: {foreign} chunk group(s) in {out_dir / store.CHUNK_DIR} belong to no point of "
+              "this study (made for other settings, or by other testbed code): not reused, left on disk", file=log)
 
     own_client = cluster = None
     # A Ctrl-C (or SIGTERM) while the embedded cluster starts or warms up is held until the
@@ -520,6 +573,10 @@ def _prepare(study, out_dir):
 def _finish(study, points, out_dir, outcome, missing_methods):
     ds = store.combine(study, points, out_dir, missing_methods=missing_methods)
     store.write_result(ds, out_dir)
+    # a report of an earlier result (an "INCOMPLETE SWEEP" one, say) no longer describes this
+    # one: removed, as `testbed run` does; `testbed report DIR` makes the new one
+    for stale in ("report.html", "report.pdf"):
+        (out_dir / stale).unlink(missing_ok=True)
     outcome.estimates_total = int(ds.attrs["estimates_total"])
     outcome.estimates_done = int(ds.attrs["estimates_done"])
 
@@ -529,6 +586,9 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
         return
     from distributed import as_completed
 
+    from .spec import code_fingerprint
+
+    code = code_fingerprint()
     by_key = {p.key: p for p in points}
     n_methods = len([m for m in study.methods if m not in outcome.missing_methods])
     total = len(points) * n_methods * study.seeds  # what this run can reach
@@ -558,6 +618,14 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
             except Exception as exc:
                 outcome.failures.append(f"point {spec.point_key} seeds {spec.seeds[0]}-{spec.seeds[-1]} "
                                         f"({', '.join(spec.methods)}): {type(exc).__name__}: {exc}")
+                continue
+            if res.get("code") != code:
+                # an external cluster's worker with other testbed code: its numbers would mix
+                # two codes in one result under one point key
+                outcome.failures.append(f"point {spec.point_key} seeds {spec.seeds[0]}-{spec.seeds[-1]}: the worker "
+                                        f"(pid {res.get('pid')}) runs other testbed code than this client (code "
+                                        f"{res.get('code')} against {code}): its results are not kept; install the "
+                                        "same testbed on the workers")
                 continue
             point = by_key[spec.point_key]
             for method, rec in res["methods"].items():

@@ -27,7 +27,7 @@ What is shown
   error. Statistics use converged estimates only; the last panel is the fraction that
   converged. Then the axis's **sensitivity table**: per quantity, method and example, the
   error (RMS, or deviation) at the axis's smallest and largest values (first and last label of a
-  measurement-set axis) (median over seeds, then mean over the other axes), their ratio,
+  measurement-set axis) (median over seeds, then mean over the other axes' settings complete along this one), their ratio,
   and the log-log slope ``d ln(err) / d ln(setting)`` when every value is positive.
 * **Honesty of the sigmas** (when the study scored them, ``score_sigmas = true``, or
   estimated constants): per scored quantity the mean over converged estimates of the
@@ -378,6 +378,13 @@ def sensitivity_rows(ds: xr.Dataset) -> list[dict]:
         for name, label in scored_variables(ds):
             med, _, _ = seed_summary(ds[name], ok, absolute=name.endswith("_error"))
             others = [d for d in med.dims if d not in (axis, "method", "example")]
+            if others:
+                # only the combinations of the other axes that have a result at every setting of
+                # this one (settings without any result aside): the ends must average the same
+                # points (an incomplete sweep, or points failing at one setting only, once
+                # reversed a trend: 0.75 -> 0.58 for 0.75 -> 0.77)
+                has_any = med.notnull().any(others)
+                med = med.where((med.notnull() | ~has_any).all(axis))
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
                 curve = (med.mean(others, skipna=True) if others else med).isel({axis: order})
@@ -434,7 +441,8 @@ def sensitivity_table(rows: list[dict], axis: str | None = None):
         marks.append([""] * (len(header) - 2) + ["diff" if strong else "", ""])
     return Table(header, body, f"Sensitivity to {axis}" if axis else "Sensitivity", marks,
                  notes="Error at the axis's smallest and largest setting (first and last label of a measurement "
-                       "set): median over seeds of converged estimates, then mean over the other axes. The slope "
+                       "set): median over seeds of converged estimates, then mean over the other axes' settings "
+                       "that have a result at every setting of this axis that has any (the same points at both ends). The slope "
                        "is the least-squares fit of ln(error) against ln(setting) over every value. Highlighted: "
                        "the error changes by a factor of 2 or more.",
                  ident=f"sens-{axis}" if axis else "sensitivity", align="lll")

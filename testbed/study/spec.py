@@ -19,6 +19,9 @@ optional unless noted)::
                                         #   mean over the record of (error / sigma)^2 (``*_nees``;
                                         #   1 if the sigmas are honest). Costs the smoothed
                                         #   covariance of every instant (a sweep normally skips it)
+    attitude = "quaternion"             # attitude model of every estimate; default: what each
+                                        #   maneuver's [estimation] table asks for (as `testbed
+                                        #   run`: f16_loop's quaternion model), else Euler angles
 
     [[axis]]                            # one swept setting = one dimension of the result
     name = "radar_rate"                 # dimension name (required, an identifier)
@@ -50,6 +53,7 @@ Every problem is a :class:`testbed.config.ConfigError` naming the study file, th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -133,9 +137,9 @@ class Axis:
         if self.kind == "sets":
             return "measurement set (channels switched off)"
         chans = "all channels" if self.channels is None else ", ".join(self.channels)
-        verb = "x" if self.mode == "scale" else "="
-        unit = "" if self.mode == "scale" else f" [{self.unit_label}]"
-        return f"{chans}: {self.field} {verb}{unit}"
+        if self.mode == "scale":
+            return f"{chans}: {self.field}, the base suite's times the value"
+        return f"{chans}: {self.field} [{self.unit_label}]"
 
     @property
     def cf_units(self) -> str | None:
@@ -192,6 +196,7 @@ class Study:
     sensors: str | None = None
     seeds_per_task: int | None = None
     score_sigmas: bool = False
+    attitude: str | None = None
     source: str = "<study>"
     text: str = field(default="", repr=False)
     base_dir: Path = field(default=Path("."), repr=False)
@@ -205,6 +210,9 @@ class Study:
         """The same study with ``seeds`` seeds (the CLI's ``--seeds``)."""
         if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
             raise ConfigError(self.source, "seeds", f"expected a positive integer, got {seeds!r}")
+        if self.first_seed + seeds - 1 > MAX_SEED:
+            raise ConfigError(self.source, "seeds", f"first_seed {self.first_seed} + {seeds} seeds goes beyond the "
+                                                    f"largest seed {MAX_SEED}")
         return dataclasses.replace(self, seeds=seeds)
 
     @property
@@ -281,6 +289,9 @@ def _parse_axis(t: Table, used: set) -> Axis:
                 if c not in CHANNEL_NAMES:
                     raise ConfigError(t.source, f"{sets_tab.key(label)}[{i}]",
                                       f"expected a channel of the flight-data contract, got {c!r}")
+                if c in chans[:i]:
+                    raise ConfigError(t.source, f"{sets_tab.key(label)}[{i}]",
+                                      f"channel {c!r} is listed twice; expected each channel once")
             off[label] = tuple(chans)
         sets_tab.done()
         if not off:
@@ -349,6 +360,10 @@ def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir
     sensors = t.get("sensors", str, None)
     seeds = t.get("seeds", int, positive=True)
     first_seed = t.get("first_seed", int, 0, minimum=0)
+    if first_seed + seeds - 1 > MAX_SEED:
+        # the result stores seeds as int64 and the sensors' generator takes them as such
+        raise ConfigError(source, "first_seed", f"{first_seed} + {seeds} seeds goes beyond the largest seed "
+                                                f"{MAX_SEED} (2**63 - 1); expected a smaller first_seed")
     seeds_per_task = t.get("seeds_per_task", int, None, positive=True)
     default_q = tuple(dict.fromkeys(q for ex in examples for q in TABLE2_ROWS[ex]))
     quantities = _str_list(t, "quantities", list(default_q))
@@ -356,6 +371,9 @@ def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir
         if q not in QUANTITIES:
             raise ConfigError(source, f"quantities[{i}]", f"expected one of {list(QUANTITIES)}, got {q!r}")
     score_sigmas = t.get("score_sigmas", bool, False)
+    from testbed.estimation.config import ATTITUDE_MODELS
+
+    attitude = t.get("attitude", str, None, choices=ATTITUDE_MODELS)
     axes = []
     used: set = set()
     for tab in t.tables("axis"):
@@ -366,7 +384,7 @@ def parse_study(data: dict, *, text: str = "", source: str = "<study>", base_dir
     return Study(name=name, description=description, maneuvers=maneuvers, examples=examples,
                  methods=methods, seeds=seeds, first_seed=first_seed, axes=tuple(axes),
                  quantities=quantities, sensors=sensors, seeds_per_task=seeds_per_task,
-                 score_sigmas=score_sigmas, source=source, text=text, base_dir=base)
+                 score_sigmas=score_sigmas, attitude=attitude, source=source, text=text, base_dir=base)
 
 
 def load_study(path: str | Path) -> Study:
@@ -450,6 +468,11 @@ def apply_settings(suite, study: Study, settings: dict):
                     raise ConfigError(study.source, f"{axis.key}.mode",
                                       f"channel {c!r} has no {fld} to scale (it samples every truth "
                                       "instant); use mode = \"set\"")
+                if old == 0 and all(getattr(channels[o], fld, None) in (0, None) for o in targets if o in channels):
+                    # every value would give the same suite: a sweep of identical points
+                    raise ConfigError(study.source, f"{axis.key}.mode",
+                                      f"the {fld} of {', '.join(targets)} is 0 in the sensors {suite.source}, so "
+                                      "scaling it changes nothing; use mode = \"set\" with the values wanted")
                 new = old * value
             else:
                 new = _si_value(axis, c, value, study.source)
@@ -461,6 +484,41 @@ def apply_settings(suite, study: Study, settings: dict):
     desc = ", ".join(f"{k}={v}" for k, v in settings.items())
     return dataclasses.replace(suite, channels=tuple(channels[c] for c in order),
                                description=f"{suite.description} [study {study.name}: {desc}]".strip())
+
+
+#: Package paths (relative to ``testbed/``) whose code cannot change a sweep's numbers: the
+#: reports are made from the files afterwards.
+_PRESENTATION_CODE = ("report/", "study/report.py")
+
+
+#: The largest seed number (the result's ``seed`` coordinate is int64).
+MAX_SEED = 2 ** 63 - 1
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """Content key of the code that makes a sweep's numbers: the testbed package's Python
+    source (all but the reports) and the versions of the numerical libraries under it.
+
+    Part of every point key, so a sweep resumed after the code changed (an upgrade, an
+    edit) recomputes instead of mixing estimates of two codes in one result; a worker of an
+    external cluster whose code differs from the client's is refused
+    (:func:`testbed.study.engine.run_study`)."""
+    import jsbsim
+    import numpy
+    import scipy
+
+    import testbed
+
+    root = Path(testbed.__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel.startswith(_PRESENTATION_CODE):
+            continue
+        h.update(rel.encode() + b"\0" + path.read_bytes() + b"\0")
+    h.update(f"numpy {numpy.__version__} scipy {scipy.__version__} jsbsim {jsbsim.__version__}".encode())
+    return h.hexdigest()[:16]
 
 
 def _suite_fingerprint(suite) -> str:
@@ -493,9 +551,12 @@ def expand(study: Study, truth_keys: dict[str, str]) -> list[Point]:
                 suite = apply_settings(bases[ex], study, settings)
                 h = hashlib.sha256()
                 content = {"truth": truth_keys[label], "example": ex, "quantities": list(study.quantities),
-                           "axes": [a.canonical() for a in study.axes], "settings": settings}
+                           "axes": [a.canonical() for a in study.axes], "settings": settings,
+                           "code": code_fingerprint()}
                 if study.score_sigmas:  # (absent otherwise: the chunks of earlier sweeps keep their keys)
                     content["score_sigmas"] = True
+                if study.attitude is not None:
+                    content["attitude"] = study.attitude
                 h.update(json.dumps(content, sort_keys=True, default=repr).encode())
                 h.update(_suite_fingerprint(suite).encode())
                 points.append(Point(index=(im, *combo, ie), maneuver=label, example=ex,

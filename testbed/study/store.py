@@ -30,7 +30,7 @@ import xarray as xr
 
 from testbed.io import write_netcdf_atomic
 
-__all__ = ["chunk_name", "parse_chunk_name", "write_chunk", "chunk_dataset", "scan_done",
+__all__ = ["chunk_name", "parse_chunk_name", "write_chunk", "chunk_dataset", "scan_done", "set_aside_unreadable",
            "combine", "write_result", "interrupts_held", "result_variable_names", "ESTIMATE_VARIABLES", "RESULT_NAME", "CHUNK_DIR", "STATUS_NOT_RUN"]
 
 RESULT_NAME = "result.nc"
@@ -149,6 +149,31 @@ def write_chunk(out_dir: Path, ds: xr.Dataset) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     name = chunk_name(ds.attrs["point_key"], ds.attrs["method"], ds["seed"].values.tolist())
     return _write(ds, d / name)
+
+
+def set_aside_unreadable(out_dir: Path, keys) -> list:
+    """Rename the chunks of point ``keys`` that cannot be read (a file cut short by a crash,
+    or emptied) to ``NAME.unreadable``, so that their estimates are computed again instead
+    of blocking every resume; returns the names set aside."""
+    import netCDF4
+
+    bad = []
+    d = Path(out_dir) / CHUNK_DIR
+    if not d.is_dir():
+        return bad
+    for p in sorted(d.iterdir()):
+        parsed = parse_chunk_name(p.name)
+        if not parsed or parsed[0] not in keys:
+            continue
+        try:
+            with netCDF4.Dataset(p) as nc:
+                ok = "seed" in nc.variables and "status" in nc.variables
+        except (OSError, RuntimeError, ValueError):
+            ok = False
+        if not ok:
+            os.replace(p, p.with_name(p.name + ".unreadable"))
+            bad.append(p.name)
+    return bad
 
 
 def scan_done(out_dir: Path) -> dict:
@@ -277,7 +302,8 @@ def _labels(study):
 def _long_name(name: str) -> str:
     for suffix, text in (("_nees", "mean over the record of (error / estimator's 1-sigma)^2"),
                          ("_error_mean", "mean error"), ("_error_dev", "standard deviation of the error"),
-                         ("_error_max", "largest absolute error"), ("_error", "estimate minus applied value"),
+                         ("_error_max", "largest absolute error"), ("_error_rms", "RMS error over the record"),
+                         ("_error", "estimate minus applied value"),
                          ("_sigma", "estimator's 1-sigma"), ("_true", "value applied by the sensor models")):
         if name.endswith(suffix):
             return f"{name[: -len(suffix)]}: {text}"

@@ -70,6 +70,11 @@ class TruthRef:
         The parsed maneuver (a few kB), so that a worker that cannot see ``path`` flies it.
     cache_dir : str or None
         Truth cache the client used.
+    attitude : str or None
+        The attitude model the maneuver's ``[estimation]`` table asks for (``testbed run``'s
+        default for it, and the sweep's), None for the Euler default.
+    forcing : tuple of (str, float)
+        The ``[estimation.forcing]`` overrides of the example's forcing weights.
     """
 
     label: str
@@ -78,6 +83,8 @@ class TruthRef:
     path: str
     maneuver: object = None
     cache_dir: str | None = None
+    attitude: str | None = None
+    forcing: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -98,6 +105,8 @@ class TaskSpec:
     score_sigmas : bool
         Also score the estimators' per-instant 1-sigmas (``*_nees``): the full estimate
         output (the smoothed covariance of every instant) instead of the lean one.
+    attitude : str or None
+        The study's ``attitude`` (overrides the maneuver's ``[estimation]`` one).
     """
 
     point_key: str
@@ -108,6 +117,7 @@ class TaskSpec:
     seeds: tuple
     quantities: tuple
     score_sigmas: bool = False
+    attitude: str | None = None
 
 
 def _file_key(path: Path) -> str:
@@ -130,15 +140,25 @@ def resolve_truth(spec: str, label: str, cache_dir: Path | None) -> TruthRef:
     from testbed.sim.maneuver import load_maneuver
 
     if spec.endswith(".nc"):
+        from testbed.pipeline import _maneuver_of_truth
+
         path = Path(spec).resolve()
-        read_flight_data(path, kind="truth")
-        return TruthRef(label=label, kind="file", key=_file_key(path), path=str(path))
+        m = _maneuver_of_truth(read_flight_data(path, kind="truth"))     # the file's own maneuver, if it says
+        return TruthRef(label=label, kind="file", key=_file_key(path), path=str(path), **_estimation_of(m))
     m = load_maneuver(spec)
     cache = Path(cache_dir if cache_dir is not None else default_cache_dir()).resolve()
     fly_cached(m, cache_dir=cache)
     key = cache_key(m)
     return TruthRef(label=label, kind="maneuver", key=key, path=str(cache / f"{m.name}-{key[:24]}.nc"),
-                    maneuver=m, cache_dir=str(cache))
+                    maneuver=m, cache_dir=str(cache), **_estimation_of(m))
+
+
+def _estimation_of(m) -> dict:
+    """The ``attitude`` and ``forcing`` of a maneuver's ``[estimation]`` table (as ``testbed
+    run`` estimates it: ``f16_loop`` asks for the quaternion model and its own weights)."""
+    if m is None:
+        return {}
+    return {"attitude": m.estimation_attitude, "forcing": tuple(sorted(dict(m.estimation_forcing).items()))}
 
 
 # Truth per worker process, by content key: read once, reused by every later task (a truth
@@ -286,15 +306,19 @@ def _nees(d, sigma) -> float:
     return float(np.mean((d[ok] / s[ok]) ** 2)) if ok.any() else float("nan")
 
 
-def _one_estimate(meas, truth, example, method, quantities, score_sigmas=False):
+def _one_estimate(meas, truth, example, method, quantities, score_sigmas=False, attitude=None, forcing=()):
     from testbed.estimation.api import estimate
+    from testbed.estimation.examples import example_config
 
     t0 = time.perf_counter()
     try:
+        cfg = example_config(example, method=method)
+        if forcing:
+            cfg = cfg.with_(forcing={**cfg.forcing, **dict(forcing)})
         # lean unless the sigmas are scored: the scorer then reads values and the constants'
         # sigmas only, so the per-instant sigmas (the smoothed covariance of every instant)
         # and residuals are not built
-        res = estimate(meas, example=example, method=method, lean=not score_sigmas)
+        res = estimate(meas, cfg, attitude=attitude, lean=not score_sigmas)
     except Exception as exc:  # a failed estimate is a result of the study, not a crash of it
         return {}, {}, STATUS_ERROR, 0, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}", 0.0
     values, units = ({}, {}) if res.dataset is None else score_estimate(res.dataset, meas, truth, quantities)
@@ -316,7 +340,7 @@ def run_task(spec: TaskSpec) -> dict:
         ``{"point_key", "pid", "methods": {method: {"seed": [...], "status": [...],
         "iterations": [...], "wall_time_s": [...], "message": [...], "solve_time_s": [...],
         "values": {name: [...]}, "units": {name: unit}}}, "busy_s": task wall time, "cpu_s":
-        CPU time of the task's thread}``, lists
+        CPU time of the task's thread, "code": the worker's :func:`~.spec.code_fingerprint`}``, lists
         over ``spec.seeds``; a value an estimate did not produce is NaN. ``solve_time_s`` is
         the method's own part of ``wall_time_s`` (for the throughput bench, not stored).
     """
@@ -336,7 +360,8 @@ def run_task(spec: TaskSpec) -> dict:
             if meas is None:
                 row = ({}, {}, STATUS_ERROR, 0, np.nan, failure, 0.0)
             else:
-                row = _one_estimate(meas, truth, spec.example, m, spec.quantities, spec.score_sigmas)
+                row = _one_estimate(meas, truth, spec.example, m, spec.quantities, spec.score_sigmas,
+                                    spec.attitude or spec.truth.attitude, spec.truth.forcing)
             rec = out[m]
             values, units, status, iters, wall, msg, solve = row
             rec["seed"].append(int(seed))
@@ -351,5 +376,7 @@ def run_task(spec: TaskSpec) -> dict:
         names = list(dict.fromkeys(k for row in rec["rows"] for k in row))
         rows = rec.pop("rows")
         rec["values"] = {k: [r.get(k, np.nan) for r in rows] for k in names}
+    from .spec import code_fingerprint
+
     return {"point_key": spec.point_key, "pid": os.getpid(), "methods": out, "busy_s": time.perf_counter() - t0,
-            "cpu_s": time.thread_time() - c0}
+            "cpu_s": time.thread_time() - c0, "code": code_fingerprint()}
