@@ -561,3 +561,59 @@ def test_a_sweep_estimates_as_the_maneuver_asks(monkeypatch):
     assert {p.key for p in points(s)}.isdisjoint(p.key for p in points(study()))
     with pytest.raises(ConfigError, match=r"t\.toml: attitude: expected one of"):
         study(STUDY.replace('seeds = 3', 'seeds = 3\nattitude = "dcm"'))
+
+
+def test_one_sweep_per_directory_and_unreadable_chunks_set_aside(tmp_path):
+    """Two sweeps into one directory would both compute everything: the second is refused
+    while the first holds the lock. A chunk cut short by a crash (a valid name, no content)
+    used to count as done and then block every resume: it is set aside and recomputed."""
+    from testbed.study.engine import sweep_lock
+
+    with sweep_lock(tmp_path / "sweep"):
+        with pytest.raises(ConfigError, match=r"-o: another `testbed sweep` \(pid \d+\) is running into"):
+            with sweep_lock(tmp_path / "sweep"):
+                pass
+    with sweep_lock(tmp_path / "sweep"):   # released: free again
+        pass
+    s = study()
+    pts = points(s)
+    rec = _fake_record([0, 1, 2], 0.0)
+    rec["values"] = {"wind_speed_error_dev": [0.1] * 3}
+    good = store.write_chunk(tmp_path, store.chunk_dataset(rec, pts[0], "smack", "t"))
+    cut = good.with_name(store.chunk_name(pts[1].key, "smack", [0, 1, 2]))
+    cut.write_bytes(good.read_bytes()[:200])
+    other = good.with_name(store.chunk_name("feedbeef", "smack", [0]))
+    other.write_bytes(b"")
+    assert store.set_aside_unreadable(tmp_path, {p.key for p in pts}) == [cut.name]
+    assert not cut.exists() and cut.with_name(cut.name + ".unreadable").exists()
+    assert other.exists()                      # not this study's: left alone
+    done = store.scan_done(tmp_path)
+    assert done[(pts[0].key, "smack")] == {0, 1, 2} and (pts[1].key, "smack") not in done
+
+
+def test_study_checks_of_seeds_sets_and_scaling():
+    with pytest.raises(ConfigError, match=r"t\.toml: first_seed: .*beyond the largest seed"):
+        study(STUDY.replace("seeds = 3", f"seeds = 3\nfirst_seed = {2 ** 63 - 2}"))
+    with pytest.raises(ConfigError, match=r"seeds: first_seed .* beyond the largest seed"):
+        study(STUDY.replace("seeds = 3", f"seeds = 3\nfirst_seed = {2 ** 63 - 4}")).with_seeds(10)
+    sets = STUDY.split("[[axis]]")[0] + '[[axis]]\nname = "mset"\n[axis.sets]\na = []\nb = ["range", "range"]\n'
+    with pytest.raises(ConfigError, match=r"axis\[0\]\.sets\.b\[1\]: channel 'range' is listed twice"):
+        study(sets)
+    zero = STUDY.split("[[axis]]")[0] + ('[[axis]]\nname = "tas_bias_x"\nchannels = ["tas"]\nfield = "bias"\n'
+                                         'mode = "scale"\nvalues = [1.0, 2.0]\n')
+    s = study(zero)
+    with pytest.raises(ConfigError, match=r"axis\[0\]\.mode: the bias of tas is 0 .* scaling it changes nothing"):
+        points(s)
+
+
+def test_a_new_result_removes_the_report_of_the_old(tmp_path):
+    """The report of a partial sweep ("INCOMPLETE SWEEP") stayed beside the complete result
+    of the resume: a new result.nc removes it, as ``testbed run`` does."""
+    from testbed.study.engine import SweepOutcome, _finish
+
+    s = study()
+    for name in ("report.html", "report.pdf"):
+        (tmp_path / name).write_text("old")
+    _finish(s, points(s), tmp_path, SweepOutcome(out_dir=tmp_path, result_path=tmp_path / store.RESULT_NAME), ())
+    assert (tmp_path / store.RESULT_NAME).is_file()
+    assert not (tmp_path / "report.html").exists() and not (tmp_path / "report.pdf").exists()
