@@ -195,3 +195,26 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
 def _first_key(study, cache):
     points, _ = plan(study, cache)
     return points[0].key
+
+
+@pytest.mark.slow
+def test_a_swallowed_interrupt_still_stops_the_sweep(tmp_path):
+    """A Ctrl-C whose KeyboardInterrupt something swallowed (raised inside a ``__del__``:
+    Python prints "Exception ignored" and goes on; seen once, exit 0) is recorded by the
+    sweep command's handler: the sweep stops at the next chunk, as for a Ctrl-C."""
+    study = _study(tmp_path, STUDY.replace("seeds = 3", "seeds = 4"))
+    seen = []
+
+    def swallowed_ctrl_c(outcome, client):
+        if not seen:
+            seen.append(outcome.estimates_computed)
+            store.STOP_REQUESTED.append(signal.SIGINT)   # the handler ran; its exception was lost
+
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_sweep(study, tmp_path / "sweep", n_workers=1, cache_dir=tmp_path / "cache", progress=False,
+                      on_chunk=swallowed_ctrl_c, timeout=150)
+    finally:
+        store.STOP_REQUESTED.clear()
+    partial = xr.open_dataset(tmp_path / "sweep" / "result.nc").load()
+    assert partial.attrs["complete"] == 0 and partial.attrs["estimates_done"] == seen[0] < 8

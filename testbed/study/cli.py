@@ -17,22 +17,32 @@ from pathlib import Path
 __all__ = ["add_parser", "run", "main", "Terminated"]
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised where a Ctrl-C would be, so that the sweep stops the same way."""
+from .store import Terminated  # noqa: E402  (the class the sweep raises for SIGTERM)
 
 
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
     """SIGTERM (SLURM's and Kubernetes' way to stop a job) raises :class:`Terminated` in the
     main thread, like Ctrl-C's KeyboardInterrupt: the finished chunks stay, a partial
-    result is written. Chunk writes hold it until they are done (``store.interrupts_held``)."""
-    from .store import signal_handlers
+    result is written. Chunk writes hold it until they are done (``store.interrupts_held``).
+    Both are also recorded (``store.STOP_REQUESTED``), so that one whose exception was
+    swallowed still stops the sweep at the next chunk and sets the exit code."""
+    from .store import STOP_REQUESTED, signal_handlers
 
     def on_term(signum, frame):
+        STOP_REQUESTED.append(signum)
         raise Terminated()
 
-    with signal_handlers({signal.SIGTERM: on_term}):
-        yield
+    def on_int(signum, frame):
+        STOP_REQUESTED.append(signum)
+        raise KeyboardInterrupt()
+
+    STOP_REQUESTED.clear()
+    try:
+        with signal_handlers({signal.SIGTERM: on_term, signal.SIGINT: on_int}):
+            yield
+    finally:
+        STOP_REQUESTED.clear()
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -69,6 +79,7 @@ def run(args) -> int:
 
     from .engine import run_sweep
     from .spec import load_study
+    from .store import check_stop
 
     study = load_study(args.study)
     out = args.output if args.output is not None else Path("sweeps") / study.name
@@ -84,6 +95,7 @@ def run(args) -> int:
             outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,
                                 seeds_per_task=args.seeds_per_task, cache_dir=args.cache_dir,
                                 progress=False if args.no_progress else None)
+            check_stop()       # an interrupt swallowed after the last chunk: still an interrupted run
     except KeyboardInterrupt as exc:
         how, rc = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
         if result_stamp() != before:

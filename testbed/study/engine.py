@@ -642,6 +642,7 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
             outcome.wall_time_s = time.perf_counter() - t0
             if on_chunk is not None:
                 on_chunk(outcome, client)
+            store.check_stop()      # an interrupt whose exception something swallowed
     except BaseException:
         if futures:  # one request for all (a closed client's tasks would be released anyway)
             client.cancel(list(futures))

@@ -87,6 +87,23 @@ def chunk_dataset(record: dict, point, method: str, study_name: str) -> xr.Datas
     return xr.Dataset(data, coords={"seed": seeds}, attrs=attrs)
 
 
+#: Signals (SIGINT, SIGTERM) the sweep command has received: its handlers record them as well
+#: as raising, so that an interrupt whose exception was swallowed (raised inside a ``__del__``
+#: or a callback, where Python prints "Exception ignored" and goes on; seen once: Ctrl-C, a
+#: traceback, exit 0) still stops the sweep at the next chunk (:func:`check_stop`).
+STOP_REQUESTED: list = []
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where a Ctrl-C would be, so that the sweep stops the same way."""
+
+
+def check_stop() -> None:
+    """Raise the interrupt (:class:`Terminated` for SIGTERM) of a recorded signal, if any."""
+    if STOP_REQUESTED:
+        raise Terminated() if signal.SIGTERM in STOP_REQUESTED else KeyboardInterrupt()
+
+
 @contextlib.contextmanager
 def signal_handlers(handlers: dict):
     """Install ``{signal: handler}`` for the block and restore the handlers in place before.
