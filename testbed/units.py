@@ -78,6 +78,9 @@ def _table() -> dict[str, Unit]:
               "nmi": NAUTICAL_MILE}
     time = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0,
             "ms": 1e-3, "msec": 1e-3, "millisecond": 1e-3, "milliseconds": 1e-3,
+            # xarray encodes datetime64 times as "nanoseconds since ..." (or micro-): CF's units too
+            "us": 1e-6, "usec": 1e-6, "microsecond": 1e-6, "microseconds": 1e-6,
+            "ns": 1e-9, "nsec": 1e-9, "nanosecond": 1e-9, "nanoseconds": 1e-9,
             "min": 60.0, "mins": 60.0, "minute": 60.0, "minutes": 60.0, "h": 3600.0, "hr": 3600.0,
             "hrs": 3600.0, "hour": 3600.0, "hours": 3600.0, "day": 86400.0, "days": 86400.0}
     angle = {"rad": 1.0, "radian": 1.0, "radians": 1.0,

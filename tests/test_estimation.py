@@ -340,9 +340,13 @@ def test_bad_input_is_refused_clearly(meas1):
     nosig["h"].attrs = {"units": "m"}
     with pytest.raises(FlightDataError, match="sigma"):
         estimate(nosig, example=1)
-    cfg = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"))
+    cfg = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"), estimated=("wind_n", "wind_e"))
     with pytest.raises(EstimationConfigError, match="unobservable"):
         estimate(meas1, cfg)
+    # not asked for (a radar track alone): the winds are left out, and the estimate says so
+    track = build_problem(meas1, cfg.with_(estimated=()))
+    assert "wind_n" in track.dropped and not track.model.has("wind_n")
+    assert any("nothing sees the winds" in n for n in track.notes)
 
 
 def test_gaps_and_irregular_times_are_handled(meas1):

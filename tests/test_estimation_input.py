@@ -667,3 +667,54 @@ def test_sigma_messages_name_the_source_and_the_file_units(tmp_path, flat_truth)
     with pytest.raises(FlightDataError, match=r"variable 'wind_n' has sigma 0\.0 m s-1; expected a positive number "
                                               r"\(a known wind without noise is an exact input: remove its 'sigma'"):
         build_problem(ds, cfg, "rec")
+
+
+def test_a_negative_file_sigma_and_samples_outside_the_valid_range_are_reported(tmp_path, flat_truth):
+    """A negative sigma is named in the file's own unit (not "-0.00523599 rad" for -0.3 deg);
+    samples a valid range takes out are counted in the estimate's notes (a range too tight
+    for the flight drops data without a word otherwise)."""
+    from testbed.estimation import EstimationConfig, build_problem
+
+    ds = flat_truth[["phi", "theta", "psi", "range", "bearing", "h", "wind_n", "wind_e", "wind_d"]].copy()
+    for c in ("phi", "theta", "psi", "range", "bearing", "h"):
+        ds[c].attrs["sigma"] = 0.01
+    ds["psi"] = np.degrees(ds["psi"])
+    ds["psi"].attrs.update(units="degree", sigma=-0.3)
+    path = tmp_path / "neg.nc"
+    ds.to_netcdf(path)
+    with pytest.raises(FlightDataError, match=r"neg\.nc: variable 'psi' has sigma -0\.3 degree; expected a positive"):
+        read_flight_data(path)
+    ds["psi"].attrs.update(sigma=0.3, valid_max=float(np.nanmax(ds["psi"].values)) - 1.0)
+    ds.to_netcdf(path)
+    n_out = int(np.count_nonzero(ds["psi"].values > ds["psi"].attrs["valid_max"]))
+    assert n_out > 0
+    cfg = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"), known_inputs=("wind_n", "wind_e", "wind_d"))
+    for meas in (read_flight_data(path), ds):           # read from the file, or built in memory
+        notes = build_problem(meas, cfg, "rec").notes
+        assert any(f"taken as missing: {n_out} of psi" in n for n in notes), notes
+
+
+def test_messages_of_a_run_away_pitch_and_of_an_option_override(flat_truth):
+    """A pitch beyond 180 deg on a flight whose measured pitch stays small is a diverged
+    estimate, not the Euler model's singularity (a user was told to use the quaternion model
+    for a 4-deg flight); a value that came from --method is named as such when refused."""
+    from testbed.estimation import EstimationConfig, build_problem
+    from testbed.estimation.api import euler_singularity, resolve_config
+    from testbed.estimation.init import initial_guess
+
+    ds = flat_truth[["phi", "theta", "psi", "range", "bearing", "h", "wind_n", "wind_e", "wind_d"]].copy()
+    for c in ("phi", "theta", "psi", "range", "bearing", "h"):
+        ds[c].attrs["sigma"] = 0.01
+    pb = build_problem(ds, EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"),
+                                            known_inputs=("wind_n", "wind_e", "wind_d")), "rec")
+    X = initial_guess(pb)[2].copy()
+    check = euler_singularity(pb)
+    assert check(X) is None
+    X[50, pb.names.index("theta")] = 4.0e4
+    msg = check(X)
+    assert msg.startswith("not converged: the solution diverged") and "quaternion" not in msg
+    X[50, pb.names.index("theta")] = np.radians(89.0)
+    assert "singular" in check(X) and "--attitude quaternion" in check(X)
+    cfg = resolve_config(api.example_config(1), method="ekf-rts", attitude="quaternion")
+    assert cfg.source == "--example 1 with --attitude quaternion with --method ekf-rts"
+    assert resolve_config(api.example_config(1), method="smack").source == "--example 1"

@@ -105,7 +105,9 @@ def test_unknown_dimension_is_a_programming_error():
 
 
 @pytest.mark.parametrize("unit, factor", [("ms", 1e-3), ("msec", 1e-3), ("milliseconds", 1e-3), ("days", 86400.0),
-                                          ("day", 86400.0), ("hrs", 3600.0), ("mins", 60.0), ("secs", 1.0)])
+                                          ("day", 86400.0), ("hrs", 3600.0), ("mins", 60.0), ("secs", 1.0),
+                                          # xarray's own encoding of datetime64 times
+                                          ("nanoseconds", 1e-9), ("ns", 1e-9), ("microseconds", 1e-6), ("us", 1e-6)])
 def test_time_units_of_cf_epochs(unit, factor):
     """The time units of ``<unit> since <epoch>`` that CF/UDUNITS writers use (a user's
     "milliseconds since 1970-01-01" was "not a known unit")."""

@@ -159,10 +159,12 @@ def resolve_config(config=None, *, example=None, attitude=None, method=None) -> 
         cfg = config
     else:
         cfg = load_config(config)
-    if attitude is not None:
-        cfg = cfg.with_(attitude=attitude)
-    if method is not None:
-        cfg = cfg.with_(method=method)
+    # an option that overrides the file says so in the source, so that a refusal of its value
+    # names the option, not a key the file may not even have
+    if attitude is not None and attitude != cfg.attitude:
+        cfg = cfg.with_(attitude=attitude, source=f"{cfg.source} with --attitude {attitude}")
+    if method is not None and method != cfg.method:
+        cfg = cfg.with_(method=method, source=f"{cfg.source} with --method {method}")
     return cfg
 
 
@@ -179,6 +181,13 @@ def euler_singularity(problem):
     def check(X):
         th = np.abs(X[:, i])
         k = int(np.argmax(th))
+        if th[k] > np.pi and (measured is None or np.nanmax(measured) < EULER_PITCH_LIMIT):
+            # no flight through the vertical takes the pitch beyond 180 deg: the solution ran away
+            seen = (f"; the measured pitch stays within +-{np.degrees(np.nanmax(measured)):.1f} deg"
+                    if measured is not None else "")
+            return (f"not converged: the solution diverged -- pitch reaches {np.degrees(X[k, i]):.4g} deg at "
+                    f"t = {problem.t[k]:.2f} s{seen}; not the Euler model's singularity at +-90 deg, but an "
+                    "estimate that lost the attitude (too little data on it, or a bad initial guess: see --check)")
         if th[k] > EULER_PITCH_LIMIT:
             return (f"not converged: the Euler-angle attitude model is singular here -- pitch reaches "
                     f"{np.degrees(X[k, i]):.1f} deg at t = {problem.t[k]:.2f} s (limit +-"

@@ -174,7 +174,8 @@ def judge_one_pass(problem, sol, gauss_newton_step, *, rotation=None):
         sol.message = (f"not converged: the one EKF-RTS pass (not iterated) is not at the minimum of its J' "
                        f"(= {J:.6g}): {_steps(steps)} from it move{'s' if steps == 1 else ''} {where} by {shift:.3g} of its "
                        f"sigmas (limit {ONE_PASS_MAX_SHIFT:g}) and lower{'s' if steps == 1 else ''} J' by {fall:.4g}; the iterated "
-                       f"methods (--method iekf-rts or smack) go on to the minimum")
+                       f"{'method (--method smack) goes' if rotation is not None else 'methods (--method iekf-rts or smack) go'}"
+                       " on to the minimum")
     else:
         sol.message = (f"{sol.message}; {_steps(steps)} from it move{'s' if steps == 1 else ''} no state by more than "
                        f"{shift:.2g} of its sigmas ({where}; limit {ONE_PASS_MAX_SHIFT:g})")

@@ -277,7 +277,10 @@ def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict
     unit = var.attrs.get("units")
     # CF's valid range, in the variable's own units (as read or converted): also for a dataset
     # built in memory, which the file reader has not seen
-    vals = to_si(mask_outside_valid_range(var), unit, dimension=dim, name=name, source=source)
+    masked = mask_outside_valid_range(var)
+    outside = int(var.attrs.get("samples_outside_valid_range", 0)) + int(
+        np.count_nonzero(np.isfinite(np.asarray(var.values, float))) - np.count_nonzero(np.isfinite(masked)))
+    vals = to_si(masked, unit, dimension=dim, name=name, source=source)
     sig = var.attrs.get("sigma")
     if sig is not None:
         arr = np.asarray(sig)
@@ -287,7 +290,7 @@ def channel_si(ds: xr.Dataset, name: str, source: str) -> tuple[np.ndarray, dict
         # a 1-sigma is a difference: convert with the unit's factor only (no offset)
         sig = float(to_si(float(arr.reshape(())), unit, dimension=dim, name=f"{name}.sigma", source=source)
                     - to_si(0.0, unit, dimension=dim, name=name, source=source))
-    return vals, {**var.attrs, "sigma": sig}       # the SI sigma, not the raw attribute
+    return vals, {**var.attrs, "sigma": sig, "samples_outside_valid_range": outside}   # the SI sigma
 
 
 @dataclass
@@ -1073,7 +1076,8 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         h_mean = 0.0
         if "h" in meas.data_vars:
             h_vals = channel_si(meas, "h", source)[0]
-            h_mean = float(np.nanmean(h_vals)) if np.isfinite(h_vals).any() else 0.0
+            fin = np.isfinite(h_vals)            # an infinite sample is refused below, by name
+            h_mean = float(np.mean(h_vals[fin])) if fin.any() else 0.0
         else:
             gravity_note = ("the record states no 'gravity' and has no altitude 'h': normal gravity at the site's "
                             "origin_alt is taken for the accelerometers, less by 3.1e-6 m/s^2 per m of the flight's "
@@ -1115,11 +1119,15 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             t = _time_si(meas, source)
     winds_est = not cfg.winds_known or bool(wind_fit)
     air = {"tas", "alpha", "beta"} & set(cfg.fit)
-    if winds_est and not air and not ({"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"} & set(fit)):
+    wind_names = {"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"}
+    winds_unseen = winds_est and not air and not (wind_names & set(fit))
+    if winds_unseen and wind_names & set(cfg.estimated):
         raise EstimationConfigError(cfg.source, "channels.known_inputs",
                                     "winds are estimated but no air-data channel (tas, alpha, beta) or wind "
                                     "channel is fitted: winds would be unobservable; list the measured winds "
                                     "as known_inputs or fit air data")
+    # otherwise (a radar track alone, say) no channel sees the winds: they are left out of the
+    # model like any state no fitted channel sees (``dropped``), and the estimate says so
     # A constant parameter of a channel that is not fitted has nothing to determine it (the
     # estimation file's parser refuses it; a config built in Python is checked here)
     for kind in ("bias", "scale_factor", "delay"):
@@ -1214,6 +1222,13 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         if model.has(s):
             x0_prior[model.index(s)] = mu
     cfg, geometry_notes = resolve_geometry(meas, cfg, fit, source)
+    outside = {c: raw[c]["samples_outside_valid_range"] for c in fit if raw.get(c, {}).get("samples_outside_valid_range")}
+    if outside:
+        geometry_notes.append("samples outside their variable's valid range (valid_min, valid_max, valid_range) are "
+                              "taken as missing: " + ", ".join(f"{n} of {c}" for c, n in outside.items()))
+    if winds_unseen:
+        geometry_notes.append("no air-data or wind channel is fitted, so nothing sees the winds: they are not "
+                              "estimated (the track and its velocities are over the ground)")
     geometry = Geometry(r_air=np.array(cfg.air_data_position, float),
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,

@@ -270,9 +270,15 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
                     # a number written as text ("0.5") is a writer's mistake, not a value to guess at
                     raise FlightDataError(f"{source}: attribute {name}.{a} = {attrs[a]!r} is text; expected a "
                                           f"number in the variable's units ({unit})")
+                written = attrs[a]
                 attrs[a] = to_si(attrs[a], unit, dimension=spec.dimension, name=f"{name}.{a}", source=source)
                 if attrs[a].ndim == 0:
                     attrs[a] = float(attrs[a])
+                if a == "sigma" and np.any(~(np.asarray(attrs[a], float) >= 0)):
+                    # said in the file's own unit (in SI a -0.3 deg read "-0.00523599 rad")
+                    shown = np.asarray(written).tolist()          # -0.3, not np.float64(-0.3)
+                    raise FlightDataError(f"{source}: variable {name!r} has sigma {shown!r} {unit}; expected a "
+                                          "positive number (the 1-sigma noise of every sample)")
         for a, dim in (("sensor_scale_factor", "dimensionless"), ("sensor_delay", "time")):
             if a in attrs:
                 try:
@@ -281,7 +287,13 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
                     raise FlightDataError(f"{source}: attribute {name}.{a} = {attrs[a]!r}; expected a number "
                                           f"({SI_UNITS[dim]})") from None
         if convert:
+            before = int(np.count_nonzero(np.isfinite(values)))
             values = _outside_valid_as_missing(values, attrs)
+            dropped = before - int(np.count_nonzero(np.isfinite(values)))
+            if dropped:
+                # for the estimate's note: the samples a valid range took out (a sentinel, or a
+                # range too tight for the flight: both worth knowing)
+                attrs["samples_outside_valid_range"] = dropped
             attrs["units"] = spec.units
             out[name] = xr.Variable(var.dims, values, attrs)
     if convert and out:
