@@ -276,6 +276,13 @@ def test_a_delay_beyond_a_step_off_any_grid_is_not_a_converged_answer(turn):
     # 8.7 sigma off, as a success)
     ekf = estimate(_off_grid_record(turn, 1.5), _config("alpha"), method="ekf-rts")
     assert not ekf.success and "on no regular grid" in ekf.message, ekf.message
+    # a delay fixed by its prior (known to a tenth of a step) cannot trade with a bias: not
+    # refused (a user's known 0.25 s was, with the advice to fix it, which it was)
+    fixed = _config("alpha").with_(max_iterations=200, prior_sigma={"alpha_delay": 0.01},
+                                   prior_mean={"alpha_delay": 1.5})
+    known = estimate(_off_grid_record(turn, 1.5), fixed)
+    assert "on no regular grid" not in known.message, known.message
+    assert float(known.dataset.alpha_delay) == pytest.approx(1.5, abs=0.02)
 
 
 def test_iterations_used_up_while_reindexing_say_so():
@@ -348,20 +355,21 @@ def test_delay_search_rules_on_a_stubbed_resolve(turn):
     pb.set_delay_shift("alpha", m0)
 
 
-def test_regular_grid_of_channels_at_rates_of_their_own():
-    """A recorder's channels at 20 and 8 Hz (or 10 and 4) share a 40 Hz (20 Hz) grid whose
-    median interval is two steps: found (before, such a record was "on no regular grid", and
-    even a delay fixed at its truth was refused there), and the grid indices are exact."""
+def test_no_fine_grid_for_channels_at_rates_of_their_own():
+    """20 Hz with 8 Hz shares a 40 Hz grid, but re-indexed by one of its steps a delayed
+    20 Hz channel lands where it has no samples (review: 480 of 2401 kept, "converged"), and a
+    10 Hz record with one timestamp 35 ms late gave a 30 Hz grid on which alpha kept none:
+    such records stay off-grid (their delays extrapolated), a 10 + 5 Hz one keeps its grid."""
     from testbed.estimation.problem import _regular_grid
 
-    for fast, slow, step in ((20, 8, 0.025), (10, 4, 0.05), (10, 5, 0.1), (50, 8, 0.005)):
-        t = np.union1d(np.round(np.arange(0, 180 + 1e-9, 1 / fast), 9), np.round(np.arange(0, 180 + 1e-9, 1 / slow), 9))
-        got, grid = _regular_grid(100.0 + t)
-        assert got == pytest.approx(step, rel=1e-9), (fast, slow)
-        np.testing.assert_array_equal(grid, np.round(t / step).astype(int))
-    # two clocks without a common grid (a 10 Hz one and a 3.7 Hz one offset by 13 ms) stay off-grid
-    t = np.union1d(np.arange(0, 60, 0.1), 0.013 + np.arange(0, 60, 1 / 3.7))
-    assert _regular_grid(t)[0] is None
+    def union(fast, slow):
+        return np.union1d(np.round(np.arange(0, 60 + 1e-9, 1 / fast), 9), np.round(np.arange(0, 60 + 1e-9, 1 / slow), 9))
+
+    assert _regular_grid(union(20, 8))[0] is None
+    assert _regular_grid(union(10, 5))[0] == pytest.approx(0.1)
+    glitch = np.arange(0, 120, 0.1)
+    glitch[500] += 0.035
+    assert _regular_grid(glitch)[0] is None
 
 
 def test_airspeed_and_sideslip_delays_need_the_horizontal_wind(turn):

@@ -399,7 +399,7 @@ def _undetermined_directions(problem, sol, attitude: str) -> list:
         A = initial_information(problem, sol.q0, sol.x0, sol.d)
     else:
         A = problem.P0_inv + smack.backward_pass(problem, sol.X, sol.d)[0]
-    return [desc for _, desc in smack.weak_directions(A, problem.names)]     # as SMACK names them
+    return smack.undetermined_descriptions(A, problem.names)     # as SMACK names them
 
 
 def _seconds(a: float, b: float) -> str:
@@ -560,6 +560,11 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
         if flat:      # the iteration crept along a heading J' does not see
             message = f"{message} -- likely cause: {flat[len('not determined: '):]}"
             ds.attrs["message"] = message
+    if not success and getattr(sol, "unresolved", None) and "likely cause" not in str(message):
+        # an iteration that failed where the data leave directions undetermined: that first
+        # (an FDR record without position was told to "check the initial guess")
+        message = (f"{message} -- likely cause: the data do not determine {'; '.join(sol.unresolved)} (see --check)")
+        ds.attrs["message"] = message
     chi2, misfit = goodness_of_fit(problem, float(sol.cost_history[-1]), attitude=attitude)
     ds.attrs["reduced_chi2"] = chi2
     undetermined = None

@@ -81,6 +81,11 @@ def _savgol(yg, win, h, max_deriv):
     return out
 
 
+#: :func:`smooth_series` widens its window to hold at least this many of a sparse series'
+#: own samples (a cubic needs four; 1 Hz series keep their 6-s window).
+MIN_SAMPLES_PER_WINDOW = 5
+
+
 def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
     """Local-polynomial (Savitzky-Golay) smoothing of a series with gaps; values and derivatives.
 
@@ -98,7 +103,8 @@ def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
     unwrap : bool
         Unwrap angles before smoothing.
     window_s : float
-        Smoothing window. [s]
+        Smoothing window, at least :data:`MIN_SAMPLES_PER_WINDOW` of the series' own sample
+        intervals. [s]
 
     Returns
     -------
@@ -118,6 +124,10 @@ def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
             out.append(np.gradient(out[-1], t))
         return out
     h = float(np.median(np.diff(t)))
+    # at least MIN_SAMPLES_PER_WINDOW of the series' own samples in a window: a radar every
+    # 4.7 s on an 8 Hz record got a 6-s window of one or two plots, and the cubics' second
+    # derivative of their linear interpolation put 154 m/s^2 peaks into the guess (truth: 6)
+    window_s = max(window_s, MIN_SAMPLES_PER_WINDOW * float(np.median(np.diff(tt))))
     ng = int(round((t[-1] - t[0]) / h)) + 1
     grid = t[0] + h * np.arange(ng)
     # a series without gaps on a regular clock is its own grid: no interpolation either way

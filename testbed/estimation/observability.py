@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .smack import _scaled_eig, backward_pass
+from .smack import _scaled_eig, backward_pass, implausible_sigmas
 
 __all__ = ["ObservabilityReport", "check_observability", "observability_report"]
 
@@ -51,6 +51,9 @@ class ObservabilityReport:
     #: Set by the caller when turning the nominal about the vertical leaves J' flat: the
     #: heading is not determined although the information's rank is full (api.check_heading).
     heading_undetermined: str | None = None
+    #: ``(name, sigma)`` of states whose 1-sigma is beyond any physical value
+    #: (:func:`~.smack.implausible_sigmas`): not determined, whatever the rank says.
+    implausible: list = field(default_factory=list)
 
     @property
     def full_rank(self) -> bool:
@@ -58,8 +61,8 @@ class ObservabilityReport:
 
     @property
     def determined(self) -> bool:
-        """Full rank, and a heading that J' sees."""
-        return self.full_rank and not self.heading_undetermined
+        """Full rank, every sigma within physical values, and a heading that J' sees."""
+        return self.full_rank and not self.implausible and not self.heading_undetermined
 
     def __str__(self) -> str:
         lines = [f"states in the model: {len(self.names)}"]
@@ -75,6 +78,9 @@ class ObservabilityReport:
         lines.append("1-sigma of initial states and parameters (with forcing):")
         for k, v in self.sigma0.items():
             lines.append(f"  {k:18s} {v:.4g}")
+        if self.implausible:
+            lines.append("NOT determined, whatever the rank (1-sigma beyond any physical value, SI): "
+                         + ", ".join(f"{nm} {sg:.3g}" for nm, sg in self.implausible))
         lines += self.notes
         if self.heading_undetermined:
             lines.append("HEADING " + self.heading_undetermined + " (at this nominal; the rank above is the "
@@ -131,7 +137,8 @@ def observability_report(problem, A, Ad, *, rel_tol=1e-12, n_weak=5) -> Observab
     sigma0 = {nm: float(np.sqrt(max(P[i, i], 0.0))) for i, nm in enumerate(problem.names)}
     return ObservabilityReport(names=list(problem.names), dropped=list(problem.dropped), rank=rank,
                                rank_deterministic=rank_d, condition=cond, condition_deterministic=cond_d,
-                               sigma0=sigma0, weak=weak, rel_tol=rel_tol, notes=_heading_notes(problem, sigma0))
+                               sigma0=sigma0, weak=weak, rel_tol=rel_tol, notes=_heading_notes(problem, sigma0),
+                               implausible=implausible_sigmas(A, problem.names))
 
 
 def _heading_notes(problem, sigma0):

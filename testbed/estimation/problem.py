@@ -355,18 +355,14 @@ def _regular_grid(t) -> tuple:
     median = float(np.median(d))
     if not median > 0:
         return None, plain
-    # Channels at rates of their own share a finer grid than the median interval: 20 Hz with
-    # 8 Hz (or 10 with 4) is a 40 Hz (20 Hz) grid, whose median interval is 2 steps. So the
-    # median and then its fractions are tried, the coarsest grid that holds every sample wins.
-    for parts in range(1, MAX_GRID_DIVISIONS + 1):
-        fitted = _fit_grid(t, d, median / parts)
-        if fitted is not None:
-            return fitted
-    return None, plain
-
-
-#: :func:`_regular_grid` tries steps down to the median interval over this.
-MAX_GRID_DIVISIONS = 12
+    # Only the median interval's grid. Channels at rates of their own (20 Hz with 8 Hz) do
+    # share a finer grid (40 Hz) -- but on it a delayed channel re-indexed by one fine step
+    # lands where it has no samples (review: alpha kept 480 of 2401 samples, "converged"), and
+    # a single late timestamp made a 30 Hz grid of a 10 Hz record (alpha: 0 of 1201 samples).
+    # Re-indexing each channel by steps of its own clock is not built, so such a record stays
+    # off-grid (its delays are extrapolated, smack.check_unindexed_delays).
+    fitted = _fit_grid(t, d, median)
+    return fitted if fitted is not None else (None, plain)
 
 
 def _fit_grid(t, d, step):

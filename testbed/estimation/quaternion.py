@@ -70,7 +70,8 @@ from .measurement import EulerKinematics, Geometry, Quantity, _skew, channel_val
 from .problem import RecordProblem, build_problem, wind_rate_term
 from .smack import (NO_STEP_CONVERGED, NO_STEP_NOT_CONVERGED, SmackSolution, _chunks_backward, _with_prior,
                     bias_augmented_information, bias_statistics, check_unindexed_delays, delay_sigmas,
-                    ran_out_message, refine_delay_shifts, solve_initial_step, weak_directions)
+                    ran_out_message, refine_delay_shifts, solve_initial_step, undetermined_descriptions,
+                    weak_directions)
 from .state_models import LinearStateModel, build_euler_model, euler_chains
 
 __all__ = [
@@ -756,7 +757,7 @@ def solve(problem: QuaternionProblem, q0, x0, d, *, max_iterations=50, rel_tol=1
         b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
         dx0 = solve_initial_step(A, b)
         if it == 1:
-            unresolved = [desc for _, desc in weak_directions(A, problem.names)]
+            unresolved = undetermined_descriptions(A, problem.names)
         _, dd = _forward_chunked(problem, Q, X, rho, d, dx0, ck, first)
         lam, accepted = 1.0, False
         while lam >= 2.0 ** -20:

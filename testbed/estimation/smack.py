@@ -389,6 +389,57 @@ def weak_directions(A, names, rel=1e-12, top=3):
     return out
 
 
+#: A 1-sigma beyond these says the data hold nothing on the state, whatever the rank of the
+#: Jacobi-scaled information (an FDR record without position: wind_n 1.3e15 m/s at "rank
+#: 19/19, condition 278", a state whose information is tiny in absolute terms). [SI]
+SIGMA_BOUNDS = {"angle": np.pi, "angular_rate": 10.0, "angular_acceleration": 100.0, "length": 1e7,
+                "velocity": 1e3, "acceleration": 1e3, "scale_factor": 10.0, "delay": 1e3}
+_ANGLES = ("phi", "theta", "psi")
+_POSITIONS = ("north", "east", "h")
+
+
+def _state_kind(name: str) -> str | None:
+    """The kind of :data:`SIGMA_BOUNDS` of an Euler-model state or parameter, or None."""
+    from .measurement import CHANNELS
+
+    base, _, order = name.partition("_")
+    if name in _ANGLES or name in _POSITIONS:
+        return "angle" if name in _ANGLES else "length"
+    if base in _ANGLES + _POSITIONS and order in ("dot", "ddot"):
+        rate = {"dot": "angular_rate", "ddot": "angular_acceleration"} if base in _ANGLES else \
+            {"dot": "velocity", "ddot": "acceleration"}
+        return rate[order]
+    if name.startswith("wind_"):
+        return "velocity"
+    for suffix, kind in (("_scale_factor", "scale_factor"), ("_delay", "delay"), ("_bias", None)):
+        if name.endswith(suffix):
+            ch = name[: -len(suffix)]
+            return kind if kind else (CHANNELS.get(ch) if CHANNELS.get(ch) in SIGMA_BOUNDS else None)
+    return None
+
+
+def implausible_sigmas(A, names) -> list:
+    """``(name, sigma)`` of the states whose 1-sigma from the information ``A`` exceeds
+    :data:`SIGMA_BOUNDS` of its kind: not determined, though the scaled rank may be full."""
+    lam, V, D = _scaled_eig(A)
+    lam = np.maximum(lam, 1e-14 * max(lam.max(), 1e-300))
+    var = np.einsum("ij,j,ij->i", V, 1.0 / lam, V) / D ** 2
+    out = []
+    for nm, v in zip(names, var):
+        kind = _state_kind(nm)
+        if kind is not None and np.sqrt(max(v, 0.0)) > SIGMA_BOUNDS[kind]:
+            out.append((nm, float(np.sqrt(v))))
+    return out
+
+
+def undetermined_descriptions(A, names) -> list:
+    """The weak directions of ``A`` (:func:`weak_directions`) and the states whose sigma is
+    beyond any physical value (:func:`implausible_sigmas`), as descriptions."""
+    out = [desc for _, desc in weak_directions(A, names)]
+    out += [f"{nm} (1-sigma {sg:.3g} SI, beyond any physical value)" for nm, sg in implausible_sigmas(A, names)]
+    return out
+
+
 def solve_initial_step(A, b, rel=1e-12):
     """``-A^-1 b`` restricted to the directions ``A`` determines (Jacobi-scaled eigen split)."""
     lam, V, D = _scaled_eig(A)
@@ -459,7 +510,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
         A = problem.P0_inv + M0
         b = problem.P0_inv @ (x0 - problem.x0_prior) + a0
         if it == 1:
-            unresolved = [desc for _, desc in weak_directions(A, problem.names)]
+            unresolved = undetermined_descriptions(A, problem.names)
         dx0 = solve_initial_step(A, b)
         if forcing:
             dX, dd = _forward_chunked(problem, X, d, disc, inv, dx0, ck, first)
@@ -566,10 +617,17 @@ def check_unindexed_delays(problem, sol):
     if problem.uniform_step is not None or not problem.delayed:
         return
     bad = []
+    priors = getattr(getattr(problem, "config", None), "prior_sigma", {}) or {}
     for c, i in problem.delayed:
         t = problem.t[problem.mask[:, problem.channels.index(c)]]
         step = float(np.median(np.diff(t))) if t.size > 1 else np.inf
         tau = float(sol.X[0, i])
+        fixed = priors.get(f"{c}_delay")
+        if fixed is not None and fixed <= 0.1 * step:
+            # a delay known to a tenth of a step (fixed by its prior) cannot trade with a bias: the
+            # extrapolation over it is then only the model, as for any known delay (a user's 0.25 s
+            # on a 20 + 8 Hz recorder log was refused, with the advice to fix it, which it was)
+            continue
         if abs(tau) > step:
             bad.append(f"the delay of {c} ({tau:.3g} s) is more than a step of its channel ({step:.3g} s) "
                        "on a record whose samples are on no regular grid (channels on clocks of their own), "
