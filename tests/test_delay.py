@@ -387,6 +387,8 @@ def test_airspeed_and_sideslip_delays_need_the_horizontal_wind(turn):
         build_problem(ds, estimated)
     build_problem(ds, estimated.with_(known_inputs=WINDS))
     build_problem(ds, estimated.with_(prior_sigma={"tas_delay": 0.01, "beta_delay": 0.01}))
+    with pytest.raises(EstimationConfigError, match=r"the delay of tas cannot"):     # a loose prior fixes nothing
+        build_problem(ds, estimated.with_(prior_sigma={"tas_delay": 10.0, "beta_delay": 0.01}))
     build_problem(ds, estimated.with_(delay=("alpha",)))
     with_wind = ds.assign(wind_speed=np.hypot(ds["wind_n"], ds["wind_e"]))
     with_wind["wind_speed"].attrs.update(units="m s-1", sigma=0.5)

@@ -588,7 +588,10 @@ def test_sensor_positions_come_from_the_file_unless_stated(truth):
     gps["h"] = gps["h"].copy()
     gps["h"].attrs["sensor_location"] = [1.0, 0.0, -1.5]
     assert any("places h off the c.g." in n for n in build_problem(gps, EstimationConfig(fit=chans), "rec").notes)
-    apart["tas"].attrs["sensor_location"] = "8 m ahead"
-    with pytest.raises(FlightDataError, match=r"rec: variable 'tas' has sensor_location '8 m ahead'; expected 3 "
-                                               r"finite numbers"):
-        build_problem(apart, EstimationConfig(fit=chans), "rec")
+    for odd in ("8 m ahead", ["8", "0", "0"], [[8.0, 0.0, 0.0]], [True, False, False], [8.0, np.nan, 0.0]):
+        apart["tas"].attrs["sensor_location"] = odd
+        with pytest.raises(FlightDataError, match=r"rec: variable 'tas' has sensor_location .*; expected 3 "
+                                                   r"finite numbers"):
+            build_problem(apart, EstimationConfig(fit=chans), "rec")
+    apart["tas"].attrs["sensor_location"] = np.float32([8.0, 0.0, 0.0]) + np.float32(1e-6)   # float32: the same place
+    assert not any("apart" in n for n in build_problem(apart, EstimationConfig(fit=chans), "rec").notes)

@@ -718,3 +718,20 @@ def test_messages_of_a_run_away_pitch_and_of_an_option_override(flat_truth):
     cfg = resolve_config(api.example_config(1), method="ekf-rts", attitude="quaternion")
     assert cfg.source == "--example 1 with --attitude quaternion with --method ekf-rts"
     assert resolve_config(api.example_config(1), method="smack").source == "--example 1"
+
+
+def test_a_sigma_beyond_any_physical_value_is_not_determined():
+    """An FDR record without position had wind_n at 1.3e15 m/s in --check's "rank 19/19,
+    condition 278" (the Jacobi scaling hides a state with almost no information): such a
+    state is named as not determined, whatever the rank."""
+    from testbed.estimation import smack
+
+    assert smack._state_kind("psi") == "angle" and smack._state_kind("theta_dot") == "angular_rate"
+    assert smack._state_kind("north_ddot") == "acceleration" and smack._state_kind("wind_e") == "velocity"
+    assert smack._state_kind("alpha_bias") == "angle" and smack._state_kind("tas_scale_factor") == "scale_factor"
+    assert smack._state_kind("range_bias") == "length" and smack._state_kind("qw") is None
+    names = ["psi", "wind_n", "north_dot"]
+    A = np.diag([1e4, 1e-30, 1.0])          # wind_n: sigma 1e15 m/s; the others fine
+    assert [nm for nm, _ in smack.implausible_sigmas(A, names)] == ["wind_n"]
+    assert any("wind_n (1-sigma 1e+15" in d for d in smack.undetermined_descriptions(A, names))
+    assert smack.implausible_sigmas(np.diag([1e4, 1e-2, 1.0]), names) == []

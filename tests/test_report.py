@@ -435,6 +435,8 @@ def test_failure_banner_puts_the_verdict_first_and_the_notes_below():
     assert head == "not converged: J' rose"
     assert notes == "local misfit: theta at 10-20 s; the constants (x_bias) may carry it"
     assert _split_notes("converged: J' fell by 1e-10") == ("converged: J' fell by 1e-10", "")
+    runs = _split_notes("run 1: converged; note: a | run 2: not converged: J' rose; note: b")
+    assert runs == ("run 1: converged | run 2: not converged: J' rose", "a | b")
     out = _html_block(Banner("Example 1, SMACK: the estimate DID NOT CONVERGE: " + head, "error", "Notes: " + notes))
     headline = re.match(r'<div class="banner error" role="alert">([^<]*)<div class="detail">([^<]*)</div></div>$', out)
     assert headline, out

@@ -178,16 +178,21 @@ SENSOR_GROUPS = {"air_data_position": ("air data", ("tas", "alpha", "beta")),
                  "accelerometer_position": ("accelerometers", ("ax", "ay", "az"))}
 
 
+#: Sensor positions closer than this are the same place (a float32 attribute of a 20 m lever
+#: arm is off by ~2e-6 m). [m]
+LOCATION_TOLERANCE_M = 1e-3
+
+
 def _file_location(meas, c, source):
     """The ``sensor_location`` attribute of variable ``c`` ([x, y, z] body axes from the
     c.g., m), or None if it has none."""
     raw = meas[c].attrs.get("sensor_location")
     if raw is None:
         return None
-    try:
-        v = np.asarray(raw, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        v = np.array([])
+    arr = np.asarray(raw)
+    # numbers only, one vector: not ["8", "0", "0"], [[8, 0, 0]] or [True, False, False]
+    numeric = arr.dtype.kind in "iuf" and arr.ndim == 1
+    v = arr.astype(float) if numeric else np.array([])
     if v.size != 3 or not np.all(np.isfinite(v)):
         raise FlightDataError(f"{source}: variable {c!r} has sensor_location {raw!r}; expected 3 finite numbers "
                               "[x, y, z] in m, body axes from the c.g. (x forward, y right, z down)")
@@ -214,7 +219,7 @@ def resolve_geometry(meas, cfg, fit, source):
                 updates[key] = (0.0, 0.0, 0.0)
                 continue
             first = next(iter(located.values()))
-            apart = [c for c, v in located.items() if np.max(np.abs(v - first)) > 1e-6]
+            apart = [c for c, v in located.items() if np.max(np.abs(v - first)) > LOCATION_TOLERANCE_M]
             if apart:
                 where = ", ".join(f"{c} at {list(map(float, v))}" for c, v in located.items())
                 raise FlightDataError(f"{source}: the sensor_location attributes place the {label} apart ({where} m); "
@@ -222,7 +227,7 @@ def resolve_geometry(meas, cfg, fit, source):
                                       f"in an estimation file ({cfg.source})")
             updates[key] = tuple(float(x) for x in first)
             continue
-        differ = {c: v for c, v in located.items() if np.max(np.abs(v - np.asarray(stated))) > 1e-6}
+        differ = {c: v for c, v in located.items() if np.max(np.abs(v - np.asarray(stated))) > LOCATION_TOLERANCE_M}
         if differ:
             by_place = {}
             for c, v in differ.items():
@@ -1137,7 +1142,15 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     # (a user's 0.25 s came back 1.3-2.7 s with 1-sigma 0.12-0.46 s, "converged"). Refused
     # unless the estimation file gives the delay an a-priori sigma (a known delay, fixed).
     horizontal_wind_seen = not winds_est or bool({"wind_n", "wind_e", "wind_speed", "wind_from"} & set(fit))
-    loose = [c for c in cfg.delay if c in ("tas", "beta") and f"{c}_delay" not in cfg.prior_sigma]
+    def _fixed(c):
+        """Whether the prior pins the delay of ``c`` to a tenth of its sample interval."""
+        sg = cfg.prior_sigma.get(f"{c}_delay")
+        if sg is None or c not in meas:
+            return False
+        ts = t[np.isfinite(np.asarray(meas[c].values, float))]
+        return ts.size > 1 and sg <= 0.1 * float(np.median(np.diff(ts)))
+
+    loose = [c for c in cfg.delay if c in ("tas", "beta") and not _fixed(c)]
     if loose and not horizontal_wind_seen:
         raise EstimationConfigError(cfg.source, "parameters.delay",
                                     f"the delay of {' and '.join(loose)} cannot be estimated with the winds estimated "
@@ -1145,7 +1158,8 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                     "channel's shift, so J' does not determine the delay (seen: 0.25 s estimated as "
                                     "1.3-2.7 s, 10 sigmas off, 'converged'). Give the measured winds as known_inputs "
                                     "or fit a wind channel (wind_n/wind_e or wind_speed/wind_from), or fix the delay "
-                                    f"with an a-priori sigma ([prior] sigma = {{ {loose[0]}_delay = 0.01 }})")
+                                    "with an a-priori sigma of at most a tenth of its sample interval ([prior] sigma = "
+                                    f"{{ {loose[0]}_delay = 0.01 }})")
     # Which states does the fit see? (full model names, then closure along the chains)
     full = [s for ch in euler_chains(winds_est) for s in ch]
     needed = set()

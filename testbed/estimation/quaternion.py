@@ -993,7 +993,10 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
     dropped = [s for s in full if s not in keep]
     return QuaternionProblem(t=pb.t, model=model, channels=list(pb.channels), z=pb.z, sigma=pb.sigma,
                              wind_input=pb.wind_input, geometry=pb.geometry, P0_inv=P0_inv,
-                             x0_prior=x0_prior, config=cfg, dropped=dropped, source=pb.source, raw=pb.raw,
+                             x0_prior=x0_prior, dropped=dropped, source=pb.source, raw=pb.raw,
+                             # the Euler problem's config: the sensor positions resolved from the file
+                             config=cfg.with_(air_data_position=pb.config.air_data_position,
+                                              accelerometer_position=pb.config.accelerometer_position),
                              notes=list(pb.notes))
 
 

@@ -385,9 +385,15 @@ def _banners(rf: RunFiles) -> list:
 
 def _split_notes(msg: str) -> tuple[str, str]:
     """``(verdict, notes)`` of an estimate's message: the estimator appends its notes after
-    ``"; note: "`` (:func:`testbed.estimation.api.verdict`)."""
-    head, sep, notes = str(msg).partition("; note: ")
-    return (head, notes) if sep else (str(msg), "")
+    ``"; note: "`` (:func:`testbed.estimation.api.verdict`); a multi-run record's messages,
+    joined by ``" | "``, are split run by run (a later run's verdict stays in the headline)."""
+    heads, notes = [], []
+    for part in str(msg).split(" | "):          # a multi-run record's messages, run by run
+        head, sep, note = part.partition("; note: ")
+        heads.append(head)
+        if sep:
+            notes.append(note)
+    return " | ".join(heads), " | ".join(notes)
 
 
 def _why(e: EstimateEntry) -> str:

@@ -402,7 +402,15 @@ def sweep_lock(out_dir: Path, option: str = "-o"):
 
     where = str(Path(out_dir).resolve())
     path = Path(tempfile.gettempdir()) / f"testbed-sweep-{hashlib.sha1(where.encode()).hexdigest()[:16]}.lock"
-    f = open(path, "a+")
+    try:
+        # readable and writable by everyone: another user's sweep into a shared directory must
+        # be able to take the lock later (the file stays; an flock needs no write access)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        with contextlib.suppress(OSError):
+            os.fchmod(fd, 0o666)
+        f = os.fdopen(fd, "r+")
+    except PermissionError:
+        f = open(path)                   # another user's file without write access: lock read-only
     try:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -413,10 +421,11 @@ def sweep_lock(out_dir: Path, option: str = "-o"):
                               f"another `testbed sweep` (pid {holder}) is running into {where}; expected no other "
                               "sweep there at once (both would compute every estimate): wait for it, or stop it "
                               "and run this command again to resume") from None
-        f.seek(0)
-        f.truncate()
-        f.write(str(os.getpid()))
-        f.flush()
+        if f.writable():
+            f.seek(0)
+            f.truncate()
+            f.write(str(os.getpid()))
+            f.flush()
         yield
     finally:
         f.close()
