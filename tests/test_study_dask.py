@@ -135,7 +135,7 @@ def test_worker_killed_mid_study_gives_complete_results(tmp_path, cluster):
     study = _study(tmp_path, STUDY.replace("seeds = 3", "seeds = 12"))
     out = run_sweep(study, tmp_path / "sweep", scheduler=address, cache_dir=tmp_path / "cache",
                     progress=False, on_chunk=kill_a_busy_worker, timeout=150)
-    assert killed, "no worker was busy after a chunk: the test did not kill anything"
+    assert killed, ("no worker was busy after a chunk: the test did not kill anything", out.failures[:2])
     assert proc_of_pid[killed["pid"]].startswith("worker")
     assert procs[proc_of_pid[killed["pid"]]].wait(timeout=20) != 0
     assert killed["at_chunk"] < out.estimates_total  # killed before the end
