@@ -32,8 +32,11 @@ def nonnegative_int(text: str) -> int:
 
 def positive_int(text: str) -> int:
     """argparse type of an integer >= 1."""
-    value = nonnegative_int(text)
-    if value < 1:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:      # one message for 0, -1 and "x" alike
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
 

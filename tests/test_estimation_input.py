@@ -74,7 +74,8 @@ def test_an_array_sigma_is_refused_naming_the_variable(tmp_path, flat_truth):
     _write(path, flat_truth, np.random.default_rng(5))
     with netCDF4.Dataset(path, "a") as nc:
         nc["theta"].sigma = np.array([0.1, 0.2])
-    with pytest.raises(FlightDataError, match=r"s\.nc: variable 'theta' has sigma .*expected one positive number"):
+    with pytest.raises(FlightDataError, match=r"s\.nc: variable 'theta' has sigma \[0\.1, 0\.2\] .*expected one positive "
+                                              r"number"):      # as written, in the file's unit
         estimate(read_flight_data(path), example=4)
 
 

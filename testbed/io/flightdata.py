@@ -271,6 +271,9 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
                     raise FlightDataError(f"{source}: attribute {name}.{a} = {attrs[a]!r} is text; expected a "
                                           f"number in the variable's units ({unit})")
                 written = attrs[a]
+                if a == "sigma" and np.size(written) != 1:
+                    raise FlightDataError(f"{source}: variable {name!r} has sigma {np.asarray(written).tolist()!r} "
+                                          f"{unit}; expected one positive number (the 1-sigma noise of every sample)")
                 attrs[a] = to_si(attrs[a], unit, dimension=spec.dimension, name=f"{name}.{a}", source=source)
                 if attrs[a].ndim == 0:
                     attrs[a] = float(attrs[a])
