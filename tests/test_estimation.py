@@ -347,6 +347,13 @@ def test_bad_input_is_refused_clearly(meas1):
     track = build_problem(meas1, cfg.with_(estimated=()))
     assert "wind_n" in track.dropped and not track.model.has("wind_n")
     assert any("nothing sees the winds" in n for n in track.notes)
+    # air data need the wind: asked for, refused (review: output with zero wind, tas 22.6 m/s
+    # off, "converged"); not asked for, not output
+    imu = EstimationConfig(fit=("ax", "ay", "az", "phi", "theta", "psi", "range", "bearing", "h"), estimated=("tas",))
+    with pytest.raises(EstimationConfigError, match="unobservable"):
+        build_problem(meas1, imu)
+    res = estimate(meas1, imu.with_(estimated=()))
+    assert res.dataset is not None and not {"tas", "alpha", "beta", "wind_n"} & set(res.dataset.data_vars)
 
 
 def test_gaps_and_irregular_times_are_handled(meas1):

@@ -728,9 +728,13 @@ def test_a_sigma_beyond_any_physical_value_is_not_determined():
     from testbed.estimation import smack
 
     assert smack._state_kind("psi") == "angle" and smack._state_kind("theta_dot") == "angular_rate"
-    assert smack._state_kind("north_ddot") == "acceleration" and smack._state_kind("wind_e") == "velocity"
+    assert smack._state_kind("north_ddot") == "acceleration" and smack._state_kind("wind_e") == "wind"
+    assert smack._state_kind("wind_from_bias") == "angle" and smack._state_kind("wind_speed_scale_factor") == "scale_factor"
+    assert smack._state_kind("rot_z") == "angle" and smack._state_kind("q_dot") == "angular_acceleration"
     assert smack._state_kind("alpha_bias") == "angle" and smack._state_kind("tas_scale_factor") == "scale_factor"
     assert smack._state_kind("range_bias") == "length" and smack._state_kind("qw") is None
+    # review: a 165 m/s wind sigma (wind_n 833 m/s off, "converged") is no wind knowledge either
+    assert smack.implausible_sigmas(np.diag([1.0, 1.0 / 165.0 ** 2]), ["psi", "wind_e"])[0][0] == "wind_e"
     names = ["psi", "wind_n", "north_dot"]
     A = np.diag([1e4, 1e-30, 1.0])          # wind_n: sigma 1e15 m/s; the others fine
     assert [nm for nm, _ in smack.implausible_sigmas(A, names)] == ["wind_n"]

@@ -187,7 +187,8 @@ def euler_singularity(problem):
                     if measured is not None else "")
             return (f"not converged: the solution diverged -- pitch reaches {np.degrees(X[k, i]):.4g} deg at "
                     f"t = {problem.t[k]:.2f} s{seen}; not the Euler model's singularity at +-90 deg, but an "
-                    "estimate that lost the attitude (too little data on it, or a bad initial guess: see --check)")
+                    "estimate that lost the attitude (too little data on it, or a bad initial guess: see --check; "
+                    "a one-pass method may lose it where the iterated one does not: --method smack)")
         if th[k] > EULER_PITCH_LIMIT:
             return (f"not converged: the Euler-angle attitude model is singular here -- pitch reaches "
                     f"{np.degrees(X[k, i]):.1f} deg at t = {problem.t[k]:.2f} s (limit +-"
@@ -573,9 +574,10 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
         ds.attrs["weakly_determined"] = "; ".join(unresolved)      # found here for the EKF-RTS methods
     if unresolved:
         # e.g. one radar plot and no air data: the track's offset and velocity trade freely
-        undetermined = (f"not determined: the data do not determine {len(unresolved)} direction(s) of the "
-                        f"initial state ({'; '.join(unresolved)}); along them the estimate is the initial "
-                        "guess and its sigmas are unbounded. Fit a channel that sees them, or give a-priori "
+        undetermined = (f"not determined: the data do not determine these direction(s) or state(s) of the "
+                        f"initial state: {'; '.join(unresolved)}; along them the estimate means nothing (it is "
+                        "the initial guess, its sigmas unbounded or beyond any physical value). Fit a channel that "
+                        "sees them, or give a-priori "
                         "information (P0) in an estimation file")
     lin = None
     if getattr(sol, "X", None) is None:

@@ -50,6 +50,8 @@ def _determined(problem, name):
     winds_state = problem.model.has("wind_n")
     if name.startswith("wind") and not winds_state:
         return problem.wind_input is not None and name in ("wind_n", "wind_e", "wind_d", "wind_speed", "wind_from")
+    if name in ("tas", "alpha", "beta") and not winds_state and problem.wind_input is None:
+        return False          # air data need the wind, which this record leaves out (no channel sees it)
     from .state_models import euler_chains
     full = [s for ch in euler_chains(winds_state) for s in ch]
     return channel_states(name, full) <= set(problem.names)

@@ -1122,7 +1122,9 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     air = {"tas", "alpha", "beta"} & set(cfg.fit)
     wind_names = {"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"}
     winds_unseen = winds_est and not air and not (wind_names & set(fit))
-    if winds_unseen and wind_names & set(cfg.estimated):
+    # asked for: the winds, or air data (the velocity relative to the air needs the wind;
+    # review: an example-4-like file without winds output tas 22.6 m/s off, "converged")
+    if winds_unseen and (wind_names | {"tas", "alpha", "beta"}) & set(cfg.estimated):
         raise EstimationConfigError(cfg.source, "channels.known_inputs",
                                     "winds are estimated but no air-data channel (tas, alpha, beta) or wind "
                                     "channel is fitted: winds would be unobservable; list the measured winds "
@@ -1142,13 +1144,15 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     # (a user's 0.25 s came back 1.3-2.7 s with 1-sigma 0.12-0.46 s, "converged"). Refused
     # unless the estimation file gives the delay an a-priori sigma (a known delay, fixed).
     horizontal_wind_seen = not winds_est or bool({"wind_n", "wind_e", "wind_speed", "wind_from"} & set(fit))
+    def _tenth(c):
+        """A tenth of channel ``c``'s median sample interval (NaN without two samples). [s]"""
+        ts = t[np.isfinite(np.asarray(meas[c].values, float))] if c in meas else t[:0]
+        return 0.1 * float(np.median(np.diff(ts))) if ts.size > 1 else float("nan")
+
     def _fixed(c):
         """Whether the prior pins the delay of ``c`` to a tenth of its sample interval."""
         sg = cfg.prior_sigma.get(f"{c}_delay")
-        if sg is None or c not in meas:
-            return False
-        ts = t[np.isfinite(np.asarray(meas[c].values, float))]
-        return ts.size > 1 and sg <= 0.1 * float(np.median(np.diff(ts)))
+        return sg is not None and sg <= _tenth(c)
 
     loose = [c for c in cfg.delay if c in ("tas", "beta") and not _fixed(c)]
     if loose and not horizontal_wind_seen:
@@ -1159,7 +1163,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                     "1.3-2.7 s, 10 sigmas off, 'converged'). Give the measured winds as known_inputs "
                                     "or fit a wind channel (wind_n/wind_e or wind_speed/wind_from), or fix the delay "
                                     "with an a-priori sigma of at most a tenth of its sample interval ([prior] sigma = "
-                                    f"{{ {loose[0]}_delay = 0.01 }})")
+                                    f"{{ {loose[0]}_delay = {_tenth(loose[0]):.2g} }})")
     # Which states does the fit see? (full model names, then closure along the chains)
     full = [s for ch in euler_chains(winds_est) for s in ch]
     needed = set()
@@ -1238,7 +1242,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                               "taken as missing: " + ", ".join(f"{n} of {c}" for c, n in outside.items()))
     if winds_unseen:
         geometry_notes.append("no air-data or wind channel is fitted, so nothing sees the winds: they are not "
-                              "estimated (the track and its velocities are over the ground)")
+                              "estimated, nor the air data (the track and its velocities are over the ground)")
     geometry = Geometry(r_air=np.array(cfg.air_data_position, float),
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,

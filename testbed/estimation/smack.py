@@ -393,7 +393,10 @@ def weak_directions(A, names, rel=1e-12, top=3):
 #: Jacobi-scaled information (an FDR record without position: wind_n 1.3e15 m/s at "rank
 #: 19/19, condition 278", a state whose information is tiny in absolute terms). [SI]
 SIGMA_BOUNDS = {"angle": np.pi, "angular_rate": 10.0, "angular_acceleration": 100.0, "length": 1e7,
-                "velocity": 1e3, "acceleration": 1e3, "scale_factor": 10.0, "delay": 1e3}
+                "velocity": 1e3, "acceleration": 1e3, "scale_factor": 10.0, "delay": 1e3,
+                # a wind known to no better than 50 m/s is not known (review: an FDR record on the
+                # round Earth gave wind_n -833 m/s with a 165 m/s sigma, "converged")
+                "wind": 50.0}
 _ANGLES = ("phi", "theta", "psi")
 _POSITIONS = ("north", "east", "h")
 
@@ -402,6 +405,10 @@ def _state_kind(name: str) -> str | None:
     """The kind of :data:`SIGMA_BOUNDS` of an Euler-model state or parameter, or None."""
     from .measurement import CHANNELS
 
+    for suffix, kind in (("_scale_factor", "scale_factor"), ("_delay", "delay"), ("_bias", None)):
+        if name.endswith(suffix):          # first: wind_from_bias is an angle's bias, not a wind
+            ch = name[: -len(suffix)]
+            return kind if kind else (CHANNELS.get(ch) if CHANNELS.get(ch) in SIGMA_BOUNDS else None)
     base, _, order = name.partition("_")
     if name in _ANGLES or name in _POSITIONS:
         return "angle" if name in _ANGLES else "length"
@@ -409,12 +416,15 @@ def _state_kind(name: str) -> str | None:
         rate = {"dot": "angular_rate", "ddot": "angular_acceleration"} if base in _ANGLES else \
             {"dot": "velocity", "ddot": "acceleration"}
         return rate[order]
-    if name.startswith("wind_"):
-        return "velocity"
-    for suffix, kind in (("_scale_factor", "scale_factor"), ("_delay", "delay"), ("_bias", None)):
-        if name.endswith(suffix):
-            ch = name[: -len(suffix)]
-            return kind if kind else (CHANNELS.get(ch) if CHANNELS.get(ch) in SIGMA_BOUNDS else None)
+    if name in ("wind_n", "wind_e", "wind_d"):
+        return "wind"
+    # the quaternion model's attitude error and body-rate states
+    if name in ("rot_x", "rot_y", "rot_z"):
+        return "angle"
+    if name in ("p", "q", "r"):
+        return "angular_rate"
+    if name in ("p_dot", "q_dot", "r_dot"):
+        return "angular_acceleration"
     return None
 
 

@@ -95,7 +95,8 @@ def run(args) -> int:
             outcome = run_sweep(study, out, scheduler=args.scheduler, n_workers=args.workers, seeds=args.seeds,
                                 seeds_per_task=args.seeds_per_task, cache_dir=args.cache_dir,
                                 progress=False if args.no_progress else None)
-            check_stop()       # an interrupt swallowed after the last chunk: still an interrupted run
+            if not outcome.complete:
+                check_stop()   # swallowed after the last chunk of an incomplete run: interrupted
     except KeyboardInterrupt as exc:
         how, rc = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
         if result_stamp() != before:

@@ -627,6 +627,7 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
             except Exception as exc:
                 outcome.failures.append(f"point {spec.point_key} seeds {spec.seeds[0]}-{spec.seeds[-1]} "
                                         f"({', '.join(spec.methods)}): {type(exc).__name__}: {exc}")
+                store.check_stop()
                 continue
             if res.get("code") != code:
                 # an external cluster's worker with other testbed code: its numbers would mix
@@ -635,6 +636,7 @@ def _compute(study, points, tasks, client, outcome, out_dir, progress, on_chunk,
                                         f"(pid {res.get('pid')}) runs other testbed code than this client (code "
                                         f"{res.get('code')} against {code}): its results are not kept; install the "
                                         "same testbed on the workers")
+                store.check_stop()
                 continue
             point = by_key[spec.point_key]
             for method, rec in res["methods"].items():
