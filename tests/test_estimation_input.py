@@ -740,3 +740,27 @@ def test_a_sigma_beyond_any_physical_value_is_not_determined():
     assert [nm for nm, _ in smack.implausible_sigmas(A, names)] == ["wind_n"]
     assert any("wind_n (1-sigma 1e+15" in d for d in smack.undetermined_descriptions(A, names))
     assert smack.implausible_sigmas(np.diag([1e4, 1e-2, 1.0]), names) == []
+
+
+def test_a_sparse_track_without_accelerometers_gets_the_forcing_note(flat_truth):
+    """Where a sparse radar (every 4.7 s) alone fixes the horizontal track, the default
+    position weights decide the velocities (a C172: errors 3x their sigmas, "converged"):
+    said in a note; not with accelerometers, a 1 Hz track or weights the analyst chose."""
+    from testbed.estimation import EstimationConfig, build_problem
+
+    ds = flat_truth[["phi", "theta", "psi", "range", "bearing", "h", "ax", "ay", "az", "wind_n", "wind_e", "wind_d"]].copy()
+    for c in ("phi", "theta", "psi", "range", "bearing", "h", "ax", "ay", "az"):
+        ds[c].attrs["sigma"] = 0.01
+    radar = np.zeros(ds.sizes["time"], bool)
+    radar[::94] = True                                   # every 4.7 s of the 20 Hz record
+    for c in ("range", "bearing"):
+        ds[c] = ds[c].where(radar).assign_attrs(ds[c].attrs)
+    winds = ("wind_n", "wind_e", "wind_d")
+    cfg = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h", "az"), known_inputs=winds)
+    assert any("sampled every 4.7 s" in n for n in build_problem(ds, cfg, "rec").notes)
+    for quiet in (cfg.with_(fit=cfg.fit + ("ax", "ay")), cfg.with_(forcing={**cfg.forcing, "north": 0.3, "east": 0.3})):
+        assert not any("forcing weights" in n for n in build_problem(ds, quiet, "rec").notes)
+    dense = ds.copy()
+    for c in ("range", "bearing"):
+        dense[c] = flat_truth[c].assign_attrs(ds[c].attrs)
+    assert not any("forcing weights" in n for n in build_problem(dense, cfg, "rec").notes)

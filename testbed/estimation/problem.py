@@ -173,6 +173,37 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
     return out, note
 
 
+#: A horizontal track sampled more sparsely than this, with no horizontal accelerometer, is
+#: where the default forcing weights (tuned on a 737 flight with 1 Hz radar and
+#: accelerometers) decide the velocities. [s]
+SPARSE_TRACK_S = 2.0
+
+
+def _sparse_track_note(t, z, fit, cfg) -> str | None:
+    """A note where the horizontal velocity comes mostly from the forcing weights: the track
+    (radar or position) sampled every ``SPARSE_TRACK_S`` or more, no ax/ay, and the position
+    weights the defaults. Measured (user tests): a C172 seen by ATC radar every 4.7 s had its
+    velocities 2.8-3.2 times their sigmas off (RMS), the likelihood preferring a 10x looser
+    weight; a 737 FDR with radar every 4-12 s, ve 5.3 sigmas off in its first 10 s."""
+    from .config import DEFAULT_FORCING
+
+    track = [c for c in ("range", "bearing", "north", "east") if c in fit]
+    if not track or {"ax", "ay"} & set(fit) or {"vn", "ve"} & set(fit):
+        return None
+    if any(cfg.forcing.get(a) != DEFAULT_FORCING.get(a) for a in ("north", "east")):
+        return None                                        # the analyst chose the weights
+    steps = [float(np.median(np.diff(t[np.isfinite(z[:, fit.index(c)])])))
+             for c in track if np.count_nonzero(np.isfinite(z[:, fit.index(c)])) > 1]
+    step = min(steps) if steps else float("inf")
+    if not step >= SPARSE_TRACK_S:
+        return None
+    return (f"the horizontal track is sampled every {step:.3g} s with no horizontal accelerometer, so the "
+            "velocities come mostly from the forcing weights, here the defaults (tuned on a 737 with 1 Hz radar "
+            "and accelerometers): for another aircraft or flight they may be too stiff and the velocity sigmas "
+            "then understated (a C172 radar track: errors 3x its sigmas). Tune the position weights on a flight "
+            "like this one (testbed.estimation.tuning.tune_forcing) or loosen [forcing] north/east")
+
+
 #: The sensor groups of the measurement model's geometry: one position per group.
 SENSOR_GROUPS = {"air_data_position": ("air data", ("tas", "alpha", "beta")),
                  "accelerometer_position": ("accelerometers", ("ax", "ay", "az"))}
@@ -1236,6 +1267,9 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         if model.has(s):
             x0_prior[model.index(s)] = mu
     cfg, geometry_notes = resolve_geometry(meas, cfg, fit, source)
+    sparse = _sparse_track_note(t, z, fit, cfg)
+    if sparse:
+        geometry_notes.append(sparse)
     outside = {c: raw[c]["samples_outside_valid_range"] for c in fit if raw.get(c, {}).get("samples_outside_valid_range")}
     if outside:
         geometry_notes.append("samples outside their variable's valid range (valid_min, valid_max, valid_range) are "
