@@ -460,6 +460,12 @@ def test_fill_gaps_finds_dropouts_where_every_channel_is_silent():
     assert fill_gaps(record(ax=np.arange(0.0, 10.0, 0.01), tas=np.arange(0.0, 180.0, 1.0)))[1] is None
     base = np.arange(0.0, 60.0, 0.1)
     assert fill_gaps(record(phi=base, theta=base + 0.001, psi=base + 0.002))[1] is None
+    # a recorder's dropout (every channel sampled at 1 Hz or faster silent for 25 s) while a
+    # radar goes on every 4.7 s: a dropout (a user's FDR estimate had only the 2 radar instants)
+    fdr = np.delete(np.arange(0.0, 180.0, 0.5), np.arange(170, 220))
+    out, note = fill_gaps(record(az=fdr, h=fdr[::2], range=np.arange(0.3, 180.0, 4.7)))
+    inside = out.time.values[(out.time.values > 85.0) & (out.time.values < 110.0)]
+    assert note is not None and inside.size >= 45, inside
 
 
 def test_the_valid_range_of_a_packed_variable_is_in_packed_units(tmp_path):

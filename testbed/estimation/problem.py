@@ -103,6 +103,11 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
 GAP_FILL_FACTOR = 3.0
 
 
+#: :func:`fill_gaps`: channels sampled at least this often are a recorder's; where all of them
+#: are silent it is a dropout even if sparser ones (a radar every 4-12 s) go on. [s]
+RECORDER_STEP_S = 2.0
+
+
 def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_FILL_FACTOR, channels=None):
     """The record with rows of no measurement inserted in its dropouts, and a note (or None).
 
@@ -110,7 +115,9 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
     investigator needs it. An interval between two rows is a dropout where every channel
     (``channels``, default every variable on ``time``) is in one of its own: its previous and next samples more
     than ``factor`` of its own median steps apart (channels on clocks of their own, a dense
-    channel that stops while others go on, a radar every 10 s: none of these is a dropout).
+    channel that stops while others go on, a radar every 10 s: none of these is a dropout);
+    or where every channel sampled at least every :data:`RECORDER_STEP_S` is (a recorder's
+    dropout while a radar goes on).
     A dropout gets rows at the record's grid step where :func:`_regular_grid` finds one (its
     missing grid points: the whole-sample re-indexing of delays keeps working), else at the
     finest channel's step; at a whole multiple of it if that would more than double the
@@ -128,6 +135,8 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
     raw = raw.astype(float)
     dt = np.diff(raw)
     gap = np.ones(dt.size, bool)
+    recorder_gap = np.ones(dt.size, bool)       # the channels sampled every RECORDER_STEP_S or faster
+    recorder = False
     steps = []
     for name, var in meas.data_vars.items():
         if "time" not in var.dims or not np.issubdtype(var.dtype, np.number) or (
@@ -145,9 +154,17 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
         i_next = np.searchsorted(ts, raw[1:], side="left")
         prev = np.where(i_prev >= 0, ts[np.clip(i_prev, 0, ts.size - 1)], -np.inf)
         nxt = np.where(i_next < ts.size, ts[np.clip(i_next, 0, ts.size - 1)], np.inf)
-        gap &= (nxt - prev) > factor * own
+        silent = (nxt - prev) > factor * own
+        gap &= silent
+        if own < RECORDER_STEP_S:
+            recorder_gap &= silent
+            recorder = True
     if not steps:
         return meas, None
+    if recorder:
+        # a recorder's channels all silent is a dropout also while a radar goes on (a user's FDR
+        # dropout of 25 s kept only its 2 radar instants): the radar's plots do not veto it
+        gap |= recorder_gap
     grid_step, _ = _regular_grid(raw)
     base = grid_step if grid_step is not None else min(steps)
     long = np.nonzero(gap & (dt > factor * base))[0]
