@@ -468,6 +468,21 @@ def test_smoothing_matches_scipy_savgol():
     np.testing.assert_allclose(d1, savgol_filter(y, 201, 3, deriv=1, delta=0.05, mode="interp"), atol=1e-9)
 
 
+def _located_record(truth, r_air, r_acc):
+    """``(meas, channels)``: example-1-like channels sensed with the air data at ``r_air`` and
+    the accelerometers at ``r_acc`` (body axes, m; recorded as ``sensor_location``), sigmas set."""
+    from testbed.sensors import ChannelSpec, SensorSuite
+    from testbed.sensors.suite import RadarSite
+
+    chans = ("phi", "theta", "psi", "ax", "ay", "az", "tas", "alpha", "beta", "range", "bearing", "h")
+    loc = {c: r_air for c in ("tas", "alpha", "beta")} | {c: r_acc for c in ("ax", "ay", "az")}
+    suite = SensorSuite(channels=tuple(ChannelSpec(c, location=loc.get(c)) for c in chans), site=RadarSite())
+    meas = sense(truth, suite)
+    for c in chans:
+        meas[c].attrs["sigma"] = 1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05
+    return meas, chans
+
+
 @pytest.mark.parametrize("attitude", ["euler", "quaternion"])
 def test_air_data_and_specific_force_are_reported_at_the_cg(truth, attitude):
     """Vanes and pitot on a boom 20 m ahead, accelerometers 8 m aft and off the centre line:
@@ -479,16 +494,8 @@ def test_air_data_and_specific_force_are_reported_at_the_cg(truth, attitude):
     c.g. truth, measured: alpha 0.14-0.35 mrad, beta 0.35 mrad, ay, az 0.007 m/s^2 (the
     forcing's smoothing of the 1 Hz record), so 0.4 and 0.1 of the lever terms separate c.g.
     from sensor (reporting the sensor's value makes the error the whole term)."""
-    from testbed.sensors import ChannelSpec, SensorSuite
-    from testbed.sensors.suite import RadarSite
-
     r_air, r_acc = (20.0, 0.0, 0.5), (-8.0, 1.5, 1.0)
-    chans = ("phi", "theta", "psi", "ax", "ay", "az", "tas", "alpha", "beta", "range", "bearing", "h")
-    loc = {c: r_air for c in ("tas", "alpha", "beta")} | {c: r_acc for c in ("ax", "ay", "az")}
-    suite = SensorSuite(channels=tuple(ChannelSpec(c, location=loc.get(c)) for c in chans), site=RadarSite())
-    meas = sense(truth, suite)
-    for c in chans:
-        meas[c].attrs["sigma"] = 1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05
+    meas, chans = _located_record(truth, r_air, r_acc)
     for w in ("wind_n", "wind_e", "wind_d"):
         meas[w] = truth[w].interp(time=meas.time)
         meas[w].attrs = {k: v for k, v in truth[w].attrs.items() if k != "sigma"}
@@ -555,16 +562,9 @@ def test_sensor_positions_come_from_the_file_unless_stated(truth):
     same J'); a stated position that differs gets a note naming both; channels the file
     places apart, where the model has one position per group, are refused."""
     from testbed.estimation.problem import build_problem
-    from testbed.sensors import ChannelSpec, SensorSuite
-    from testbed.sensors.suite import RadarSite
 
     r_air, r_acc = (8.0, 0.0, 0.0), (2.0, 0.0, 0.5)
-    chans = ("phi", "theta", "psi", "ax", "ay", "az", "tas", "alpha", "beta", "range", "bearing", "h")
-    loc = {c: r_air for c in ("tas", "alpha", "beta")} | {c: r_acc for c in ("ax", "ay", "az")}
-    suite = SensorSuite(channels=tuple(ChannelSpec(c, location=loc.get(c)) for c in chans), site=RadarSite())
-    meas = sense(truth, suite)
-    for c in chans:
-        meas[c].attrs["sigma"] = 1e-3 if CHANNELS[c] in ("angle", "angular_rate") else 0.05
+    meas, chans = _located_record(truth, r_air, r_acc)
     pb = build_problem(meas, EstimationConfig(fit=chans), "rec")
     np.testing.assert_array_equal(pb.geometry.r_air, r_air)
     np.testing.assert_array_equal(pb.geometry.r_acc, r_acc)

@@ -209,8 +209,8 @@ def _sparse_track_note(t, z, fit, cfg) -> str | None:
         return None
     if any(cfg.forcing.get(a) != DEFAULT_FORCING.get(a) for a in ("north", "east")):
         return None                                        # the analyst chose the weights
-    steps = [float(np.median(np.diff(t[np.isfinite(z[:, fit.index(c)])])))
-             for c in track if np.count_nonzero(np.isfinite(z[:, fit.index(c)])) > 1]
+    sampled = [t[np.isfinite(z[:, fit.index(c)])] for c in track]
+    steps = [float(np.median(np.diff(ts))) for ts in sampled if ts.size > 1]
     step = min(steps) if steps else float("inf")
     if not step >= SPARSE_TRACK_S:
         return None
@@ -290,8 +290,8 @@ def resolve_geometry(meas, cfg, fit, source):
         notes.append(f"[geometry] {' and '.join(unused)} of the estimation file ({cfg.source}) place(s) sensors "
                      "the fit does not use (no channel of theirs is fitted)")
     grouped = {c for _, chans in SENSOR_GROUPS.values() for c in chans}
-    elsewhere = [c for c in fit if c not in grouped and c in meas and _file_location(meas, c, source) is not None
-                 and np.any(_file_location(meas, c, source))]
+    placed = {c: _file_location(meas, c, source) for c in fit if c not in grouped and c in meas}
+    elsewhere = [c for c, v in placed.items() if v is not None and np.any(v)]
     if elsewhere:
         notes.append(f"the measurement file places {', '.join(elsewhere)} off the c.g. (sensor_location); the "
                      "estimator models only the air-data and accelerometer positions, so these are taken at the "
@@ -405,22 +405,15 @@ def _regular_grid(t) -> tuple:
     if N < 3:
         return None, plain
     d = np.diff(t)
-    median = float(np.median(d))
-    if not median > 0:
-        return None, plain
     # Only the median interval's grid. Channels at rates of their own (20 Hz with 8 Hz) do
     # share a finer grid (40 Hz) -- but on it a delayed channel re-indexed by one fine step
     # lands where it has no samples (review: alpha kept 480 of 2401 samples, "converged"), and
     # a single late timestamp made a 30 Hz grid of a 10 Hz record (alpha: 0 of 1201 samples).
     # Re-indexing each channel by steps of its own clock is not built, so such a record stays
     # off-grid (its delays are extrapolated, smack.check_unindexed_delays).
-    fitted = _fit_grid(t, d, median)
-    return fitted if fitted is not None else (None, plain)
-
-
-def _fit_grid(t, d, step):
-    """``(step, grid)`` of the times ``t`` (intervals ``d``) on a grid of about ``step``, or None."""
-    N = len(t)
+    step = float(np.median(d))
+    if not step > 0:
+        return None, plain
     # the mean of the single steps: a median is biased by missing samples (their 2 or 3 step
     # intervals) and by a clock quantized coarser than the jitter (float32 times)
     one = d[(d > 0.5 * step) & (d < 1.5 * step)]
@@ -431,7 +424,7 @@ def _fit_grid(t, d, step):
     while True:
         g = np.round((t[:k] - t[0]) / step)
         if np.any(np.diff(g) < 1):
-            return None
+            return None, plain
         gm, tm = g.mean(), t[:k].mean()
         step = float(np.sum((g - gm) * (t[:k] - tm)) / np.sum((g - gm) ** 2))
         a = tm - gm * step
@@ -440,7 +433,7 @@ def _fit_grid(t, d, step):
         k = min(N, 2 * k)
     grid = np.round((t - a) / step).astype(np.int64)
     if np.any(np.diff(grid) < 1) or np.max(np.abs(t - a - grid * step)) > GRID_JITTER * step:
-        return None
+        return None, plain
     return step, grid - grid[0]
 
 

@@ -117,6 +117,20 @@ def _intervals(problem):
     return disc, inv
 
 
+def _transitions(disc, inv, k0, k1):
+    """``Phi_k`` of the intervals ``k0 ... k1-1``, stacked (k1-k0, n, n)."""
+    uniq = np.unique(inv[k0:k1])
+    return np.stack([disc[i][0] for i in uniq])[np.searchsorted(uniq, inv[k0:k1])]
+
+
+def _closed_loop(Phi_all, K, nd):
+    """``A_k = (I - E K_k) Phi_k`` (m, n, n): the forward pass's map of ``dx_k`` under the
+    backward filter's feedback, and the smoothed covariance's propagator."""
+    A = Phi_all.copy()
+    A[:, :nd, :] -= K[:len(Phi_all)] @ Phi_all
+    return A
+
+
 def _chunks_backward(N, chunk=None):
     chunk = chunk or CHUNK
     k1 = N
@@ -183,14 +197,12 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
     Yb[:, :n, :n] = Y[:m]
     Yb[:, :n, n] = -yv[:m]
     Yb[:, n, :n] = -yv[:m]
-    uniq = np.unique(inv[k0:k0 + m])
-    Phi_all = np.stack([disc[i][0] for i in uniq])
     Pb = np.zeros((m, n + 1, n + 1))
-    Pb[:, :n, :n] = Phi_all[np.searchsorted(uniq, inv[k0:k0 + m])]
+    Pb[:, :n, :n] = _transitions(disc, inv, k0, k0 + m)
     Pb[:, n, n] = 1.0
     if forcing:
         Pb[:, :nd, n] = -d[k0:k0 + m]      # x_{k+1} = Phi x_k - E d_k + E (d_k + dd_k)
-        Qd_invs = {i: disc[i][2] for i in uniq}
+        Qd_invs = {i: disc[i][2] for i in np.unique(inv[k0:k0 + m])}
         G_all = np.empty((m, nd, n + 1)) if K is not None else None
     Pbt = np.ascontiguousarray(np.swapaxes(Pb, 1, 2))
     spd = _spd_solve
@@ -315,12 +327,10 @@ def _forward_steps(problem, disc, inv, dx, d, K, kappa, k0, k1, dX, dd, forcing=
     m = k1 - k0
     if m <= 0:
         return dx
-    uniq = np.unique(inv[k0:k1])
-    Phi_all = np.stack([disc[i][0] for i in uniq])[np.searchsorted(uniq, inv[k0:k1])]
+    Phi_all = _transitions(disc, inv, k0, k1)
     if forcing:
         Kb = K[:m]
-        A = Phi_all.copy()
-        A[:, :nd, :] -= Kb @ Phi_all                                  # (I - E K) Phi
+        A = _closed_loop(Phi_all, Kb, nd)
         c = np.zeros((m, n))
         c[:, :nd] = (Kb[:, :, :nd] @ d[k0:k1, :, None])[:, :, 0] - d[k0:k1] - kappa[:m]
     else:
@@ -919,10 +929,7 @@ def _forward_covariance(problem, disc, inv, Y, Mk, S, K):
     if N == 1:
         return P
     m = N - 1
-    uniq = np.unique(inv[:m])
-    Phi_all = np.stack([disc[i][0] for i in uniq])[np.searchsorted(uniq, inv[:m])]
-    A = Phi_all.copy()
-    A[:, :nd, :] -= K[:m] @ Phi_all
+    A = _closed_loop(_transitions(disc, inv, 0, m), K, nd)
     At = np.ascontiguousarray(np.swapaxes(A, 1, 2))
     S_inv = np.linalg.inv(S[:m])
     W = np.empty((n, n))
