@@ -194,6 +194,10 @@ def test_truth_mismatches_name_sensors_file_key_and_truth(tmp_path):
     too_fast = load_suite(write(tmp_path, '[defaults]\nrate = 25\n[channels.p]\n', name="fast.toml"))
     with pytest.raises(SensorConfigError, match=r"fast\.toml: defaults\.rate: 25 Hz is above the truth rate 10 Hz of truth\.nc"):
         sense(truth, too_fast, truth_source="truth.nc")
+    late = load_suite(write(tmp_path, '[channels.p]\ndelay = 60\n', name="late.toml"))
+    with pytest.raises(SensorConfigError, match=r"late\.toml: channels\.p\.delay: 60 s is not shorter than the "
+                                                r"60-s record of truth\.nc"):
+        sense(truth, late, truth_source="truth.nc")
     lacking = load_suite(write(tmp_path, '[channels.p]\n[channels.q]\n', name="lack.toml"))
     with pytest.raises(SensorConfigError, match=r"lack\.toml: channels\.q: the truth truth\.nc has no variable 'q'"):
         sense(truth.drop_vars("q"), lacking, truth_source="truth.nc")

@@ -533,6 +533,11 @@ def test_a_rate_above_the_truth_rate_is_refused_before_the_sweep(tmp_path):
         _check_rates(s, points(s), truths)
     ok = study(text.replace("100.0", "20.0"))
     _check_rates(ok, points(ok), truths)
+    # a delay of the whole record (1e6 s was accepted: every sample read the first instant)
+    late = study("seeds = 1\n[[axis]]\nname = 'lag'\nchannels = ['range']\nfield = 'delay'\nvalues = [0.5, 1e6]")
+    with pytest.raises(ConfigError, match=r"axis\[0\]\.values: range delayed by 1e\+06 s .* not shorter than the "
+                                          r"9\.95-s record"):
+        _check_rates(late, points(late), truths)
 
 
 def test_a_sweep_estimates_as_the_maneuver_asks(monkeypatch):

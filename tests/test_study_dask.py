@@ -164,7 +164,7 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
             assert time.monotonic() < deadline, "no chunks in 120 s"
             assert proc.poll() is None, (tmp_path / "sweep.log").read_text()
             time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: a terminal signals the whole process group
         try:
             rc = proc.wait(timeout=300)  # stopping a local cluster after Ctrl-C took up to 130 s on a loaded machine
         except subprocess.TimeoutExpired:
@@ -176,6 +176,10 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
         log.close()
     text = (tmp_path / "sweep.log").read_text()
     assert rc == 130, text
+    # the workers ignore the terminal's SIGINT and dask's close-down records are off: the one
+    # message is the sweep's (each worker printed CancelledError tracebacks before)
+    assert "Traceback" not in text and "distributed." not in text, text
+    assert "interrupted; finished chunks are kept" in text, text
     chunks = {p.name: p.stat().st_mtime_ns for p in (sweep / "chunks").glob("*.nc")}
     assert 2 <= len(chunks) < 8, text
     partial = xr.open_dataset(sweep / "result.nc").load()

@@ -264,7 +264,8 @@ def sense(truth: xr.Dataset, suite: SensorSuite, *, seed: int = 0, runs: int | N
     Raises
     ------
     SensorConfigError
-        A channel the truth lacks, a rate above the truth rate; names the sensors file,
+        A channel the truth lacks, a rate above the truth rate, a delay not shorter than the
+        record; names the sensors file,
         the key and the truth.
     ValueError
         Bad ``seed`` or ``runs``.
@@ -276,11 +277,17 @@ def sense(truth: xr.Dataset, suite: SensorSuite, *, seed: int = 0, runs: int | N
     source = truth_source or str(truth.encoding.get("source", "<truth dataset>"))
     tr = _Truth(truth, source, suite)
     truth_hz = truth_rate(tr.time, source)
+    duration = float(tr.time[-1] - tr.time[0])
     for ch in suite.channels:
         if rate_above_truth(ch.rate, truth_hz):
             raise SensorConfigError(suite.source, ch.key("rate"),
                                     f"{ch.rate:g} Hz is above the truth rate {truth_hz:g} Hz of {source}; "
                                     "a sensor cannot sample faster than the truth it reads")
+        if ch.delay >= duration:
+            # every sample would read the truth's first instant: a constant record, not a delay
+            raise SensorConfigError(suite.source, ch.key("delay"),
+                                    f"{ch.delay:g} s is not shorter than the {duration:g}-s record of {source}; "
+                                    "a delayed channel would show only the record's first instant")
     k = 1 if runs is None else int(runs)
     measured = [(ch, *_measure_channel(tr, ch, int(seed), k)) for ch in suite.channels]
     out_idx = np.unique(np.concatenate([idx for _, idx, _, _ in measured]))

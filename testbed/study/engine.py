@@ -125,27 +125,37 @@ def plan(study: Study, cache_dir: Path | None = None):
 
 def _check_rates(study: Study, points, truths) -> None:
     """ConfigError naming the axis (or the sensors) when a point samples a channel faster
-    than its maneuver's truth: the sensor models refuse it, and found only when the sweep
-    runs it was a permanent failed case (status -1) of a sweep that exits 0."""
+    than its maneuver's truth, or delays it by the whole record: the sensor models refuse
+    both, and found only when the sweep runs it was a permanent failed case (status -1) of
+    a sweep that exits 0."""
     import xarray as xr
 
     from testbed.sensors.sense import rate_above_truth, truth_rate
 
-    rates = {}
+    rates, durations = {}, {}
     for label, ref in truths.items():
         with xr.open_dataset(ref.path, decode_times=False) as tr:
-            rates[label] = truth_rate(tr["time"].values, ref.path)
+            time = tr["time"].values
+            rates[label] = truth_rate(time, ref.path)
+            durations[label] = float(time[-1] - time[0])
+
+    def key_of(field, name):
+        axis = next((a for a in study.axes if a.kind == "field" and a.field == field
+                     and (a.channels is None or name in a.channels)), None)
+        return f"{axis.key}.values" if axis is not None else "sensors"
+
     for p in points:
         for ch in p.suite.channels:
-            if not rate_above_truth(ch.rate, rates[p.maneuver]):
-                continue
-            axis = next((a for a in study.axes if a.kind == "field" and a.field == "rate"
-                         and (a.channels is None or ch.name in a.channels)), None)
-            key = f"{axis.key}.values" if axis is not None else "sensors"
-            raise ConfigError(study.source, key,
-                              f"{ch.name} at {ch.rate:g} Hz (point {p.settings}, example {p.example}) is above "
-                              f"the truth rate {rates[p.maneuver]:g} Hz of maneuver {p.maneuver!r}; expected rates "
-                              "a sensor can sample from that truth")
+            if rate_above_truth(ch.rate, rates[p.maneuver]):
+                raise ConfigError(study.source, key_of("rate", ch.name),
+                                  f"{ch.name} at {ch.rate:g} Hz (point {p.settings}, example {p.example}) is above "
+                                  f"the truth rate {rates[p.maneuver]:g} Hz of maneuver {p.maneuver!r}; expected "
+                                  "rates a sensor can sample from that truth")
+            if ch.delay >= durations[p.maneuver]:
+                raise ConfigError(study.source, key_of("delay", ch.name),
+                                  f"{ch.name} delayed by {ch.delay:g} s (point {p.settings}, example {p.example}) is "
+                                  f"not shorter than the {durations[p.maneuver]:g}-s record of maneuver "
+                                  f"{p.maneuver!r}; expected delays shorter than the record")
 
 
 def _contiguous_batches(seeds, size):
@@ -346,7 +356,22 @@ def open_client(scheduler=None, n_workers=None, connect_timeout_s: float | None 
         # machine (another sweep, a notebook) then draws a "port in use" warning
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
-    return Client(cluster), cluster
+    client = Client(cluster)
+    client.run(ignore_terminal_interrupt)
+    return client, cluster
+
+
+def ignore_terminal_interrupt() -> None:
+    """Run on an embedded cluster's workers: ignore SIGINT. A Ctrl-C in a terminal reaches
+    every process of the foreground group, and each worker then tore itself down with
+    4-100 lines of CancelledError tracebacks while the sweep command was closing the cluster
+    in order anyway (the command alone handles the interrupt). Not on the workers of a
+    ``--scheduler``: those are the user's own processes."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def check_sweep_directory(study: Study, out_dir: str | Path, option: str = "-o") -> None:
@@ -552,7 +577,7 @@ def _run_sweep_locked(study, out_dir, scheduler, client, n_workers, seeds_per_ta
     finally:
         # A (further) interrupt while the cluster closes and the result is written is held to
         # the end: it would leave a half-closed cluster and, after the last chunk, no result.
-        with store.interrupts_held():
+        with store.interrupts_held(), (_quiet_distributed() if interrupted else contextlib.nullcontext()):
             # bounded: after a Ctrl-C the event loop may be half-way through a call, and an
             # unbounded close can wait forever on workers that are being torn down
             for closable in (own_client, cluster):
@@ -567,6 +592,20 @@ def _run_sweep_locked(study, out_dir, scheduler, client, n_workers, seeds_per_ta
             if prepared and (finished or interrupted):
                 _finish(study, points, out_dir, outcome, missing_methods)
     return outcome
+
+
+@contextlib.contextmanager
+def _quiet_distributed():
+    """dask's own log records off while an interrupted sweep closes its cluster: closing the
+    nannies half-way through a call logs CancelledError tracebacks ("distributed.nanny -
+    ERROR") that say nothing about the sweep, whose message follows."""
+    logger = logging.getLogger("distributed")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def _prepare(study, out_dir):
