@@ -286,7 +286,8 @@ def test_euler_model_refuses_pitch_through_90():
     phi = np.zeros_like(t)
     psi = np.zeros_like(t)
     ds = xr.Dataset({k: ("time", v, {"units": "rad", "sigma": 0.002}) for k, v in
-                     (("phi", phi), ("theta", np.arcsin(np.sin(theta))), ("psi", psi))}, coords={"time": t})
+                     (("phi", phi), ("theta", np.arcsin(np.sin(theta))), ("psi", psi))},
+                    coords={"time": ("time", t, {"units": "s"})})
     cfg = EstimationConfig(fit=("phi", "theta", "psi"), known_inputs=("wind_n", "wind_e", "wind_d"))
     for w in ("wind_n", "wind_e", "wind_d"):
         ds[w] = ("time", np.zeros_like(t), {"units": "m s-1"})
@@ -409,7 +410,7 @@ def test_q_rule_recovers_the_intensity_of_a_simulated_random_walk():
     n = 600
     t = np.arange(n, dtype=float)
     q = {"wind_n": 0.02, "wind_e": 0.02, "wind_d": 4e-3}
-    ds = xr.Dataset(coords={"time": t})
+    ds = xr.Dataset(coords={"time": ("time", t, {"units": "s"})})
     for w, qi in q.items():
         x = np.cumsum(rng.normal(0.0, np.sqrt(qi), n))
         ds[w] = ("time", x + rng.normal(0.0, 0.3, n), {"units": "m s-1", "sigma": 0.3})
@@ -420,6 +421,43 @@ def test_q_rule_recovers_the_intensity_of_a_simulated_random_walk():
     assert f["wind_n"] == f["wind_e"]
     assert 1 / 1.6 < f["wind_n"] / 0.02 < 1.6, f
     assert 1 / 1.6 < f["wind_d"] / 4e-3 < 1.6, f
+
+
+def test_forcing_score_is_the_gradient_of_the_marginal_likelihood():
+    """The EM identity ``d(-log p)/d ln q_h = m_h/2 (1 - rho_h)`` against central differences
+    of :func:`smack.negative_log_likelihood` re-solved at ``q_h e^{+-0.02}``, on a record where
+    every chain is driven and the weights are off (random-walk winds measured with noise,
+    attitude and position from the analytic turn). The two agree to the differencing error
+    (~1e-3 relative at this step; measured 1e-4 to 4e-4), also where the data ask for a
+    looser weight (rho > 1) and where they ask for a stiffer one."""
+    from testbed.estimation.smack import negative_log_likelihood
+    from testbed.estimation.tuning import forcing_score
+
+    meas = sense(kinematic_truth(duration=60.0, rate=10.0, turn_deg=45.0), load_suite("example5"), seed=4)
+    cfg = example_config(5)
+    cfg = cfg.with_(forcing={**cfg.forcing, "psi": 10.0 * cfg.forcing["psi"], "h": 0.1 * cfg.forcing["h"]})
+
+    def solved(forcing):
+        pb = build_problem(meas, cfg.with_(forcing=forcing))
+        x0, d, _ = initial_guess(pb)
+        return pb, smack.solve(pb, x0, d, max_iterations=60, rel_tol=1e-13)
+
+    pb, sol = solved(dict(cfg.forcing))
+    assert sol.converged
+    score = forcing_score(pb, sol)
+    # example 5's measured winds carry a sigma: fitted, so the wind chains are driven too
+    assert set(score) == {"phi", "theta", "psi", "north", "east", "h", "wind_n", "wind_e", "wind_d"}
+    eps = 0.02
+    for head in ("phi", "psi", "north", "h", "wind_n"):
+        nll = []
+        for sign in (1.0, -1.0):
+            f = dict(cfg.forcing)
+            f[head] *= np.exp(sign * eps)
+            nll.append(negative_log_likelihood(*solved(f)))
+        fd = (nll[0] - nll[1]) / (2 * eps)
+        assert score[head]["grad_ln_q"] == pytest.approx(fd, rel=3e-3, abs=0.02), (head, score[head], fd)
+    # psi's weight 10x above the rule's: the data ask for a stiffer one; h's 10x below: looser
+    assert score["psi"]["rho"] < 1.0 < score["h"]["rho"], score
 
 
 def test_default_forcing_has_its_provenance():

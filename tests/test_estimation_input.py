@@ -203,6 +203,29 @@ def test_an_absolute_time_axis_keeps_its_epoch(tmp_path, flat_truth):
     assert tc.attrs["time_origin"] == "2024-05-01 00:00:00" and tc.attrs["long_name"] == "time since 2024-05-01 00:00:00"
 
 
+def test_a_decoded_time_in_memory_estimates_as_seconds(flat_truth):
+    """``xarray.open_dataset`` decodes a CF time into datetime64: estimate() on that dataset,
+    or on one whose time is in ms or ``seconds since`` an epoch, gives the estimate of the
+    same record in seconds (it raised a singular matrix, ran 1000x too long or refused the
+    epoch unit in memory); a time without units is refused (it was taken as seconds)."""
+    meas = sense(flat_truth, load_suite("example4"), seed=3)
+    ref = estimate(meas, example=4)
+    t = meas["time"].values
+    epoch = np.datetime64("2026-01-01T00:00:00", "ns")
+    as_dt = meas.assign_coords(time=("time", epoch + (t * 1e9).astype("timedelta64[ns]")))
+    as_ms = meas.assign_coords(time=("time", t * 1e3, {"units": "ms"}))
+    since = meas.assign_coords(time=("time", t + 100.0, {"units": "seconds since 2026-01-01 00:00:00"}))
+    for ds, offset in ((as_dt, 0.0), (as_ms, 0.0), (since, 100.0)):
+        res = estimate(ds, example=4)
+        assert res.success and res.iterations == ref.iterations
+        np.testing.assert_allclose(res.dataset["time"].values, ref.dataset["time"].values + offset, atol=1e-9)
+        np.testing.assert_allclose(res.dataset["tas"].values, ref.dataset["tas"].values, rtol=1e-9)
+    assert res.dataset["time"].attrs["time_origin"] == "2026-01-01 00:00:00"
+    unitless = meas.assign_coords(time=("time", t))
+    with pytest.raises(FlightDataError, match="variable 'time' has no 'units' attribute"):
+        estimate(unitless, example=4)
+
+
 def test_the_site_vertical_without_position_is_noted():
     """Round Earth (the sensor files carry origin_lat) but no position channel (example 2):
     the accelerometers' vertical is the site's, and the estimate says that its tilt along the

@@ -184,6 +184,40 @@ def test_time_in_minutes_and_cf_since_form(tmp_path):
     assert back["time"].dtype == np.float64 and back["time"].attrs["units"] == "s"
 
 
+def test_decoded_and_duration_times_are_seconds():
+    """What ``xarray.open_dataset`` makes of a CF time (datetime64 instants) and timedelta64
+    durations are read as seconds, an instant from the first one (kept as time_origin); NaT
+    and a time without units are refused by name. (In memory, estimate() once raised a
+    singular matrix on datetime64[ns] and ran datetime64[ms] 1000x too long.)"""
+    from testbed.io import time_seconds
+
+    t0 = np.datetime64("2026-03-01T10:00:00", "ns")
+    for unit in ("ns", "ms", "s"):
+        ds = _ds().assign_coords(time=("time", (t0 + np.arange(6) * np.timedelta64(500, "ms")).astype(f"datetime64[{unit}]")
+                                       if unit != "s" else t0.astype("datetime64[s]") + np.arange(6) * np.timedelta64(1, "s")))
+        out = convert_to_si(ds)
+        step = 1.0 if unit == "s" else 0.5
+        np.testing.assert_allclose(out["time"].values, step * np.arange(6))
+        assert out["time"].attrs["units"] == "s" and out["time"].attrs["time_origin"].startswith("2026-03-01T10:00")
+    dur = convert_to_si(_ds().assign_coords(time=("time", np.arange(6) * np.timedelta64(250, "ms"))))
+    np.testing.assert_allclose(dur["time"].values, 0.25 * np.arange(6))
+    assert "time_origin" not in dur["time"].attrs
+    nat = (t0 + np.arange(6) * np.timedelta64(1, "s")).copy()
+    nat[2] = np.datetime64("NaT")
+    with pytest.raises(FlightDataError, match="'time' has NaT"):
+        convert_to_si(_ds().assign_coords(time=("time", nat)))
+    with pytest.raises(FlightDataError, match="'time' has no 'units' attribute"):
+        time_seconds(xr.DataArray(np.arange(3.0), dims="time"))
+
+
+@pytest.mark.parametrize("values, dtype", [(np.full(6, 1.0 + 1000j), "complex128"), (np.ones(6, bool), "bool")])
+def test_complex_and_boolean_variables_are_refused(values, dtype):
+    """numpy drops an imaginary part with a warning and reads a boolean as 0/1: a complex h
+    (1000 m imaginary) and a boolean ax both "converged" before."""
+    with pytest.raises(FlightDataError, match=rf"variable 'h' has dtype {dtype}; expected real numbers"):
+        convert_to_si(_ds(h=("time", values, {"units": "m"})))
+
+
 def test_not_a_netcdf(tmp_path):
     path = tmp_path / "notes.nc"
     path.write_text("this is not a NetCDF file\n")

@@ -36,7 +36,7 @@ import xarray as xr
 
 from testbed import frames
 from testbed.errors import FlightDataError
-from testbed.io.flightdata import global_number, mask_outside_valid_range
+from testbed.io.flightdata import convert_to_si, global_number, mask_outside_valid_range
 from testbed.units import SI_UNITS, to_si
 
 from .config import EstimationConfig, EstimationConfigError
@@ -1074,14 +1074,6 @@ def _closure(names_needed: set, include_winds: bool) -> set:
     return keep
 
 
-def _time_si(meas: xr.Dataset, source: str) -> np.ndarray:
-    """The record's ``time`` in seconds (float)."""
-    t = np.asarray(meas["time"].values, dtype=float)
-    if np.issubdtype(meas["time"].dtype, np.number):
-        t = to_si(t, meas["time"].attrs.get("units", "s"), dimension="time", name="time", source=source)
-    return t
-
-
 def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None = None) -> Problem:
     """Build the :class:`Problem` of one measurement record (no ``run`` dim) and a config.
 
@@ -1095,9 +1087,11 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         without any air-data channel).
     """
     source = source or str(meas.attrs.get("title", "<dataset>"))
-    if "time" not in meas.coords and "time" not in meas:
-        raise FlightDataError(f"{source}: no 'time' coordinate")
-    t = _time_si(meas, source)
+    # the contract's checks and units at the front door, for a dataset built in memory too
+    # (a datetime64 time, a time in ms, a truth in knots: each went its own way before)
+    as_given = meas                                  # for messages in the file's own units
+    meas = convert_to_si(meas, source)
+    t = np.asarray(meas["time"].values, float)
     if t.ndim != 1 or len(t) < 4:
         raise FlightDataError(f"{source}: 'time' must be 1-D with at least 4 samples, got shape {t.shape}")
     if not np.all(np.isfinite(t)):
@@ -1158,7 +1152,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         # and the rows then carried a barrel roll (Euler) or a forcing blow-up (quaternion)
         meas, gap_note = fill_gaps(meas, source, channels=fit + tuple(w for w in cfg.known_inputs if w in meas))
         if gap_note:
-            t = _time_si(meas, source)
+            t = np.asarray(meas["time"].values, float)
     winds_est = not cfg.winds_known or bool(wind_fit)
     air = {"tas", "alpha", "beta"} & set(cfg.fit)
     wind_names = {"wind_n", "wind_e", "wind_d", "wind_speed", "wind_from"}
@@ -1241,9 +1235,10 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                                             f"{float(s):.6g} {SI_UNITS[CHANNELS[c]]}; expected a positive number")
             exact = (" (a known wind without noise is an exact input: remove its 'sigma' attribute, from every "
                      "wind channel)" if c in wind_fit else "")
-            unit = str(meas[c].attrs.get("units", ""))
+            given = as_given[c].attrs if c in as_given else meas[c].attrs
+            unit = str(given.get("units", ""))
             si = f" ({float(s):.6g} {SI_UNITS[CHANNELS[c]]})" if unit != SI_UNITS[CHANNELS[c]] else ""
-            raise FlightDataError(f"{source}: variable {c!r} has sigma {meas[c].attrs.get('sigma')!r} {unit}{si}; "
+            raise FlightDataError(f"{source}: variable {c!r} has sigma {given.get('sigma')!r} {unit}{si}; "
                                   f"expected a positive number{exact}")
         z[:, j] = vals
         sigma[j] = s

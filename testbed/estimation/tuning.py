@@ -7,7 +7,8 @@ data that are *not* scored: a tuning maneuver. :func:`tune_forcing` maximizes th
 Laplace-approximated marginal likelihood ``p(z | Q)`` (see
 :func:`testbed.estimation.smack.negative_log_likelihood`) over ``log q`` of each forcing
 group (attitude axes, position axes, winds), with SMACK solved to convergence at every
-trial value. The defaults in :data:`testbed.estimation.config.DEFAULT_FORCING` came from
+trial value and the likelihood's exact gradient from the EM identity
+(:func:`forcing_score`). The defaults in :data:`testbed.estimation.config.DEFAULT_FORCING` came from
 this rule on the tuning record described in docs/estimation.md.
 """
 from __future__ import annotations
@@ -20,7 +21,7 @@ from .init import initial_guess
 from .problem import build_problem
 from .smack import negative_log_likelihood, solve
 
-__all__ = ["tune_forcing"]
+__all__ = ["tune_forcing", "forcing_score", "ISOTROPIC_GROUPS"]
 
 
 #: Heads whose weights the rule ties together: the horizontal axes are isotropic (a tuning
@@ -30,8 +31,12 @@ ISOTROPIC_GROUPS = (("phi",), ("theta",), ("psi",), ("north", "east"), ("h",), (
                     ("wind_d",))
 
 
-def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max_evaluations=300):
+def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max_evaluations=100):
     """Forcing weights that maximize the marginal likelihood of a tuning record.
+
+    Quasi-Newton (L-BFGS-B) over ``log10 q`` of each group, with the exact gradient of the
+    Laplace ``-log p`` from the EM identity (:func:`forcing_score`); every evaluation solves
+    SMACK to convergence, warm-started from the previous evaluation's solution.
 
     Parameters
     ----------
@@ -39,20 +44,25 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
         Tuning measurement record(s) (each one record on ``time``), never a scored one; with
         several (e.g. noise seeds) the negative log-likelihoods add (independent records).
     config : EstimationConfig
-        Channels and parameters; its ``forcing`` is the starting point.
+        Channels and parameters (Euler attitude model); its ``forcing`` is the starting point.
     heads : list of str, optional
         Chain heads whose weight is tuned (default: every head in the model); the others
         keep their configured value.
     groups : sequence of tuple of str, optional
         Heads tuned as one weight (e.g. :data:`ISOTROPIC_GROUPS`); default: each head alone.
     max_evaluations : int
+        Most evaluations (solves of every record) of the likelihood.
 
     Returns
     -------
     dict
-        ``{"forcing": {...}, "nll": float, "evaluations": int}``.
+        ``{"forcing": {...}, "nll": float, "nll_start": float, "evaluations": int,
+        "converged": bool, "message": str, "groups": [[head, ...], ...]}``.
     """
     records = list(meas) if isinstance(meas, (list, tuple)) else [meas]
+    if config.attitude != "euler":
+        raise ValueError("tune_forcing: the rule tunes the Euler model's weights (attitude='euler'), "
+                         f"got attitude={config.attitude!r}")
     pb0 = build_problem(records[0], config)
     all_heads = [h for h in config.forcing if any(nm == h or nm.startswith(h + "_") for nm in pb0.names[:pb0.nd])]
     heads = list(heads or all_heads)
@@ -69,27 +79,118 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
     def expand(v):
         return {h: float(10.0 ** x) for g, x in zip(groups, v) for h in g}
     cache = {}
+    warm = [None] * len(records)
 
     def nll(v):
-        key = tuple(np.round(v, 6))
+        key = tuple(np.round(v, 9))
         if key in cache:
             return cache[key]
         f = dict(config.forcing)
         f.update(expand(v))
         cfg = config.with_(forcing=f)
-        val = 0.0
-        for rec in records:
+        val, grad = 0.0, np.zeros(len(groups))
+        for i, rec in enumerate(records):
             pb = build_problem(rec, cfg)
-            x0, d, _ = initial_guess(pb)
-            sol = solve(pb, x0, d, max_iterations=cfg.max_iterations, rel_tol=1e-10)
-            val += negative_log_likelihood(pb, sol) if sol.converged else np.inf
-        cache[key] = val
-        return val
+            sol = None
+            if warm[i] is not None:
+                sol = solve(pb, *warm[i], max_iterations=cfg.max_iterations, rel_tol=1e-10)
+            if sol is None or not sol.converged:
+                x0, d, _ = initial_guess(pb)
+                sol = solve(pb, x0, d, max_iterations=cfg.max_iterations, rel_tol=1e-10)
+            if not sol.converged:
+                cache[key] = (np.inf, np.zeros(len(groups)))
+                return cache[key]
+            warm[i] = (sol.x0, sol.d)
+            val += negative_log_likelihood(pb, sol)
+            score = forcing_score(pb, sol)
+            grad += [np.log(10.0) * sum(score[h]["grad_ln_q"] for h in g if h in score) for g in groups]
+        cache[key] = (val, grad)
+        return cache[key]
 
-    res = minimize(nll, start, method="Nelder-Mead",
-                   options={"maxfev": max_evaluations, "xatol": 0.02, "fatol": 0.01, "initial_simplex":
-                            np.vstack([start] + [start + np.eye(len(start))[i] for i in range(len(start))])})
+    nll_start = nll(start)[0]
+    res = minimize(nll, start, jac=True, method="L-BFGS-B",
+                   bounds=[(x - 8.0, x + 8.0) for x in start],
+                   # 0.01 of -log p per decade of q: far below what moves an estimate
+                   options={"maxfun": max_evaluations, "gtol": 1e-2, "ftol": 1e-12})
     forcing = dict(config.forcing)
     forcing.update(expand(res.x))
-    return {"forcing": forcing, "nll": float(res.fun), "evaluations": len(cache),
-            "converged": bool(res.success), "groups": [list(g) for g in groups]}
+    return {"forcing": forcing, "nll": float(res.fun), "nll_start": float(nll_start),
+            "evaluations": len(cache), "converged": bool(res.success and np.isfinite(res.fun)),
+            "message": str(res.message), "groups": [list(g) for g in groups]}
+
+
+def _head_blocks(problem):
+    """``{head: positions in the discrete forcing d_k}`` of every chain the model drives (the
+    chain's states among ``model.dyn``; ``Qd_k`` is block diagonal over chains, and a chain's
+    block is its head's weight times a matrix of the interval alone)."""
+    model = problem.model
+    dyn = list(model.dyn)
+    out = {}
+    for j in range(model.G.shape[1]):
+        driven = np.nonzero(model.G[:, j])[0]
+        block = next(b for b in model._blocks() if driven[0] in b)
+        out[model.names[int(block[0])]] = np.array([dyn.index(int(s)) for s in block])
+    return out
+
+
+def forcing_score(problem, sol):
+    """How the marginal likelihood of a converged SMACK solution changes with each forcing weight.
+
+    For the linear-Gaussian (linearized) problem the gradient of ``-log p(z | Q)`` of
+    :func:`~testbed.estimation.smack.negative_log_likelihood` with respect to ``ln q_h`` of a
+    chain head ``h`` is the expectation-maximization identity::
+
+        d(-log p)/d ln q_h = (m_h / 2) (1 - rho_h),
+        rho_h = (1 / m_h) sum_k [ d_k,h' Qd_k,hh^-1 d_k,h + tr(Qd_k,hh^-1 C_k,hh) ],
+
+    with ``m_h`` the interval count times the chain's length, ``d_k`` the smoothed discrete
+    forcing and ``C_k = S_k^-1 + K_k Phi_k P_k Phi_k' K_k'`` its smoothed covariance (the
+    forcing given ``x_k`` has covariance ``S_k^-1``; ``x_k`` has ``P_k``). ``rho_h`` is the EM
+    update's factor, ``q_h -> rho_h q_h``: above 1 the data ask for a looser weight. One
+    backward sweep and the forward covariance at ``sol.X`` (the linearization point is held:
+    the gradient leaves out its own dependence on ``q``, a second-order effect at a
+    converged solution).
+
+    Parameters
+    ----------
+    problem : Problem
+        An Euler-model problem (:func:`~testbed.estimation.problem.build_problem`).
+    sol : SmackSolution
+        Its converged solution (with forcing).
+
+    Returns
+    -------
+    dict
+        ``{head: {"rho": float, "grad_ln_q": float, "count": int}}`` for every chain head
+        with a forcing function.
+    """
+    from . import smack
+
+    N, n, nd = problem.N, problem.n, problem.nd
+    if N < 2:
+        return {}
+    m = N - 1
+    disc, inv = smack._intervals(problem)
+    info = smack._info_blocks(problem, sol.X, 0, N)
+    K = np.zeros((N, nd, n))
+    kappa = np.zeros((N, nd))
+    M_rec = np.empty((N, n, n))
+    S_rec = np.empty((N, nd, nd))
+    smack._sweep_back(problem, sol.X, sol.d, disc, inv, 0, N, None, None, K=K, kappa=kappa, info=info,
+                      record_M=M_rec, record_S=S_rec)
+    P = smack._forward_covariance(problem, disc, inv, info[0], M_rec, S_rec, K)
+    if P is None:
+        P = smack.smoothed_covariance(problem, sol.X)
+    KPhi = K[:m] @ smack._transitions(disc, inv, 0, m)              # (m, nd, n)
+    C = np.linalg.inv(S_rec[:m]) + KPhi @ P[:m] @ np.swapaxes(KPhi, 1, 2)
+    d = np.asarray(sol.d, float)
+    out = {}
+    for head, pos in _head_blocks(problem).items():
+        ix = np.ix_(pos, pos)
+        W = np.stack([np.linalg.inv(dc[1][ix]) for dc in disc])[inv[:m]]   # Qd_k,hh^-1 (m, b, b)
+        dh = d[:m][:, pos]
+        energy = np.einsum("ki,kij,kj->", dh, W, dh) + np.einsum("kij,kji->", W, C[:, pos][:, :, pos])
+        count = m * len(pos)
+        rho = float(energy / count)
+        out[head] = {"rho": rho, "grad_ln_q": 0.5 * count * (1.0 - rho), "count": count}
+    return out

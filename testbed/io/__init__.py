@@ -1,7 +1,7 @@
 """Flight-data I/O: the file contract (``../shared/spec/flight-data.md``).
 
 Import from here: ``from testbed.io import read_flight_data, write_flight_data,
-validate_flight_data, convert_to_si, VARIABLES, VariableSpec, FlightDataError``.
+validate_flight_data, convert_to_si, time_seconds, VARIABLES, VariableSpec, FlightDataError``.
 """
 
 from testbed.errors import FlightDataError
@@ -12,6 +12,7 @@ from testbed.io.flightdata import (
     VariableSpec,
     convert_to_si,
     read_flight_data,
+    time_seconds,
     validate_flight_data,
     variable_spec,
     write_flight_data,
@@ -30,4 +31,5 @@ __all__ = [
     "write_netcdf_atomic",
     "validate_flight_data",
     "convert_to_si",
+    "time_seconds",
 ]

@@ -42,6 +42,7 @@ __all__ = [
     "write_netcdf_atomic",
     "validate_flight_data",
     "convert_to_si",
+    "time_seconds",
 ]
 
 #: Allowed values of the global ``kind`` attribute.
@@ -126,21 +127,61 @@ def variable_spec(name: str) -> VariableSpec | None:
     return None
 
 
+def time_seconds(t: xr.DataArray, source: str = "<dataset>") -> tuple[np.ndarray, str | None]:
+    """A ``time`` variable as float seconds, and its origin.
+
+    Parameters
+    ----------
+    t : xarray.DataArray
+        Numbers with a time ``units`` attribute (``"s"``, ``"ms"``, CF's ``"seconds since
+        <epoch>"``), or numpy ``datetime64`` instants (what ``xarray.open_dataset`` decodes a
+        CF time into) or ``timedelta64`` durations.
+    source : str
+        Where it came from, for error messages.
+
+    Returns
+    -------
+    seconds : ndarray of float64, shape (n,)
+        From the epoch of ``"... since <epoch>"``; from the first instant for ``datetime64``
+        (float64 seconds from 1970 would keep only ~0.2 us); as given otherwise.
+    origin : str or None
+        The epoch (``"2026-01-01 00:00:00"``) or, for ``datetime64``, the first instant in ISO
+        8601; None for plain durations.
+
+    Raises
+    ------
+    FlightDataError
+        No or a wrong unit, a non-numeric, complex or boolean type, or NaT / non-finite values.
+    """
+    values = np.asarray(t.values)
+    if np.issubdtype(values.dtype, np.datetime64) or np.issubdtype(values.dtype, np.timedelta64):
+        if values.size and np.any(np.isnat(values)):
+            raise FlightDataError(f"{source}: variable 'time' has NaT (missing) instants; expected every instant")
+        origin = None
+        if np.issubdtype(values.dtype, np.datetime64):
+            first = values.ravel()[0] if values.size else np.datetime64("1970-01-01T00:00:00", "ns")
+            origin = str(np.datetime_as_string(first, unit="auto"))
+            values = values - first
+        return values.astype("timedelta64[ns]").astype(np.int64).astype(np.float64) * 1e-9, origin
+    if values.dtype == bool or not np.issubdtype(values.dtype, np.number) or np.issubdtype(
+            values.dtype, np.complexfloating):
+        raise FlightDataError(f"{source}: variable 'time' has dtype {values.dtype}; expected float seconds "
+                              "(units 's' or 'seconds since <epoch>') or datetime64 instants")
+    units = t.attrs.get("units")
+    origin = None
+    if isinstance(units, str) and " since " in units:
+        # "seconds since <epoch>" (CF): seconds from the epoch; the epoch is kept as time_origin
+        units, origin = (part.strip() for part in units.split(" since ", 1))
+    return to_si(values, units, dimension="time", name="time", source=source), origin
+
+
 def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
     if "time" not in ds.variables:
         raise FlightDataError(f"{source}: no 'time' coordinate; expected a 1-D float64 'time' in s")
     t = ds["time"]
     if t.dims != ("time",):
         raise FlightDataError(f"{source}: variable 'time' has dims {t.dims}; expected ('time',)")
-    if not np.issubdtype(t.dtype, np.number) or np.issubdtype(t.dtype, np.complexfloating):
-        raise FlightDataError(f"{source}: variable 'time' has dtype {t.dtype}; expected float seconds "
-                              "(open with decode_times=False; units 's')")
-    units = t.attrs.get("units")
-    origin = None
-    if isinstance(units, str) and " since " in units:
-        # "seconds since <epoch>" (CF): seconds from the epoch; the epoch is kept as time_origin
-        units, origin = (part.strip() for part in units.split(" since ", 1))
-    values = to_si(t.values, units, dimension="time", name="time", source=source)
+    values, origin = time_seconds(t, source)
     if values.size and not np.all(np.isfinite(values)):
         raise FlightDataError(f"{source}: variable 'time' has NaN or infinite values; expected finite s")
     if values.size > 1:
@@ -259,8 +300,10 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
         if name in VARIABLES and "time" in var.dims and var.dims[-1] != "time":
             raise FlightDataError(f"{source}: variable {name!r} has dims {var.dims}; 'time' must be the "
                                   "last dimension (sweep dimensions such as 'run' go in front)")
-        if not (np.issubdtype(var.dtype, np.number) or var.dtype == bool):
-            raise FlightDataError(f"{source}: variable {name!r} has dtype {var.dtype}; expected numbers")
+        if var.dtype == bool or not np.issubdtype(var.dtype, np.number) or np.issubdtype(
+                var.dtype, np.complexfloating):
+            # a complex value's imaginary part would be dropped without a word, a boolean read as 0/1
+            raise FlightDataError(f"{source}: variable {name!r} has dtype {var.dtype}; expected real numbers")
         unit = var.attrs.get("units")
         values = to_si(var.values, unit, dimension=spec.dimension, name=str(name), source=source)
         attrs = _unpacked_valid_bounds(dict(var.attrs), var.encoding)
