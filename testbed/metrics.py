@@ -1,8 +1,10 @@
 """Errors of an estimate against truth: the paper's Table 2 quantities, NEES, parameters.
 
-Pure functions of Datasets that follow the contract (SI inside); the report units of
-Table 2 (knots, degrees, m/s) appear only in the returned tables.  Angles are wrapped
-before differencing; truth is interpolated to the estimate's instants.
+Pure functions of Datasets that follow the contract: each variable is read through its
+``units`` attribute (SI inside, a truth in knots and degrees reads the same as one in SI);
+the report units of Table 2 (knots, degrees, m/s) appear only in the returned tables.
+Angles are wrapped before differencing; truth is interpolated to the estimate's instants,
+which it must cover.
 """
 from __future__ import annotations
 
@@ -10,7 +12,8 @@ import numpy as np
 import xarray as xr
 
 from testbed import frames
-from testbed.units import KNOT
+from testbed.io import time_seconds, variable_spec
+from testbed.units import KNOT, to_si
 
 DEG = np.pi / 180.0
 
@@ -56,14 +59,30 @@ def sigma_name(quantity: str) -> str:
     return "wind_d_sigma" if quantity == "wind_up" else f"{quantity}_sigma"
 
 
+def _source(ds: xr.Dataset) -> str:
+    return str(ds.encoding.get("source", ds.attrs.get("title", "<dataset>")))
+
+
+def _variable_si(ds: xr.Dataset, name: str) -> np.ndarray:
+    """A contract variable of ``ds`` in SI, through its ``units`` attribute."""
+    var = ds[name]
+    return to_si(var.values, var.attrs.get("units"), dimension=variable_spec(name).dimension, name=name,
+                 source=_source(ds))
+
+
 def quantity_si(ds: xr.Dataset, name: str) -> np.ndarray:
     """A Table-2 quantity of a truth or estimate Dataset in SI (derived from the winds)."""
     if name in ("wind_speed", "wind_from"):
-        speed, direction = frames.wind_speed_direction(ds["wind_n"].values, ds["wind_e"].values, convention="from")
+        speed, direction = frames.wind_speed_direction(_variable_si(ds, "wind_n"), _variable_si(ds, "wind_e"),
+                                                       convention="from")
         return speed if name == "wind_speed" else direction
     if name == "wind_up":
-        return -ds["wind_d"].values
-    return ds[name].values
+        return -_variable_si(ds, "wind_d")
+    return _variable_si(ds, name)
+
+
+#: Estimate instants may lie this far outside the truth's span (rounding of a time axis). [s]
+TIME_COVER_TOLERANCE_S = 1e-6
 
 
 def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
@@ -72,9 +91,21 @@ def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
     est : Dataset with ``time`` (and optionally ``run`` in front).
     truth : Dataset with ``time``; interpolated linearly (angles through their unwrapped form).
     Returns ndarray shaped like ``est[...]`` along (run, time).
+
+    Raises
+    ------
+    ValueError
+        The truth does not cover the estimate's instants (``np.interp`` would hold its end
+        values: a 90-s truth scored a 180-s estimate with a 29 deg heading error).
+    FlightDataError
+        A variable without a ``units`` attribute of its dimension, or a bad ``time``.
     """
-    te = est["time"].values
-    tt = truth["time"].values
+    te, _ = time_seconds(est["time"], _source(est))
+    tt, _ = time_seconds(truth["time"], _source(truth))
+    if te.size and tt.size and (te[0] < tt[0] - TIME_COVER_TOLERANCE_S or te[-1] > tt[-1] + TIME_COVER_TOLERANCE_S):
+        raise ValueError(f"the truth {_source(truth)} covers {tt[0]:.6g}-{tt[-1]:.6g} s and the estimate "
+                         f"{_source(est)} {te[0]:.6g}-{te[-1]:.6g} s; expected a truth that covers every instant "
+                         "of the estimate (the same flight, on the same time axis)")
     wrapped = QUANTITIES[name][3]
     tr = quantity_si(truth, name)
     if wrapped:
@@ -85,13 +116,19 @@ def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
     return frames.wrap_angle(d) if wrapped else d
 
 
+def _rows(example) -> tuple:
+    if isinstance(example, bool) or example not in TABLE2_ROWS:
+        raise ValueError(f"example must be a paper example 1..5 (Table 2), got {example!r}")
+    return TABLE2_ROWS[example]
+
+
 def table2(est: xr.Dataset, truth: xr.Dataset, example: int) -> dict:
     """{quantity: (mean, dev)} of estimate minus truth, Table-2 report units.
 
     The statistics run over every estimate instant (and every run, when ``est`` has one).
     """
     out = {}
-    for name in TABLE2_ROWS[example]:
+    for name in _rows(example):
         d = error_series(est, truth, name) * QUANTITIES[name][2]
         d = d[np.isfinite(d)]
         out[name] = (float(np.mean(d)), float(np.std(d)))
@@ -100,8 +137,7 @@ def table2(est: xr.Dataset, truth: xr.Dataset, example: int) -> dict:
 
 def normalized_errors(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
     """(estimate - truth) / estimate's 1-sigma for quantity ``name``: unit variance if honest."""
-    sig = est[f"{name}_sigma"].values
-    return error_series(est, truth, name) / sig
+    return error_series(est, truth, name) / _variable_si(est, sigma_name(name))
 
 
 def table2_over_seeds(estimates, truths, example: int) -> dict:
@@ -127,7 +163,7 @@ def table2_over_seeds(estimates, truths, example: int) -> dict:
     if not isinstance(truths, (list, tuple)):
         truths = [truths] * len(estimates)
     out = {}
-    for name in TABLE2_ROWS[example]:
+    for name in _rows(example):
         per = []
         for est, tr in zip(estimates, truths):
             d = error_series(est, tr, name) * QUANTITIES[name][2]

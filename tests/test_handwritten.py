@@ -91,3 +91,32 @@ def test_hand_written_record_with_a_wrong_unit_is_refused(tmp_path, flat_truth, 
     err = capsys.readouterr().err
     assert "bad.nc" in err and "h" in err
     assert not (tmp_path / "e.nc").exists()
+
+
+def test_metrics_read_units_and_refuse_a_truth_that_does_not_cover_the_estimate():
+    """Table 2 of a truth in degrees and knots equals that of the SI truth (it was read as
+    radians: phi 72.9 deg, tas -422 kt); a truth covering half the estimate is refused (np.interp
+    held its last value: psi 29 deg); ``wind_up``'s sigma is ``wind_d_sigma``; example 6 is
+    named as not a paper example."""
+    from testbed import metrics
+    from testbed.estimation import estimate
+    from testbed.sensors import load_suite, sense
+    from testbed.synthetic import kinematic_truth
+    from testbed.units import KNOT
+
+    truth = kinematic_truth(duration=180.0, rate=10.0)
+    est = estimate(sense(truth, load_suite("example5"), seed=2), example=5).dataset
+    ref = metrics.table2(est, truth, 5)
+    other = truth.copy()
+    for name in ("phi", "theta", "psi", "alpha", "beta"):
+        other[name] = ("time", np.degrees(truth[name].values), {"units": "deg"})
+    other["tas"] = ("time", truth["tas"].values / KNOT, {"units": "kt"})
+    got = metrics.table2(est, other, 5)
+    for q, (m, s) in ref.items():
+        assert got[q] == pytest.approx((m, s), rel=1e-9, abs=1e-12), q
+    with pytest.raises(ValueError, match=r"covers 0-90 s and the estimate .* 0-180 s; expected a truth that covers"):
+        metrics.table2(est, truth.sel(time=slice(0.0, 90.0)), 5)
+    z = metrics.normalized_errors(est, truth, "wind_up")
+    assert np.all(np.isfinite(z))
+    with pytest.raises(ValueError, match="example must be a paper example 1..5"):
+        metrics.table2(est, truth, 6)

@@ -389,3 +389,24 @@ def test_add_parser_wires_the_verb():
     args = parser.parse_args(["sense", "t.nc", "--sensors", "example1", "-o", "m.nc", "--runs", "5"])
     assert (args.truth, args.sensors, args.output, args.seed, args.runs) == ("t.nc", "example1", "m.nc", 0, 5)
     assert args.run is run
+
+
+def test_a_truth_in_degrees_and_knots_makes_the_same_record(truth):
+    """sense() reads the truth through its units (the contract's rule): a truth written in
+    degrees, knots and feet, with its time in ms, gives the SI truth's record. It was read as
+    radians and m/s and labelled so (alpha 3.0 'rad')."""
+    from testbed.units import FOOT, KNOT
+
+    suite = load_suite("example5")
+    ref = sense(truth, suite, seed=7)
+    other = truth.copy()
+    for name in ("phi", "theta", "psi", "alpha", "beta"):
+        other[name] = ("time", np.degrees(truth[name].values), {"units": "deg"})
+    other["tas"] = ("time", truth["tas"].values / KNOT, {"units": "kt"})
+    other["h"] = ("time", truth["h"].values / FOOT, {"units": "ft"})
+    other = other.assign_coords(time=("time", truth["time"].values * 1e3, {"units": "ms"}))
+    got = sense(other, suite, seed=7)
+    for name in ref.data_vars:
+        np.testing.assert_allclose(got[name].values, ref[name].values, rtol=1e-12, atol=1e-9, err_msg=name)
+        assert got[name].attrs["units"] == ref[name].attrs["units"]
+    np.testing.assert_allclose(got["time"].values, ref["time"].values, atol=1e-9)

@@ -175,7 +175,8 @@ def time_seconds(t: xr.DataArray, source: str = "<dataset>") -> tuple[np.ndarray
     return to_si(values, units, dimension="time", name="time", source=source), origin
 
 
-def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
+def _check_time(ds: xr.Dataset, source: str) -> xr.Variable:
+    """The checked ``time`` as a Variable in seconds (``time_origin`` where it has one)."""
     if "time" not in ds.variables:
         raise FlightDataError(f"{source}: no 'time' coordinate; expected a 1-D float64 'time' in s")
     t = ds["time"]
@@ -190,12 +191,10 @@ def _check_time(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
             i = int(bad[0])
             raise FlightDataError(f"{source}: variable 'time' is not strictly increasing "
                                   f"(index {i + 1}: {float(values[i + 1]):.10g} s after {float(values[i]):.10g} s)")
-    if convert:
-        attrs = dict(t.attrs, units="s")
-        if origin:
-            attrs["time_origin"] = origin
-        ds = ds.assign_coords(time=xr.Variable("time", values, attrs))
-    return ds
+    attrs = dict(t.attrs, units="s")
+    if origin:
+        attrs["time_origin"] = origin
+    return xr.Variable("time", values, attrs)
 
 
 #: Numeric global attributes and their units: text or a non-finite value is refused.
@@ -288,7 +287,8 @@ def _check_kind(ds: xr.Dataset, source: str, kind: str | None) -> None:
             raise FlightDataError(f"{source}: global attribute 'kind' is {found!r}; expected {kind!r}")
 
 
-def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
+def _convert(ds: xr.Dataset, source: str, convert: bool) -> dict:
+    """The known variables of ``ds`` checked and (``convert``) as SI Variables, by name."""
     out = {}
     for name, var in ds.data_vars.items():
         spec = variable_spec(str(name))
@@ -341,10 +341,34 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> xr.Dataset:
                 # range too tight for the flight: both worth knowing)
                 attrs["samples_outside_valid_range"] = dropped
             attrs["units"] = spec.units
-            out[name] = xr.Variable(var.dims, values, attrs)
-    if convert and out:
-        ds = ds.assign(out)  # fresh Variables: no stale on-disk encoding (dtype, packing)
-    return ds
+            out[name] = xr.Variable(var.dims, values, attrs)   # fresh: no stale on-disk encoding
+    return out
+
+
+_VALID_ATTRS = ("valid_min", "valid_max", "valid_range")
+
+
+def _already_si(ds: xr.Dataset) -> bool:
+    """Whether every known variable is float64 in its SI unit with no valid range to apply
+    and ``time`` float64 in s (a truth or record as read, or as the testbed makes it)."""
+    t = ds["time"]
+    if t.dtype != np.float64 or t.attrs.get("units") != "s":
+        return False
+    for name, var in ds.data_vars.items():
+        spec = variable_spec(str(name))
+        if spec is None:
+            continue
+        attrs = var.attrs
+        if (var.dtype != np.float64 or attrs.get("units") != spec.units or any(a in attrs for a in _VALID_ATTRS)
+                or var.encoding.get("scale_factor") is not None or var.encoding.get("add_offset") is not None):
+            return False
+        if name in VARIABLES and "time" in ds.dims and (not var.dims or var.dims[-1] != "time"):
+            return False                     # the full check names the problem
+        if "sigma" in attrs:
+            sig = np.asarray(attrs["sigma"])
+            if sig.size != 1 or sig.dtype.kind not in "iuf" or not float(sig.reshape(())) >= 0:
+                return False                 # the full check says what is wrong with it
+    return True
 
 
 def convert_to_si(ds: xr.Dataset, source: str = "<dataset>", kind: str | None = None) -> xr.Dataset:
@@ -373,8 +397,17 @@ def convert_to_si(ds: xr.Dataset, source: str = "<dataset>", kind: str | None = 
     """
     _check_kind(ds, source, kind)
     _check_numeric_globals(ds, source)
-    ds = _check_time(ds, source, convert=True)
-    return _convert(ds, source, convert=True)
+    time = _check_time(ds, source)
+    if _already_si(ds):
+        return ds.copy(deep=False)           # what read_flight_data returns: nothing to convert
+    out = _convert(ds, source, convert=True)
+    # one new Dataset (two assigns cost three times as much in xarray's merge machinery)
+    data = {k: out.get(k, v.variable) for k, v in ds.data_vars.items()}
+    coords = {k: v.variable for k, v in ds.coords.items()}
+    (coords if "time" not in ds.data_vars else data)["time"] = time
+    new = xr.Dataset(data, coords=coords, attrs=dict(ds.attrs))
+    new.encoding = dict(ds.encoding)
+    return new
 
 
 def validate_flight_data(ds: xr.Dataset, source: str = "<dataset>", kind: str | None = None) -> None:
@@ -387,7 +420,7 @@ def validate_flight_data(ds: xr.Dataset, source: str = "<dataset>", kind: str | 
     """
     _check_kind(ds, source, kind)
     _check_numeric_globals(ds, source)
-    _check_time(ds, source, convert=False)
+    _check_time(ds, source)
     _convert(ds, source, convert=False)
 
 

@@ -51,7 +51,7 @@ import xarray as xr
 from testbed import frames
 from testbed.config import ConfigError
 from testbed.errors import FlightDataError
-from testbed.io import VARIABLES, read_flight_data, write_flight_data
+from testbed.io import VARIABLES, convert_to_si, read_flight_data, write_flight_data
 from testbed.sensors import models
 from testbed.sensors.suite import ChannelSpec, SensorConfigError, SensorSuite, load_suite, PRESETS
 
@@ -275,6 +275,9 @@ def sense(truth: xr.Dataset, suite: SensorSuite, *, seed: int = 0, runs: int | N
     if runs is not None and (isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1):
         raise ValueError(f"sense: runs must be a positive integer or None, got {runs!r}")
     source = truth_source or str(truth.encoding.get("source", "<truth dataset>"))
+    # the contract's units at the edge: a truth in degrees and knots (or a datetime64 time)
+    # was read as radians and m/s, and the record labelled so
+    truth = convert_to_si(truth, source)
     tr = _Truth(truth, source, suite)
     truth_hz = truth_rate(tr.time, source)
     duration = float(tr.time[-1] - tr.time[0])
