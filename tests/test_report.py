@@ -141,6 +141,44 @@ def test_report_without_manifest_uses_the_files(run_dir, tmp_path):
     assert set(stats) >= {(n, "smack") for n in range(1, 6)}
 
 
+def test_an_estimate_that_is_not_this_runs_is_not_scored(run_dir, tmp_path):
+    """A helper copied another example's estimate over one (and a shorter flight's over
+    another) and rewrote a third after the run: the report scored the first two as this
+    run's and showed the manifest's iterations for the third. Now the files' ``example``,
+    ``method`` and time span are checked against where they sit, the status, iterations and
+    wall time are the file's, and a file the manifest does not describe gets a banner; the
+    same checks hold without a manifest (which gets a banner of its own), SMACK first."""
+    import xarray as xr
+
+    from testbed.report.run_report import _banners, _table2
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    est = copy / "estimates"
+    shutil.copy(est / "example3_smack.nc", est / "example4_smack.nc")          # another example's
+    with xr.open_dataset(est / "example1_smack.nc") as ds:                      # a shorter record's
+        ds.load().isel(time=slice(0, 30)).to_netcdf(est / "example1_short.nc")
+    (est / "example1_short.nc").replace(est / "example1_smack.nc")
+    with xr.open_dataset(est / "example5_smack.nc") as ds:                      # rewritten after the run
+        ds = ds.load()
+    ds.attrs.update(converged=0, iterations=99, message="not converged: rewritten")
+    ds.to_netcdf(est / "example5_smack.nc")
+    rf = load_run(copy)
+    e4, e1, e5 = (rf.estimates[(n, "smack")] for n in (4, 1, 5))
+    assert e4.status == "inconsistent" and "its example attribute is '3', not '4'" in e4.message
+    assert e1.status == "inconsistent" and "it spans 0-" in e1.message
+    assert e4.dataset is None and e1.dataset is None
+    assert e5.status == "not converged" and e5.iterations == 99 and "is not the file run.json describes" in e5.message
+    text = " ".join(b.text for b in _banners(rf))
+    assert "Example 4, SMACK: the estimate IS NOT THIS RUN'S" in text and "Example 1, SMACK: the estimate IS NOT" in text
+    _, stats = _table2(rf)
+    assert (4, "smack") not in stats and (1, "smack") not in stats and (3, "smack") in stats
+    (copy / "run.json").unlink()
+    rf = load_run(copy)
+    assert rf.methods[0] == "smack" and rf.estimates[(4, "smack")].status == "inconsistent"
+    assert "NO MANIFEST" in " ".join(b.text for b in _banners(rf))
+
+
 def test_measurement_files_follow_the_manifest(run_dir, tmp_path):
     """With a manifest, the measurement files it lists (and only its examples'); a manifest
     without that list still limits the files by name to its examples; a list in another

@@ -76,13 +76,15 @@ def fig_ground_track(truth: xr.Dataset):
 
 
 def fig_flight_histories(truth: xr.Dataset):
-    """Altitude, true airspeed, bank and heading against time."""
+    """Altitude (geodetic, else the height above the site's tangent plane), true airspeed,
+    bank and heading against time."""
     fig, axes = _figure(6.0, 2, 2, sharex=True)
     t = truth["time"].values
     psi = np.unwrap(truth["psi"].values) / DEG
     psi = psi - 360.0 * np.round(psi[0] / 360.0)  # start on [-180, 180]: a north heading is 0, not 360
     panels = [
-        (truth["h"].values, "altitude above the site [m]", "Altitude"),
+        ((truth["altitude"].values, "altitude (geodetic) [m]", "Altitude") if "altitude" in truth else
+         (truth["h"].values, "height above the site's tangent plane [m]", "Height")),
         (truth["tas"].values / KNOT, "true airspeed [kt]", "True airspeed"),
         (truth["phi"].values / DEG, "bank (roll) angle [deg]", "Bank"),
         (psi, "heading (yaw) angle [deg]", "Heading (unwrapped)"),
@@ -122,6 +124,9 @@ def _truth_display(truth: xr.Dataset, q: str):
     y = quantity_si(truth, q)
     if wrapped:
         y = np.unwrap(y)
+    if q == "wind_from":
+        # a compass direction from 0 to 360 deg, as the maneuver page draws it (not -102 for 258)
+        y = y - 2.0 * np.pi * np.floor(y[0] / (2.0 * np.pi))
     return truth["time"].values, y * factor
 
 
@@ -139,6 +144,8 @@ def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title:
     fig, axes = _figure(1.75 * len(quantities) + 0.5, len(quantities), 2, sharex=True)
     for i, q in enumerate(quantities):
         label, unit, factor, wrapped = QUANTITIES[q]
+        if q == "wind_from":
+            label = "wind direction (from)"   # the paper's "wind horizontal heading" is where it blows from
         tt, ytrue = _truth_display(truth, q)
         axv, axe = axes[i]
         axv.plot(tt, ytrue, **_TRUTH)

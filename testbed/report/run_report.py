@@ -28,6 +28,9 @@ __all__ = ["EstimateEntry", "RunFiles", "load_run", "run_document", "build_run_r
            "FAILED_STATUSES"]
 
 MANIFEST = "run.json"
+#: The estimation methods in the order a report shows them (testbed.estimation.api.METHODS;
+#: the report does not import the estimator).
+METHOD_ORDER = ("smack", "ekf-rts", "iekf-rts")
 #: Estimate statuses that put a banner on the first page.
 FAILED_STATUSES = ("not converged", "error")
 
@@ -36,11 +39,13 @@ FAILED_STATUSES = ("not converged", "error")
 class EstimateEntry:
     example: int
     method: str
-    status: str  # converged | not converged | error | unavailable | missing
+    status: str  # converged | not converged | error | unavailable | missing | inconsistent
     message: str
     iterations: object
     wall_time_s: float | None
     dataset: xr.Dataset | None
+    #: how the file differs from what the manifest says of it ("" where it does not)
+    mismatch: str = ""
 
 
 @dataclass
@@ -57,11 +62,13 @@ class RunFiles:
 
     @property
     def methods(self) -> list:
+        """The manifest's methods, then any other found, SMACK before the comparison methods
+        (without a manifest the files' alphabetical order had put EKF-RTS first, and the
+        comparison column read "SMACK vs EKF-RTS")."""
         ms = list(self.manifest.get("methods", []))
-        for _, m in self.estimates:
-            if m not in ms:
-                ms.append(m)
-        return ms
+        found = sorted({m for _, m in self.estimates if m not in ms},
+                       key=lambda m: (METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER), m))
+        return ms + found
 
     def available(self, example: int) -> dict:
         """{method: estimate Dataset} of one example, methods in manifest order."""
@@ -115,28 +122,67 @@ def load_run(run_dir) -> RunFiles:
     estimates = {}
     if manifest and "estimates" in manifest:
         for e in manifest["estimates"].values():
-            ds = None
-            status = e["status"]
+            n, method = int(e["example"]), e["method"]
+            entry = EstimateEntry(n, method, e["status"], e.get("message", ""), e.get("iterations"),
+                                  e.get("wall_time_s"), None)
             if e.get("file"):
                 p = run_dir / e["file"]
                 if p.is_file():
-                    ds = read_flight_data(p, kind="estimate")
+                    entry = _from_file(p, n, method, measurements.get(n), entry)
                 else:
-                    status, e = "missing", dict(e, message=f"{p} is missing")
-            estimates[(int(e["example"]), e["method"])] = EstimateEntry(
-                int(e["example"]), e["method"], status, e.get("message", ""), e.get("iterations"),
-                e.get("wall_time_s"), ds)
+                    entry.status, entry.message = "missing", f"{p} is missing"
+                    entry.iterations = entry.wall_time_s = None
+            estimates[(n, method)] = entry
     else:
         for p in sorted((run_dir / "estimates").glob("example*_*.nc")):
             m = re.fullmatch(r"example(\d+)_(.+)\.nc", p.name)
             if not m:
                 continue
-            ds = read_flight_data(p, kind="estimate")
-            ok = bool(int(ds.attrs.get("converged", 0)))
-            estimates[(int(m.group(1)), m.group(2))] = EstimateEntry(
-                int(m.group(1)), m.group(2), "converged" if ok else "not converged", str(ds.attrs.get("message", "")),
-                ds.attrs.get("iterations"), ds.attrs.get("wall_time_s"), ds)
+            n, method = int(m.group(1)), m.group(2)
+            estimates[(n, method)] = _from_file(p, n, method, measurements.get(n), None)
     return RunFiles(run_dir, manifest, truth, measurements, estimates)
+
+
+#: Estimate instants and the record's may differ by this much (rounding of a time axis). [s]
+SPAN_TOLERANCE_S = 1e-6
+
+
+def _from_file(path: Path, example: int, method: str, meas, listed) -> "EstimateEntry":
+    """The entry of an estimate file, checked against where it sits: its own ``example`` and
+    ``method`` attributes must be those of its name (or manifest entry), and its time span the
+    span of the run's measurement file of that example (a helper's copy of another flight's,
+    or another example's, estimate was scored without a word). Status, iterations and wall
+    time are the file's; where the manifest (``listed``) says otherwise the message says so."""
+    ds = read_flight_data(path, kind="estimate")
+    problems = []
+    for key, want in (("example", example), ("method", method)):
+        got = ds.attrs.get(key)
+        if got is not None and str(got) != str(want):
+            problems.append(f"its {key} attribute is {str(got)!r}, not {str(want)!r}")
+    if meas is not None and ds.sizes.get("time") and meas.sizes.get("time"):
+        te, tm = ds["time"].values, meas["time"].values
+        if abs(float(te[0]) - float(tm[0])) > SPAN_TOLERANCE_S or abs(float(te[-1]) - float(tm[-1])) > SPAN_TOLERANCE_S:
+            problems.append(f"it spans {float(te[0]):.6g}-{float(te[-1]):.6g} s and the run's measurements of "
+                            f"example {example} {float(tm[0]):.6g}-{float(tm[-1]):.6g} s")
+    if problems:
+        return EstimateEntry(example, method, "inconsistent",
+                             f"{path} does not belong here: {'; '.join(problems)} (an estimate of another record "
+                             "or example); it is not scored", None, None, None)
+    ok = bool(int(ds.attrs.get("converged", 0)))
+    status = "converged" if ok else "not converged"
+    iterations, wall = ds.attrs.get("iterations"), ds.attrs.get("wall_time_s")
+    message = str(ds.attrs.get("message", ""))
+    mismatch = ""
+    if listed is not None:
+        message = listed.message
+        if listed.status in ("converged", "not converged") and (
+                listed.status != status or (iterations is not None and listed.iterations is not None
+                                            and int(iterations) != int(listed.iterations))):
+            mismatch = (f"{path.name} is not the file {MANIFEST} describes ({listed.status}, {listed.iterations} "
+                        f"iterations there; {status}, {iterations} in the file: rewritten after the run?); the "
+                        "report follows the file")
+            message = f"{mismatch}; its message: {ds.attrs.get('message', '')}"
+    return EstimateEntry(example, method, status, message, iterations, wall, ds, mismatch)
 
 
 # -- comparisons --------------------------------------------------------------------------
@@ -364,23 +410,53 @@ def _banners(rf: RunFiles) -> list:
     elif rf.manifest and status != "complete":
         out.append(Banner(f"INCOMPLETE RUN: the manifest says '{status}' -- the run was interrupted; this report "
                           "shows the stages that finished.", "error"))
-    bad = [e for e in rf.estimates.values() if e.status in FAILED_STATUSES + ("missing",)]
+    if not rf.manifest:
+        out.append(Banner(f"NO MANIFEST: {rf.run_dir / MANIFEST} is missing; this report shows the files found, "
+                          "by their names and attributes, without the run's command, seed or times.", "error"))
+    bad = [e for e in rf.estimates.values() if e.status in FAILED_STATUSES + ("missing", "inconsistent")]
     for e in bad:
-        what = {"not converged": "DID NOT CONVERGE", "error": "FAILED", "missing": "IS MISSING"}[e.status]
+        what = {"not converged": "DID NOT CONVERGE", "error": "FAILED", "missing": "IS MISSING",
+                "inconsistent": "IS NOT THIS RUN'S"}[e.status]
         why, notes = _split_notes(_why(e))
         out.append(Banner(f"Example {e.example}, {F.method_label(e.method)}: the estimate {what}"
                           + (f" (after {e.iterations} iterations)" if e.status == "not converged" else "")
                           + f": {why}", "error", f"Notes: {notes}" if notes else ""))
+    for e in rf.estimates.values():
+        if e.mismatch and e.status not in FAILED_STATUSES:
+            out.append(Banner(f"Example {e.example}, {F.method_label(e.method)}: {e.mismatch}.", "error"))
     if rf.manifest.get("examples"):
         missing = [n for n in rf.manifest["examples"] if n not in rf.measurements]
         if missing:
-            out.append(Banner(f"No measurement file for example(s) {', '.join(map(str, missing))}.", "error"))
+            files = ", ".join(str(rf.run_dir / (rf.manifest.get("measurements", {}).get(str(n), {}).get("file")
+                                                or f"measurements/example{n}.nc")) for n in missing)
+            out.append(Banner(f"No measurement file for example(s) {', '.join(map(str, missing))}: {files} "
+                              "missing.", "error"))
     unavailable = sorted({e.method for e in rf.estimates.values() if e.status == "unavailable"})
     for m in unavailable:
         msg = next(e.message for e in rf.estimates.values() if e.method == m and e.status == "unavailable")
         out.append(Banner(f"Method {F.method_label(m)} was not available in this installation: {msg}. Its columns "
                           "are empty.", "note"))
     return out
+
+
+def _weak_heading_notes(rf: RunFiles) -> str:
+    """A sentence per estimate whose heading the data determine only weakly (its file holds
+    the heading profile's sigma): a yaw error of many Gauss-Newton sigmas, with a small
+    deviation over the record, read as a wrong answer without it (example 2: -23 deg against
+    a 1-sigma of 14 deg)."""
+    parts = []
+    for (n, m), e in sorted(rf.estimates.items()):
+        ds = e.dataset
+        if ds is None or "heading_profile_sigma_deg" not in ds.attrs:
+            continue
+        prof = float(ds.attrs["heading_profile_sigma_deg"])
+        gn = ds.attrs.get("heading_gauss_newton_sigma_deg")
+        parts.append(f"Example {n}, {F.method_label(m)}: the data determine the heading only through the wind's "
+                     f"variation; its 1-sigma is {prof:.1f} deg (profile likelihood"
+                     + (f"; Gauss-Newton's {float(gn):.1f} deg" if gn is not None else "")
+                     + "), so a yaw error of that size is within it; the small deviation in Table 2 is that of "
+                       "an offset nearly constant over the record.")
+    return " ".join(parts)
 
 
 def _split_notes(msg: str) -> tuple[str, str]:
@@ -544,13 +620,21 @@ def run_document(rf: RunFiles) -> Document:
                               rows, "Estimates of this run", marks, ident="status", align="lll"))
     t2, _ = _table2(rf)
     first.blocks.append(t2)
+    weak = _weak_heading_notes(rf)
+    if weak:
+        first.blocks.append(Paragraph(weak))
     doc.sections.append(first)
 
     man_sec = Section("The maneuver", ident="maneuver")
     h = truth["h"].values
+    # h is the height above the site's tangent plane, not an altitude (docs/truth.md): 68-160 m
+    # below the geodetic altitude 30 km out on the default flight
+    alt = (f"Altitude {truth['altitude'].values.min():.0f} to {truth['altitude'].values.max():.0f} m (geodetic); "
+           if "altitude" in truth else "")
     man_sec.blocks.append(Paragraph(
-        f"{truth.attrs.get('title', 'Truth')}. Altitude {h.min():.0f} to {h.max():.0f} m above the radar site; "
-        f"{truth.sizes['time']} truth samples at {1.0 / np.median(np.diff(t)):.0f} Hz."))
+        f"{truth.attrs.get('title', 'Truth')}. {alt}height above the radar site's tangent plane (h) "
+        f"{h.min():.0f} to {h.max():.0f} m; {truth.sizes['time']} truth samples at "
+        f"{1.0 / np.median(np.diff(t)):.0f} Hz."))
     man_sec.blocks.append(FigureBlock(F.fig_ground_track(truth), "Ground track relative to the radar site (the "
                                       "origin of the flat frame).", ident="fig-track"))
     man_sec.blocks.append(FigureBlock(F.fig_flight_histories(truth), "Altitude, true airspeed, bank and heading "
