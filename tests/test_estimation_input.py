@@ -11,7 +11,7 @@ import pytest
 from test_handwritten import _write  # the hand-written record (pytest puts tests/ on sys.path)
 from testbed.config import ConfigError, Table
 from testbed.errors import FlightDataError
-from testbed.estimation import api, estimate
+from testbed.estimation import api, build_problem, estimate, example_config
 from testbed.estimation.config import load_config
 from testbed.io import read_flight_data
 from testbed.metrics import table2
@@ -793,3 +793,21 @@ def test_a_sparse_track_without_accelerometers_gets_the_forcing_note(flat_truth)
     for c in ("range", "bearing"):
         dense[c] = flat_truth[c].assign_attrs(ds[c].attrs)
     assert not any("forcing weights" in n for n in build_problem(dense, cfg, "rec").notes)
+
+
+def test_recorded_quantization_enters_the_weights(flat_truth):
+    """A Mode C altitude in 100-ft steps over 10-ft noise: the file's ``sigma`` is the white
+    noise the sensor models applied (3.05 m), the error 9.3 m. Weighted by the noise alone the
+    estimate's h was 2.8 sigmas off (RMS) and "converged"; the recorded step now adds
+    step^2/12 of variance, with a note, unless the estimation file states the sigma itself."""
+    meas = sense(flat_truth, load_suite("example4"), seed=3)
+    step = 100 * 0.3048
+    meas["h"] = ("time", np.round(meas["h"].values / step) * step,
+                 dict(meas["h"].attrs, sigma=3.048, sensor_quantization=step))
+    pb = build_problem(meas, example_config(4))
+    j = pb.channels.index("h")
+    assert pb.sigma[j] == pytest.approx(np.hypot(3.048, step / np.sqrt(12.0)))
+    assert any("h 3.05 -> 9.31 m (step 30.5)" in n for n in pb.notes)
+    stated = example_config(4).with_(measurement_sigma={"h": 5.0})
+    pb = build_problem(meas, stated)
+    assert pb.sigma[pb.channels.index("h")] == 5.0 and not any("quantization" in n for n in pb.notes)

@@ -1217,6 +1217,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     z = np.full((len(t), len(fit)), np.nan)
     sigma = np.empty(len(fit))
     raw = {"time": dict(meas["time"].attrs)}
+    quantized = {}
     for j, c in enumerate(fit):
         vals, attrs = channel_si(meas, c, source)
         if np.any(np.isinf(vals)):
@@ -1240,6 +1241,13 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             si = f" ({float(s):.6g} {SI_UNITS[CHANNELS[c]]})" if unit != SI_UNITS[CHANNELS[c]] else ""
             raise FlightDataError(f"{source}: variable {c!r} has sigma {given.get('sigma')!r} {unit}{si}; "
                                   f"expected a positive number{exact}")
+        step = attrs.get("sensor_quantization")
+        if c not in cfg.measurement_sigma and isinstance(step, (int, float)) and step > 0:
+            # the file's sigma is the white noise the sensor models applied; rounding to the
+            # recorded step adds step^2/12 of variance (a Mode C altitude in 100-ft steps:
+            # sigma 3.05 m, error 9.1 m, and h 2.8 sigmas off, "converged")
+            quantized[c] = (s, float(np.hypot(s, step / np.sqrt(12.0))), step)
+            s = quantized[c][1]
         z[:, j] = vals
         sigma[j] = s
         raw[c] = attrs
@@ -1275,6 +1283,11 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     sparse = _sparse_track_note(t, z, fit, cfg)
     if sparse:
         geometry_notes.append(sparse)
+    if quantized:
+        geometry_notes.append("the weights include the quantization the file records (sensor_quantization, "
+                              "step^2/12 of variance on the white noise of 'sigma'): " + ", ".join(
+                                  f"{c} {a:.3g} -> {b:.3g} {SI_UNITS[CHANNELS[c]]} (step {q:.3g})"
+                                  for c, (a, b, q) in quantized.items()))
     outside = {c: raw[c]["samples_outside_valid_range"] for c in fit if raw.get(c, {}).get("samples_outside_valid_range")}
     if outside:
         geometry_notes.append("samples outside their variable's valid range (valid_min, valid_max, valid_range) are "
