@@ -215,3 +215,12 @@ def test_bad_seed_or_runs():
     for kw in ({"seed": -1}, {"seed": 1.5}, {"runs": 0}, {"runs": True}):
         with pytest.raises(ValueError):
             sense(truth, suite, **kw)
+
+
+def test_messages_quote_the_value_as_written(tmp_path):
+    """A negative sigma in g was quoted in SI ("got -0.0980665"); a unit of the wrong kind
+    read "'deg' is a angle unit"."""
+    with pytest.raises(SensorConfigError, match=r"channels\.ax\.sigma: expected a value >= 0, got -0\.01 g$"):
+        load_suite(write(tmp_path, '[channels.ax]\nunits = "g"\nsigma = -0.01\n'))
+    with pytest.raises(SensorConfigError, match=r"channels\.h\.units: 'deg' is an angle unit; expected a length unit"):
+        load_suite(write(tmp_path, '[channels.h]\nunits = "deg"\nsigma = 1.0\n'))

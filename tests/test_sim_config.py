@@ -70,6 +70,12 @@ def test_shipped_names_resolve():
     (lambda d: d.update(estimation={"forcing": {"phi": -1.0}}), "estimation.forcing.phi", "positive"),
     (lambda d: d.update(estimation={"forcing": {"yaw": 1.0}}), "estimation.forcing.yaw", "unknown key"),
     (lambda d: d.update(estimation={"Q": 1.0}), "estimation.Q", "unknown key"),
+    (lambda d: d.update(duration_s=0.06), "duration_s", "at least 3 output steps"),
+    (lambda d: d.setdefault("limits", {}).update(alpha_max_deg=-20.0, alpha_min_deg=10.0), "limits.alpha_max_deg",
+     "expected above limits.alpha_min_deg (10)"),
+    (lambda d: d["phase"][0].update(bank_deg=89.0) if not any(k in d["phase"][0] for k in ("turn_deg", "heading_deg"))
+     else d["phase"].insert(0, {"duration_s": 5.0, "bank_deg": 89.0, "climb_rate_m_s": 0.0, "airspeed_kt": 390.0}),
+     "phase[0].bank_deg", "at most 80 deg"),
 ])
 def test_bad_maneuver_names_file_and_key(edit, key, words):
     d = default_table()
@@ -99,6 +105,13 @@ def test_pilot_settings_exist_and_are_strict(tmp_path):
         load_pilot_gains("x", tmp_path)
     with pytest.raises(ConfigError, match="no pilot settings for aircraft 'y'"):
         load_pilot_gains("y", tmp_path)
+    # flown, the maneuver file and its key are named (it named only the missing settings file)
+    from testbed.sim.fly import fly_raw
+
+    d = default_table()
+    d["aircraft"] = "A320"
+    with pytest.raises(ConfigError, match=r"^maneuvers/a320\.toml: aircraft: 'A320' has no pilot settings"):
+        fly_raw(parse_maneuver(d, source="maneuvers/a320.toml"))
 
 
 def test_phase_at_boundaries():

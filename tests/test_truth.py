@@ -211,6 +211,20 @@ def test_ground_and_trim_failures_are_errors():
         fly(_edited(**{"initial.airspeed_kt": 60.0}))
 
 
+def test_the_initial_flight_path_angle_is_flown():
+    """``initial.flight_path_deg`` was parsed and then lost (JSBSim's ic/vt-fps, set after
+    ic/gamma-rad, reset it to level): a 3-deg descent started level, bit-identical to the
+    file without it."""
+    # started over the radar site, so that the flat frame's level is the aircraft's (30 km
+    # out it tilts by 0.25 deg)
+    ds = fly(_edited(**{"initial.flight_path_deg": -3.0, "initial.north_m": 0.0, "initial.east_m": 0.0,
+                        "duration_s": 2.0}))
+    # the air-relative path angle (JSBSim's gamma; in the maneuver's 40-kt wind the inertial
+    # one is 10 % flatter); measured -3.00
+    gamma = np.degrees(np.arcsin(-(ds["vd"] - ds["wind_d"]) / ds["tas"]))
+    assert float(gamma[0]) == pytest.approx(-3.0, abs=0.02)
+
+
 def test_cli_writes_nothing_when_the_flight_fails(tmp_path, capsys):
     bad = tmp_path / "stall.toml"
     bad.write_text(DEFAULT_MANEUVER.read_text() + "\n[limits]\nalpha_max_deg = 2.5\n")

@@ -354,11 +354,17 @@ def _parse_channel(name: str, tab: Table, defaults: dict, source: str) -> Channe
         article = "an" if dimension[0] in "aeiou" else "a"
         unit = parse_unit(units)
         if unit is None or unit.dimension != dimension:
-            found = "not a known unit" if unit is None else f"a {unit.dimension} unit"
+            found = ("not a known unit" if unit is None else
+                     f"{'an' if unit.dimension[0] in 'aeiou' else 'a'} {unit.dimension.replace('_', ' ')} unit")
             raise SensorConfigError(source, tab.key("units"), f"{units!r} is {found}; expected {article} "
                                                               f"{dimension} unit for {name}, such as "
                                                               f"{VARIABLES[name].units}")
         for key in _UNIT_KEYS:
+            v = values.get(key)
+            if key in ("sigma", "drift", "quantization") and isinstance(v, (int, float)) and not isinstance(
+                    v, bool) and v < 0:
+                # said as written (in SI a -0.01 g read "-0.0980665")
+                raise SensorConfigError(source, keys[key], f"expected a value >= 0, got {v!r} {units}")
             if key in values:
                 values[key] = float(to_si(values[key], units, dimension=dimension,
                                           name=tab.key(key), source=source))

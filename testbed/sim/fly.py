@@ -121,6 +121,11 @@ def fly_raw(m: Maneuver, progress: bool = False) -> RawFlight:
     """Trim and fly ``m``; JSBSim's own frames, SI.  Raises FlightError."""
     import time as _time
 
+    if not (AIRCRAFT_DIR / f"{m.aircraft}.toml").is_file():
+        # named as the maneuver's key, not as the settings file that is not there
+        known = sorted(p.stem for p in AIRCRAFT_DIR.glob("*.toml"))
+        raise ConfigError(m.source, "aircraft", f"{m.aircraft!r} has no pilot settings ({AIRCRAFT_DIR / m.aircraft}"
+                          f".toml); expected one of the tuned aircraft {known}")
     gains = load_pilot_gains(m.aircraft)
     fm = _model_for(m)
     lat, lon, alt = initial_position(m)

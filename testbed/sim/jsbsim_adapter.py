@@ -196,8 +196,10 @@ class FlightModel:
         f["ic/long-gc-rad"] = ic.lon
         f["ic/h-sl-ft"] = ic.alt / FOOT
         f["ic/psi-true-rad"] = ic.heading
-        f["ic/gamma-rad"] = ic.flight_path
+        # airspeed before the flight-path angle: JSBSim's ic/vt-fps resets gamma to level
+        # (a helper's 5 deg initial climb started level, without a word)
         f["ic/vt-fps"] = ic.tas / FOOT
+        f["ic/gamma-rad"] = ic.flight_path
         self.set_wind_ned(0.0, 0.0, 0.0)
         if not f.run_ic():
             raise JSBSimError("JSBSim rejected the initial condition")

@@ -6,6 +6,7 @@ commented example of every table.
 """
 from __future__ import annotations
 
+import difflib
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -164,8 +165,11 @@ def _one_of(t: Table, modes: tuple, units: dict, what: str, required: bool = Tru
                           f"only one {what} target per phase; already have {present[0] + units[present[0]][0]}")
     if not present:
         if required:
-            raise ConfigError(t.source, t.prefix, f"missing a {what} target: one of "
-                              f"{[m + units[m][0] for m in modes]}")
+            names = [m + units[m][0] for m in modes]
+            # a misspelt target is the likely cause: name it (climb_rte_m_s said only "missing")
+            stray = [k for k in t.data if difflib.get_close_matches(k, names, n=1, cutoff=0.75)]
+            hint = f" ({stray[0]!r} is not one: did you mean {difflib.get_close_matches(stray[0], names, n=1, cutoff=0.75)[0]!r}?)" if stray else ""
+            raise ConfigError(t.source, t.prefix, f"missing a {what} target: one of {names}{hint}")
         return None
     mode = present[0]
     suffix, factor = units[mode]
@@ -189,6 +193,10 @@ def _phase(t: Table, index: int) -> Phase:
     bank = 30.0 * DEG
     if has_turn:
         bank = t.get("bank_deg", float, 30.0, positive=True, maximum=80.0) * DEG
+    elif lateral[0] == "bank" and abs(lateral[1]) > 80.0 * DEG:
+        # the same limit as a turn's bank (a hold at 89 deg was flown into the ground)
+        raise ConfigError(t.source, t.key("bank_deg"), f"expected a bank of at most 80 deg either way, got "
+                          f"{lateral[1] / DEG:g}")
     vertical = _one_of(t, VERTICAL_MODES, _VERTICAL_UNITS, "vertical")
     speed = _one_of(t, SPEED_MODES, _SPEED_UNITS, "speed")
     if speed[0] == "throttle" and not 0.0 <= speed[1] <= 1.0:
@@ -244,6 +252,10 @@ def parse_maneuver(data: dict, *, text: str = "", source: str = "<maneuver>") ->
     output_rate = t.get("output_rate_hz", float, 20.0, positive=True)
     integration_rate = t.get("integration_rate_hz", float, 120.0, positive=True)
     pilot_rate = t.get("pilot_rate_hz", float, 60.0, positive=True)
+    if duration * output_rate < 3.0:
+        # the truth's derivatives need 4 instants (a 0.01-s flight ended in a numpy traceback)
+        raise ConfigError(source, "duration_s", f"expected at least 3 output steps ({3.0 / output_rate:g} s at "
+                          f"output_rate_hz = {output_rate:g}), got {duration:g}")
     for key, rate in (("output_rate_hz", output_rate), ("pilot_rate_hz", pilot_rate)):
         ratio = integration_rate / rate
         if rate > integration_rate or abs(ratio - round(ratio)) > 1e-9:
@@ -270,6 +282,9 @@ def parse_maneuver(data: dict, *, text: str = "", source: str = "<maneuver>") ->
                     min_height=lim.get("min_height_m", float, d.min_height),
                     max_rate=lim.get("max_rate_deg_s", float, d.max_rate / DEG, positive=True) * DEG)
     lim.done()
+    if not limits.alpha_min < limits.alpha_max:
+        raise ConfigError(source, "limits.alpha_max_deg", f"expected above limits.alpha_min_deg "
+                          f"({limits.alpha_min / DEG:g}), got {limits.alpha_max / DEG:g}")
     phases = tuple(_phase(p, i) for i, p in enumerate(t.tables("phase")))
     if not phases:
         raise ConfigError(source, "phase", "missing; expected at least one [[phase]] table")
