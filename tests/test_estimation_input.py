@@ -811,3 +811,22 @@ def test_recorded_quantization_enters_the_weights(flat_truth):
     stated = example_config(4).with_(measurement_sigma={"h": 5.0})
     pb = build_problem(meas, stated)
     assert pb.sigma[pb.channels.index("h")] == 5.0 and not any("quantization" in n for n in pb.notes)
+
+
+def test_a_state_undetermined_at_the_solution_fails_the_verdict(flat_truth):
+    """SMACK asked whether the data determine every state only at its first nominal; an alpha
+    scale factor with estimated winds (a helper's JSBSim record) was determined there (1-sigma
+    0.02) and converged to 317 +- 354 with the vertical wind taking up the air-relative motion,
+    "converged". The information at the solution is asked too: here a solution's information
+    with the scale factor's row made weak (as at that solution) names it."""
+    meas = sense(flat_truth, load_suite("example1"), seed=5)
+    res = estimate(meas, example_config(1).with_(scale_factor=("alpha",)))
+    assert res.success and api._undetermined_directions(res.problem, res.solution, "euler") == []
+    Y, M, S, K = res.solution.backward_info
+    j = res.problem.names.index("alpha_scale_factor")
+    weak = M.copy()
+    weak[0, j, :] *= 1e-7
+    weak[0, :, j] *= 1e-7
+    res.solution.backward_info = (Y, weak, S, K)
+    found = api._undetermined_directions(res.problem, res.solution, "euler")
+    assert len(found) == 1 and found[0].startswith("alpha_scale_factor (1-sigma") and "at the solution" in found[0]

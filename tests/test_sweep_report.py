@@ -375,7 +375,8 @@ def test_sweep_report_scores_the_rms_error_so_a_bias_shows():
     from testbed.study.tasks import score_estimate
 
     t = np.arange(10.0)
-    truth = xr.Dataset({"tas": ("time", np.full(10, 100.0))}, coords={"time": t})
+    truth = xr.Dataset({"tas": ("time", np.full(10, 100.0), {"units": "m s-1"})},
+                       coords={"time": ("time", t, {"units": "s"})})
     est = truth.copy()
     est["tas"] = est["tas"] + 1.0 + np.where(np.arange(10) % 2 == 0, 0.5, -0.5)   # mean 1, dev 0.5 [m/s]
     values, _ = score_estimate(est, None, truth, ["tas"])

@@ -387,13 +387,24 @@ def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=No
 def _undetermined_directions(problem, sol, attitude: str) -> list:
     """Named directions of the initial-state information the data do not determine.
 
-    SMACK reports them (``sol.unresolved``, at its first nominal). The EKF-RTS methods start
+    SMACK reports them (``sol.unresolved``, at its first nominal), and the states whose sigma at
+    the solution is beyond any physical value (``smack.SIGMA_BOUNDS``). The EKF-RTS methods start
     from a diffuse prior, whose finite variance hides them (a single radar plot gave a
     north sigma of 500 m and an airspeed 160 kt off, "converged"), so for them the
     information is computed at the solution, as ``--check`` does."""
     unresolved = list(getattr(sol, "unresolved", None) or [])
-    if unresolved or getattr(problem.config, "method", "smack") == "smack" or getattr(sol, "d", None) is None:
+    if unresolved or getattr(sol, "d", None) is None:
         return unresolved
+    if getattr(problem.config, "method", "smack") == "smack":
+        # at the solution too: a state determined at the first nominal may not be at the end (an
+        # alpha scale factor with estimated winds converged to 317 +- 354, the vertical wind
+        # taking up the air-relative motion, J' lower than the true solution's)
+        if attitude == "quaternion" or getattr(sol, "X", None) is None:
+            return unresolved
+        back = getattr(sol, "backward_info", None)
+        M0 = back[1][0] if back is not None else smack.backward_pass(problem, sol.X, sol.d)[0]
+        return [f"{nm} (1-sigma {sg:.3g} SI at the solution, beyond any physical value)"
+                for nm, sg in smack.implausible_sigmas(problem.P0_inv + M0, problem.names)]
     if attitude == "quaternion":
         from .quaternion import initial_information
 
@@ -575,9 +586,9 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     if unresolved:
         # e.g. one radar plot and no air data: the track's offset and velocity trade freely
         undetermined = (f"not determined: the data do not determine these direction(s) or state(s) of the "
-                        f"initial state: {'; '.join(unresolved)}; along them the estimate means nothing (it is "
-                        "the initial guess, its sigmas unbounded or beyond any physical value). Fit a channel that "
-                        "sees them, or give a-priori "
+                        f"initial state: {'; '.join(unresolved)}; along them the estimate means nothing (the "
+                        "solution moves freely along them: its sigmas are unbounded or beyond any physical value). "
+                        "Fit a channel that sees them, or give a-priori "
                         "information (P0) in an estimation file")
     lin = None
     if getattr(sol, "X", None) is None:
