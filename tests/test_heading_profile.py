@@ -81,3 +81,45 @@ def test_estimates_without_the_profile_say_so(method, attitude):
     note = res.dataset.attrs["heading_sigma_note"]
     assert "psi_sigma is the Gauss-Newton one" in note and "--method smack --attitude euler" in note
     assert note in res.message
+
+
+def test_a_profile_flat_to_90_degrees_is_not_determined():
+    """A profile sigma beyond 90 deg (J' rises by less than a sigma's worth with the heading
+    pinned at +-90 deg) is a heading the data do not determine: the verdict says so, naming
+    the rises; a profile within 90 deg passes."""
+    from testbed.estimation.api import _flat_profile_message
+    from testbed.estimation.profile import HeadingProfile
+
+    flat = HeadingProfile(np.radians([-90.0, 90.0]), np.array([0.12, 0.2]), np.array([5, 5]), np.radians(112.0),
+                          np.radians(3.0), np.zeros((2, 2)))
+    msg = _flat_profile_message(flat)
+    assert msg.startswith("not determined: the heading -- pinned at +-90 deg") and "0.12 and 0.2" in msg
+    ok = HeadingProfile(np.radians([-9.0, 9.0]), np.array([0.2, 0.25]), np.array([5, 5]), np.radians(13.4),
+                        np.radians(3.0), np.zeros((2, 2)))
+    assert _flat_profile_message(ok) is None and _flat_profile_message(None) is None
+
+
+def test_a_profile_read_beyond_twice_its_probes_is_probed_again(ex2, monkeypatch):
+    """A profile that rises by 0.02 at +-3 Gauss-Newton sigmas reads as a sigma 15x the probe
+    if the quadratic is extrapolated; it is probed again at that sigma (up to three pairs, the
+    last at +-90 deg), and the sigma is the last pair's: here the second pair, at 5x the first
+    half-width, sees J'_p = 1 - cos(delta) (a 1-rad sigma at the optimum) and stops there."""
+    from types import SimpleNamespace
+
+    from testbed.estimation import profile
+
+    sol = ex2.solution
+    J0 = float(sol.cost_history[-1])
+    calls = []
+
+    def fake_pinned(problem, s, delta, rel_tol, max_iterations, sigma_gn):
+        calls.append(delta)
+        shape = 0.02 * (delta / (3 * sigma_gn)) ** 2 if len(calls) <= 2 else 1.0 - np.cos(delta)
+        return J0 + shape, SimpleNamespace(converged=True, iterations=1, X=s.X)
+
+    monkeypatch.setattr(profile, "_pinned", fake_pinned)
+    prof = profile.heading_profile(ex2.problem, sol)
+    first, second = abs(calls[0]), abs(calls[2])
+    assert second == pytest.approx(min(first / np.sqrt(0.04), np.pi / 2))
+    assert prof.deltas[1] == pytest.approx(second)
+    assert prof.sigma == pytest.approx(second / np.sqrt(2 * (1 - np.cos(second))))

@@ -500,6 +500,21 @@ def _flat_heading_message(problem, rise) -> str | None:
                "Fit psi, a position, radar or velocity channel, or air data with winds that vary"))
 
 
+def _flat_profile_message(profile) -> str | None:
+    """The message when the heading's profile likelihood (``profile.py``) leaves it within
+    +-90 deg: J' rises by less than one sigma's worth there (a C172 record with measured
+    winds: errors of 35-140 deg, profile sigmas of 17-48 deg read at +-9.5 deg)."""
+    from .profile import UNDETERMINED_SIGMA
+
+    if profile is None or not profile.sigma > UNDETERMINED_SIGMA:
+        return None
+    h = float(np.degrees(np.max(np.abs(profile.deltas))))
+    return (f"not determined: the heading -- pinned at +-{h:.3g} deg from the estimate, every other state "
+            f"re-optimized, J' rises by only {profile.rise[0]:.3g} and {profile.rise[1]:.3g} (its profile "
+            f"likelihood's 1-sigma is {np.degrees(profile.sigma):.3g} deg), so only the wind's variation sees it "
+            "and not to within 90 deg. Fit psi, a position, radar or velocity channel")
+
+
 def check_heading(report, problem, nominal) -> None:
     """``--check``: mark the report when the heading is flat at the nominal
     (:func:`_undetermined_heading`)."""
@@ -610,7 +625,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
         ds.attrs["bias_score"] = "not made (the estimate failed an earlier check)"
     misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
-    heading = _flat_heading_message(problem, rise)
+    heading = _flat_heading_message(problem, rise) or _flat_profile_message(getattr(sol, "heading_profile", None))
     for bad in (misfit, undetermined, heading):
         if success and bad:
             success, message = False, bad
