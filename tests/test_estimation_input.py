@@ -830,3 +830,16 @@ def test_a_state_undetermined_at_the_solution_fails_the_verdict(flat_truth):
     res.solution.backward_info = (Y, weak, S, K)
     found = api._undetermined_directions(res.problem, res.solution, "euler")
     assert len(found) == 1 and found[0].startswith("alpha_scale_factor (1-sigma") and "at the solution" in found[0]
+
+
+def test_a_misfit_blames_the_euler_model_only_near_the_vertical(flat_truth):
+    """A 60-deg bank at 5 deg pitch, its 2J'/m high because the forcing was too stiff, was told
+    "near the vertical, use --attitude quaternion": the attitude model is named first only where
+    the measured pitch comes within 30 deg of the vertical."""
+    pb = build_problem(sense(flat_truth, load_suite("example4"), seed=1), example_config(4))
+    m = int(np.count_nonzero(pb.mask))
+    _, msg = api.goodness_of_fit(pb, 10.0 * m)
+    assert "Q) too stiff" in msg and "--attitude quaternion" not in msg
+    pb.z[:, pb.channels.index("theta")] = np.radians(75.0)
+    _, msg = api.goodness_of_fit(pb, 10.0 * m)
+    assert "the Euler model near the vertical (measured pitch up to 75 deg: use --attitude quaternion)" in msg

@@ -213,16 +213,37 @@ def euler_singularity(problem):
 MAX_REDUCED_CHI2 = 4.0
 
 
+#: A measured pitch beyond this puts the Euler model first among a misfit's likely causes. [rad]
+NEAR_VERTICAL_PITCH = np.radians(60.0)
+
+
+def _near_vertical(problem) -> str | None:
+    """``"pitch up to X deg"`` where the fitted pitch comes within 30 deg of the vertical, ""
+    where it stays away from it, None where no pitch is fitted."""
+    channels = list(getattr(problem, "channels", []) or [])
+    if "theta" not in channels:
+        return None
+    pitch = np.abs(np.asarray(problem.z)[:, channels.index("theta")])
+    top = float(np.nanmax(pitch)) if np.any(np.isfinite(pitch)) else 0.0
+    return f"measured pitch up to {np.degrees(top):.0f} deg" if top > NEAR_VERTICAL_PITCH else ""
+
+
 def goodness_of_fit(problem, cost: float, attitude: str = "euler") -> tuple[float, str | None]:
     """(2 J' / m, message or None): m = number of fitted samples; message when above the limit.
     ``attitude``: the model that was fitted (its likely causes differ)."""
     m = int(np.count_nonzero(problem.mask))
     chi2 = 2.0 * cost / max(m, 1)
     if chi2 > MAX_REDUCED_CHI2:
-        causes = ("wrong attitude model (near the vertical, use --attitude quaternion), mis-stated sigmas or a "
-                  "wrong local minimum") if attitude == "euler" else (
-                  "mis-stated sigmas, forcing weights (Q) too stiff for the maneuver, an unmodelled instrument "
+        causes = ("mis-stated sigmas, forcing weights (Q) too stiff for the maneuver, an unmodelled instrument "
                   "error, or a wrong local minimum")
+        if attitude == "euler":
+            # the attitude model first only where the flight comes near the vertical (a 60-deg bank
+            # at 5 deg pitch was told to use --attitude quaternion; its cause was Q)
+            near = _near_vertical(problem)
+            if near is None:
+                causes += "; if the flight comes near the vertical, the Euler model (use --attitude quaternion)"
+            elif near:
+                causes = f"the Euler model near the vertical ({near}: use --attitude quaternion), " + causes
         if getattr(problem.config, "method", None) == "ekf-rts":
             # one pass linearized about its own predictions: the paper's case against it
             causes = ("the one EKF pass, linearized about its own predictions, did not reach the minimum (SMACK "
