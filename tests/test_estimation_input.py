@@ -330,10 +330,12 @@ def test_a_multi_run_file_reports_each_runs_fit_and_notes():
     tr = kinematic_truth(duration=180.0, rate=20.0)
     tr.attrs.pop("earth_model", None)          # no origin either: each run gets the flat-Earth note
     tr.attrs.pop("origin_lat", None)
-    meas = sense(tr, load_suite("example4"), seed=1, runs=2)
+    meas = sense(tr, load_suite("example4"), seed=1, runs=2).assign_coords(run=[101, 202])
     res = estimate(meas, example=4)
-    chi = res.dataset.attrs["reduced_chi2"].split()
-    assert len(chi) == 2 and chi[0] != chi[1]
+    chi = res.dataset.attrs["reduced_chi2"]
+    assert len(chi) == 2 and chi[0] != chi[1] and chi.dtype == float
+    assert list(res.dataset["run"].values) == [101, 202]                  # the record's labels
+    assert list(res.dataset.attrs["iterations"]) == res.iterations
     assert res.success and "notes: run 0:" in res.message and "run 1:" in res.message
     assert res.dataset.attrs["notes"].startswith("run 0: ")
 
@@ -843,3 +845,22 @@ def test_a_misfit_blames_the_euler_model_only_near_the_vertical(flat_truth):
     pb.z[:, pb.channels.index("theta")] = np.radians(75.0)
     _, msg = api.goodness_of_fit(pb, 10.0 * m)
     assert "the Euler model near the vertical (measured pitch up to 75 deg: use --attitude quaternion)" in msg
+
+
+def test_the_front_door_refuses_arguments_it_would_have_misread(flat_truth):
+    """A path for meas raised "'str' object has no attribute 'encoding'"; a number for the
+    config a pathlib TypeError; example=5.7 ran as 5 and True as 1; attitude='quat' named the
+    Euler model's builder. A dict of an estimation file's tables is a config."""
+    meas = sense(flat_truth, load_suite("example4"), seed=1)
+    with pytest.raises(TypeError, match="meas must be an xarray.Dataset .*read_flight_data"):
+        estimate("meas.nc", example=4)
+    with pytest.raises(ConfigError, match=r"config: expected an estimation file's path, an EstimationConfig or a dict"):
+        estimate(meas, 5)
+    for bad in (5.7, True, 6):
+        with pytest.raises(ConfigError, match=rf"example: expected a paper example 1\.\.5, got {bad!r}"):
+            estimate(meas, example=bad)
+    with pytest.raises(ConfigError, match=r"attitude: expected one of \['euler', 'quaternion'\], got 'quat'"):
+        estimate(meas, example=4, attitude="quat")
+    res = estimate(meas, {"channels": {"fit": list(example_config(4).fit),
+                                       "known_inputs": ["wind_n", "wind_e", "wind_d"]}})
+    assert res.success

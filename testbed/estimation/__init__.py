@@ -9,7 +9,7 @@ Layers (pure functions below, I/O only in ``api``):
 * :mod:`.profile` -- the heading's profile likelihood where only the wind's variation fixes it.
 * :mod:`.observability` -- the ``--check`` report.
 * :mod:`.examples` -- Table 1 as configurations; :mod:`.config` -- estimation TOML files.
-* :mod:`.metrics` -- Table-2 error statistics, normalized errors.
+* :mod:`testbed.metrics` -- Table-2 error statistics, normalized errors.
 * :mod:`.api` -- :func:`estimate`, :data:`METHODS`, the ``estimate`` CLI verb.
 """
 from .api import METHODS, EstimateResult, add_parser, estimate, run

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -22,13 +23,15 @@ import xarray as xr
 from threadpoolctl import ThreadpoolController
 
 
-from .config import EstimationConfig, EstimationConfigError, is_parameter, load_config
+from .config import (ATTITUDE_MODELS, EstimationConfig, EstimationConfigError, config_from_dict,
+                     is_parameter, load_config)
 from .examples import example_config
 from .init import initial_guess
 from .observability import check_observability
 from .output import estimate_dataset
 from .problem import build_problem, misfit_window
 from .measurement import CHANNELS
+from testbed.errors import FlightDataError
 from testbed.units import SI_UNITS
 from . import smack
 from .smack import SmackSolution
@@ -154,11 +157,23 @@ def resolve_config(config=None, *, example=None, attitude=None, method=None) -> 
         raise EstimationConfigError("<estimate>", "config", "give exactly one of an estimation config "
                                     "(--config) and a paper example (--example N)")
     if example is not None:
+        if isinstance(example, bool) or not isinstance(example, (int, np.integer)) or not 1 <= example <= 5:
+            # 5.7 ran as 5 and True as 1 (int() of them)
+            raise EstimationConfigError("<estimate>", "example", f"expected a paper example 1..5, got {example!r}")
         cfg = example_config(int(example))
     elif isinstance(config, EstimationConfig):
         cfg = config
-    else:
+    elif isinstance(config, dict):
+        cfg = config_from_dict(config, "<estimate config dict>")
+    elif isinstance(config, (str, os.PathLike)):
         cfg = load_config(config)
+    else:
+        raise EstimationConfigError("<estimate>", "config", f"expected an estimation file's path, an EstimationConfig "
+                                    f"or a dict of an estimation file's tables, got {type(config).__name__} "
+                                    f"{config!r} (a paper example is example=N)")
+    for name, value, choices in (("attitude", attitude, ATTITUDE_MODELS), ("method", method, tuple(METHODS))):
+        if value is not None and value not in choices:
+            raise EstimationConfigError("<estimate>", name, f"expected one of {list(choices)}, got {value!r}")
     # an option that overrides the file says so in the source, so that a refusal of its value
     # names the option, not a key the file may not even have
     if attitude is not None and attitude != cfg.attitude:
@@ -748,12 +763,13 @@ def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitu
     meas : xarray.Dataset
         Measurements per the file contract, SI or any known units; NaN where no sample. A
         ``run`` dim in front of ``time`` is estimated run by run.
-    config : str, Path or EstimationConfig, optional
-        Estimation file / config (exclusive with ``example``).
+    config : str, Path, EstimationConfig or dict, optional
+        Estimation file, config, or the tables of an estimation file as a dict (exclusive with
+        ``example``).
     example : int, optional
         Paper example 1..5 (Table 1).
-    method : {"smack", "ekf-rts"}, optional
-        Overrides the config's method.
+    method : {"smack", "ekf-rts", "iekf-rts"}, optional
+        Overrides the config's method (a key of :data:`METHODS`).
     attitude : {"euler", "quaternion"}, optional
         Overrides the config's attitude model.
     check_only : bool
@@ -778,9 +794,16 @@ def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitu
 
 
 def _estimate(meas, config, example, method, attitude, check_only, source, lean=False):
+    if not isinstance(meas, xr.Dataset):
+        # a path here raised "'str' object has no attribute 'encoding'"
+        hint = " (read a file with testbed.io.read_flight_data)" if isinstance(meas, (str, os.PathLike)) else ""
+        raise TypeError(f"estimate: meas must be an xarray.Dataset of the flight-data contract, got "
+                        f"{type(meas).__name__}{hint}")
     cfg = resolve_config(config, example=example, attitude=attitude, method=method)
     source = source or str(meas.encoding.get("source", meas.attrs.get("title", "<dataset>")))
     if "run" in meas.dims:
+        if meas.sizes["run"] == 0:
+            raise FlightDataError(f"{source}: dimension 'run' has no realization; expected at least one")
         results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {i}]", check_only, lean)
                    for i in range(meas.sizes["run"])]
         if check_only:
@@ -793,12 +816,16 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             dsets = [d.reindex(iteration=np.arange(nit)) for d in dsets]
             ds = xr.concat(dsets, dim="run", data_vars="all", coords="minimal", compat="override",
                            combine_attrs="override")
-            ds = ds.assign_coords(run=np.arange(len(dsets)))
+            # the record's own run labels (they were renumbered 0, 1, ...)
+            labels = meas["run"].values if "run" in meas.coords else np.arange(len(dsets))
+            ds = ds.assign_coords(run=("run", labels, dict(meas["run"].attrs) if "run" in meas.coords else
+                                       {"long_name": "realization of the measurement errors"}))
             ds.attrs["converged"] = int(ok)
-            ds.attrs["iterations"] = " ".join(str(r.iterations) for r in results)
+            # per run, as numbers (a single record's are a number too)
+            ds.attrs["iterations"] = np.array([int(r.iterations) for r in results])
             ds.attrs["message"] = " | ".join(r.message for r in results)
             # per-run verdict attributes, not run 0's (the concat keeps the first run's attrs)
-            ds.attrs["reduced_chi2"] = " ".join(f"{d.attrs.get('reduced_chi2', float('nan')):.6g}" for d in dsets)
+            ds.attrs["reduced_chi2"] = np.array([float(d.attrs.get("reduced_chi2", np.nan)) for d in dsets])
             for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined"):
                 per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
                 ds.attrs.pop(key, None)

@@ -220,14 +220,16 @@ def _constants(problem, X, P0):
         ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
         unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
         data[nm] = ((), float(X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
-        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P0[i, i], 0.0))), {"units": unit})
+        data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P0[i, i], 0.0))),
+                               {"units": unit, "long_name": f"1-sigma of the estimated {nm.replace('_', ' ')}"})
     return data
 
 
 def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
     """The Dataset of ``data`` with ``cost`` per iteration and the file's attributes."""
     data["cost"] = cost_variable(sol)
-    coords["iteration"] = ("iteration", np.arange(len(sol.cost_history)))
+    coords["iteration"] = ("iteration", np.arange(len(sol.cost_history)),
+                           {"long_name": "iteration of the estimator (0: the initial guess)"})
     cfg = problem.config
     attrs = {
         "Conventions": "CF-1.8", "featureType": "trajectory",

@@ -113,7 +113,8 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
     data.update(_euler_output.residual_variables(problem, problem.predict(sol.Q, sol.X)[0]))
     data["cost"] = _euler_output.cost_variable(sol)
     coords = {"time": time_coordinate(problem),
-              "iteration": ("iteration", np.arange(len(sol.cost_history)))}
+              "iteration": ("iteration", np.arange(len(sol.cost_history)),
+                            {"long_name": "iteration of the estimator (0: the initial guess)"})}
     cfg = problem.config
     attrs = {
         "Conventions": "CF-1.8", "featureType": "trajectory",

@@ -532,6 +532,9 @@ def write_flight_data(ds: xr.Dataset, path) -> Path:
             if spec.standard_name is not None:
                 a.setdefault("standard_name", spec.standard_name)
         out[name].attrs = _netcdf_attrs(a, f"{name}.", source)
+    for name in out.coords:
+        # CF (2.5.1): no _FillValue on a coordinate variable (xarray adds NaN to float ones)
+        out[name].encoding["_FillValue"] = None
     return write_netcdf_atomic(out, path)
 
 
