@@ -24,6 +24,7 @@ from testbed.io import read_flight_data, validate_flight_data, write_flight_data
 from testbed.sim import fly as fly_module
 from testbed.sim.fly import FlightError, fly, fly_cached
 from testbed.sim.maneuver import DEFAULT_MANEUVER, Limits, load_maneuver, parse_maneuver
+from testbed.units import KNOT
 
 DEG = math.pi / 180
 OMEGA_EARTH = 7.292115e-5  # rad s-1, WGS-84
@@ -270,3 +271,31 @@ def test_every_shipped_maneuver_flies(name):
         dots = np.abs(np.sum(q[1:] * q[:-1], axis=-1))
         assert dots.min() > math.cos(10 * DEG / 2)
     del t
+
+
+def test_missed_targets_are_noted():
+    """A target the pilot cannot reach (a 60-deg bank at 390 kt losing speed at full throttle,
+    a roll rate flown at 60 %) was flown without a word. pilot_notes compares each phase's end
+    with its targets: on a truth that holds 380 kt where the phase asks 390, and turns 80 of
+    the 90 deg asked, both are named; the phases' sum against duration_s too."""
+    from testbed.sim.fly import pilot_notes
+    from testbed.sim.maneuver import Phase
+
+    t = np.arange(0.0, 60.0, 0.5)
+    n = t.size
+    ds = xr.Dataset({"tas": ("time", np.full(n, 380 * KNOT)), "phi": ("time", np.full(n, 0.5)),
+                     "psi": ("time", np.radians(np.linspace(0.0, 80.0, n))), "altitude": ("time", np.full(n, 6000.0)),
+                     "theta": ("time", np.zeros(n)), "alpha": ("time", np.zeros(n)), "az": ("time", np.full(n, -9.81)),
+                     "vd": ("time", np.zeros(n)), "wind_d": ("time", np.zeros(n)), "p": ("time", np.zeros(n)),
+                     "q": ("time", np.zeros(n))}, coords={"time": t}, attrs={"gravity": 9.81})
+    m = dataclasses.replace(load_maneuver(), duration=60.0, phases=(
+        Phase("turn", 60.0, ("turn", np.radians(90.0)), ("climb_rate", 0.0), ("airspeed", 390 * KNOT)),))
+    notes = pilot_notes(m, ds)
+    assert len(notes) == 2
+    assert notes[0].startswith("phase 1 (turn, 0-60 s): turn target 90 deg, flown 80 deg")
+    assert "airspeed target 390 kt, flown 380 kt" in notes[1]
+    longer = dataclasses.replace(m, duration=50.0)
+    assert "the phases take 60 s and the flight duration_s is 50 s" in pilot_notes(longer, ds)[-1]
+    ok = dataclasses.replace(m, phases=(Phase("turn", 60.0, ("turn", np.radians(80.0)), ("climb_rate", 0.0),
+                                              ("airspeed", 381 * KNOT)),))
+    assert pilot_notes(ok, ds) == []

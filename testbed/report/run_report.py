@@ -635,6 +635,9 @@ def run_document(rf: RunFiles) -> Document:
         f"{truth.attrs.get('title', 'Truth')}. {alt}height above the radar site's tangent plane (h) "
         f"{h.min():.0f} to {h.max():.0f} m; {truth.sizes['time']} truth samples at "
         f"{1.0 / np.median(np.diff(t)):.0f} Hz."))
+    if truth.attrs.get("pilot_notes"):
+        man_sec.blocks.append(Banner(f"The pilot missed targets of the maneuver file (the flight is not quite the "
+                                     f"one it asks for): {truth.attrs['pilot_notes']}", "note"))
     man_sec.blocks.append(FigureBlock(F.fig_ground_track(truth), "Ground track relative to the radar site (the "
                                       "origin of the flat frame).", ident="fig-track"))
     man_sec.blocks.append(FigureBlock(F.fig_flight_histories(truth), "Altitude, true airspeed, bank and heading "

@@ -36,6 +36,7 @@ from testbed.sim import jsbsim_adapter as jsb
 from testbed.sim.maneuver import AIRCRAFT_DIR, DEG, Maneuver, load_maneuver, phase_at
 from testbed.sim.pilot import Pilot, load_pilot_gains
 from testbed.sim.wind import wind_at
+from testbed.units import KNOT
 
 
 class FlightError(RuntimeError):
@@ -291,9 +292,82 @@ def truth_dataset(m: Maneuver, raw: RawFlight) -> xr.Dataset:
 
 
 def fly(maneuver: Maneuver | str | Path | None = None, progress: bool = False) -> xr.Dataset:
-    """Fly a maneuver (object, path, shipped name, or the default) and return its truth."""
+    """Fly a maneuver (object, path, shipped name, or the default) and return its truth; the
+    targets the pilot did not reach are in its ``pilot_notes`` attribute (:func:`pilot_notes`)."""
     m = maneuver if isinstance(maneuver, Maneuver) else load_maneuver(maneuver)
-    return truth_dataset(m, fly_raw(m, progress=progress))
+    ds = truth_dataset(m, fly_raw(m, progress=progress))
+    notes = pilot_notes(m, ds)
+    if notes:
+        ds.attrs["pilot_notes"] = "; ".join(notes)
+    return ds
+
+
+#: How far from its target a phase may end before the truth says so: over the last quarter of
+#: the phase (at least its last 2 s), the mean of the tracked quantity; for rate targets the
+#: mean over the phase against the target. Wider than the pilot's settling on the shipped
+#: maneuvers (their misses are all below half of these).
+TARGET_TOLERANCE = {"airspeed": 5.0 * KNOT, "bank": 3.0 * DEG, "heading": 5.0 * DEG, "turn": 5.0 * DEG,
+                    "climb_rate": 1.0, "flight_path": 1.0 * DEG, "pitch": 1.0 * DEG, "alpha": 1.0 * DEG,
+                    "load_factor": 0.25}
+#: A rate target (roll_rate, pitch_rate) flown on average below this fraction of itself is missed.
+RATE_TARGET_FRACTION = 0.8
+
+
+def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
+    """The targets a flown maneuver missed, phase by phase, and phases that do not add up to
+    the flight's duration: a pilot that cannot hold a target (a 60-deg bank at 390 kt losing
+    speed at full throttle, a roll rate flown at 60 %) flies on, and the truth is a flight,
+    only not the one the file asked for. Pure: the maneuver and its truth in, text out."""
+    t = ds["time"].values
+    g = float(ds.attrs.get("gravity", 9.80665))
+    series = {
+        "airspeed": ds["tas"].values, "bank": ds["phi"].values, "heading": ds["psi"].values,
+        "climb_rate": np.gradient(ds["altitude"].values, t), "pitch": ds["theta"].values,
+        "alpha": ds["alpha"].values, "load_factor": -ds["az"].values / g,
+        "flight_path": np.arcsin(np.clip(-(ds["vd"].values - ds["wind_d"].values) / np.maximum(ds["tas"].values, 1.0),
+                                         -1.0, 1.0)),
+        "roll_rate": ds["p"].values, "pitch_rate": ds["q"].values,
+    }
+    units = {"airspeed": (1.0 / KNOT, "kt"), "climb_rate": (1.0, "m/s"), "load_factor": (1.0, "g"),
+             "roll_rate": (1.0 / DEG, "deg/s"), "pitch_rate": (1.0 / DEG, "deg/s")}
+    notes = []
+    start = 0.0
+    for i, ph in enumerate(m.phases):
+        end = t[-1] if i == len(m.phases) - 1 else min(start + ph.duration, t[-1])
+        if end <= start:
+            break
+        tail = (t >= max(start + 0.75 * (end - start), end - 2.0)) & (t <= end)
+        whole = (t >= start) & (t <= end)
+        for mode, target in (ph.lateral, ph.vertical, ph.speed):
+            if mode == "throttle" or not whole.any():
+                continue
+            factor, unit = units.get(mode, (1.0 / DEG, "deg"))
+            if mode in ("roll_rate", "pitch_rate"):
+                got = float(np.mean(series[mode][whole]))
+                missed = target != 0 and got / target < RATE_TARGET_FRACTION
+            elif mode == "turn":
+                psi = np.unwrap(series["heading"][whole])
+                got = float(psi[-1] - psi[0])
+                missed = abs(got - target) > TARGET_TOLERANCE["turn"]
+            elif mode == "heading":
+                got = float(series["heading"][whole][-1])
+                missed = abs(float(np.angle(np.exp(1j * (got - target))))) > TARGET_TOLERANCE["heading"]
+            else:
+                got = float(np.mean(series[mode][tail]))
+                missed = abs(got - target) > TARGET_TOLERANCE[mode]
+            if missed:
+                notes.append(f"phase {i + 1} ({ph.name}, {start:.0f}-{end:.0f} s): {mode.replace('_', ' ')} target "
+                             f"{target * factor:.4g} {unit}, flown {got * factor:.4g} {unit}"
+                             + (" (mean over the phase)" if mode in ("roll_rate", "pitch_rate") else
+                                " (at the phase's end)" if mode in ("turn", "heading") else
+                                " (mean over the phase's last quarter)"))
+        start += ph.duration
+    planned = sum(ph.duration for ph in m.phases)
+    if abs(planned - m.duration) > 1e-6:
+        notes.append(f"the phases take {planned:g} s and the flight duration_s is {m.duration:g} s: "
+                     + ("the flight ends inside the phases" if planned > m.duration else
+                        "the last phase is flown to the end"))
+    return notes
 
 
 # -- cache -------------------------------------------------------------------------------
