@@ -155,11 +155,23 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
         known = q.startswith("wind") and not problem.model.has("wind_n")
         attrs = {"units": unit, "long_name": ("estimated " if not known else "known input: ") + _LONG[q]}
         data[q] = (("time",), v, attrs)
-        data[f"{q}_sigma"] = (("time",), sig[q], {"units": unit, "long_name": f"1-sigma of {q}" + (
-            " (known input, not estimated)" if known else " from the smoothed covariance")})
+        data[f"{q}_sigma"] = sigma_variable(q, sig[q], unit, known)
     data.update(_constants(problem, X, P0.get("P")))
     data.update(residual_variables(problem, problem.predict(X)[0]))
     return _with_cost(data, coords, problem, sol, method, attitude, extra_attrs)
+
+
+def sigma_variable(q: str, sigma, unit: str, known: bool) -> tuple:
+    """The ``{q}_sigma`` variable of an output quantity (both attitude models). A wind
+    direction's sigma is at most pi: linearized it is sigma_speed / speed (28.9 rad at a
+    calm), and beyond pi any direction fits."""
+    sigma = np.asarray(sigma, float)
+    note = ""
+    if q == "wind_from":
+        sigma = np.minimum(sigma, np.pi)
+        note = " (at most pi: where the wind is within its sigma of calm, any direction)"
+    return (("time",), sigma, {"units": unit, "long_name": f"1-sigma of {q}" + (
+        " (known input, not estimated)" if known else " from the smoothed covariance") + note})
 
 
 def residual_variables(problem, y) -> dict:

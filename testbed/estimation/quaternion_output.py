@@ -100,8 +100,7 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
         known = q.startswith("wind") and not winds_state
         data[q] = (("time",), v, {"units": unit, "long_name": ("estimated " if not known else "known input: ")
                                   + long.get(q, q)})
-        data[f"{q}_sigma"] = (("time",), sig[q], {"units": unit, "long_name": f"1-sigma of {q}" + (
-            " (known input, not estimated)" if known else " from the smoothed covariance")})
+        data[f"{q}_sigma"] = _euler_output.sigma_variable(q, sig[q], unit, known)
     for i, nm in enumerate(("qw", "qx", "qy", "qz")):
         data[nm] = (("time",), Qc[:, i], {"units": "1", "long_name": f"estimated attitude quaternion "
                                           f"NED to body, {'scalar part' if i == 0 else nm[1]}"})

@@ -166,7 +166,8 @@ def truth_rate(time: np.ndarray, source: str) -> float:
     time = np.asarray(time, float)
     if time.ndim != 1 or time.size < 2:
         raise FlightDataError(f"{source}: 'time' must be 1-D with at least 2 instants, got shape {time.shape}")
-    return 1.0 / float(np.median(np.diff(time)))
+    # to 12 digits: a 20-Hz clock read 20.000000000001137 Hz in every channel's sensor_rate
+    return float(f"{1.0 / float(np.median(np.diff(time))):.12g}")
 
 
 def rate_above_truth(rate: float | None, truth_hz: float) -> bool:
