@@ -103,10 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     from testbed.pipeline import add_parser as add_run
     from testbed.report import add_parser as add_report
+    from testbed.estimation.tuning import add_parser as add_tune
     from testbed.study.cli import add_parser as add_sweep
 
     add_sense(sub)
     add_estimate(sub)
+    add_tune(sub)
     add_run(sub)
     add_report(sub)
     add_sweep(sub)

@@ -100,8 +100,14 @@ def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
     FlightDataError
         A variable without a ``units`` attribute of its dimension, or a bad ``time``.
     """
-    te, _ = time_seconds(est["time"], _source(est))
-    tt, _ = time_seconds(truth["time"], _source(truth))
+    te, origin_e = time_seconds(est["time"], _source(est))
+    tt, origin_t = time_seconds(truth["time"], _source(truth))
+    origin_e = origin_e or est["time"].attrs.get("time_origin")
+    origin_t = origin_t or truth["time"].attrs.get("time_origin")
+    if origin_e and origin_t and origin_e != origin_t:
+        # both on absolute clocks: on the truth's (a datetime64 estimate from 10 s into the
+        # truth was compared 10 s early: psi 14 deg off)
+        te = te + _seconds_between(origin_t, origin_e, est, truth)
     if te.size and tt.size and (te[0] < tt[0] - TIME_COVER_TOLERANCE_S or te[-1] > tt[-1] + TIME_COVER_TOLERANCE_S):
         raise ValueError(f"the truth {_source(truth)} covers {tt[0]:.6g}-{tt[-1]:.6g} s and the estimate "
                          f"{_source(est)} {te[0]:.6g}-{te[-1]:.6g} s; expected a truth that covers every instant "
@@ -114,6 +120,16 @@ def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
     e = quantity_si(est, name)
     d = e - tr_at
     return frames.wrap_angle(d) if wrapped else d
+
+
+def _seconds_between(earlier: str, later: str, est, truth) -> float:
+    """``later - earlier`` in seconds, two ISO 8601 instants (time origins)."""
+    try:
+        a, b = (np.datetime64(str(o).strip().replace(" ", "T").rstrip("Z"), "ns") for o in (earlier, later))
+    except ValueError:
+        raise ValueError(f"the time origins {earlier!r} ({_source(truth)}) and {later!r} ({_source(est)}) are not "
+                         "both ISO 8601 instants; expected times on one clock") from None
+    return float((b - a) / np.timedelta64(1, "ns")) * 1e-9
 
 
 def _rows(example) -> tuple:

@@ -524,3 +524,29 @@ def test_output_over_the_input_file_is_refused(truth_file, tmp_path, capsys):
     copy.write_bytes(truth_file.read_bytes())
     assert cli.main(["sense", str(copy), "--sensors", "example3", "-o", str(copy)]) == 2
     assert "is the input file" in capsys.readouterr().err
+
+
+def test_tune_writes_an_estimation_file_that_estimate_reads(tmp_path, capsys):
+    """``testbed tune`` runs the Q rule on records and writes the estimation file with the
+    tuned weights (and where they came from); `estimate --config` reads it. A bad head is
+    refused by name, and nothing is written."""
+    from testbed.estimation.config import load_config
+    from testbed.io import write_flight_data
+    from testbed.sensors import load_suite, sense
+    from testbed.synthetic import kinematic_truth
+
+    truth = kinematic_truth(duration=60.0, rate=5.0, turn_deg=45.0)
+    paths = []
+    for seed in (1, 2):
+        p = tmp_path / f"m{seed}.nc"
+        write_flight_data(sense(truth, load_suite("example4"), seed=seed), p)
+        paths.append(str(p))
+    out = tmp_path / "tuned.toml"
+    assert cli.main(["tune", *paths, "--example", "4", "--heads", "yaw", "-o", str(out)]) == 2
+    assert "--heads: ['yaw'] are not chain heads" in capsys.readouterr().err and not out.exists()
+    assert cli.main(["tune", *paths, "--example", "4", "--heads", "north", "east", "-o", str(out)]) == 0
+    text = out.read_text()
+    assert text.startswith("# forcing weights (Q) tuned by `testbed tune`") and "m1.nc" in text
+    cfg = load_config(out)
+    assert cfg.forcing["north"] == cfg.forcing["east"] != 3.3e-2
+    assert cli.main(["estimate", paths[0], "--config", str(out), "-o", str(tmp_path / "e.nc")]) == 0

@@ -640,3 +640,23 @@ def test_sensor_positions_come_from_the_file_unless_stated(truth):
             build_problem(apart, EstimationConfig(fit=chans), "rec")
     apart["tas"].attrs["sensor_location"] = np.float32([8.0, 0.0, 0.0]) + np.float32(1e-6)   # float32: the same place
     assert not any("apart" in n for n in build_problem(apart, EstimationConfig(fit=chans), "rec").notes)
+
+
+def test_the_q_rule_tunes_a_chain_whose_position_is_not_a_state():
+    """Example 2 has no position channel: the model's north chain begins at north_dot. The
+    score was keyed by that name, the rule's gradient for north was then 0, and L-BFGS-B
+    stopped at once, "converged", the weight 100x off unchanged. An unsolvable trial weight
+    (the first step may jump decades) is a wall the search backs off from, not a stop."""
+    from testbed.estimation.tuning import forcing_score, tune_forcing
+
+    meas = sense(kinematic_truth(duration=60.0, rate=5.0, turn_deg=45.0), load_suite("example2"), seed=4)
+    cfg = example_config(2)
+    f = {**cfg.forcing, "north": 100 * cfg.forcing["north"], "east": 100 * cfg.forcing["east"]}
+    pb = build_problem(meas, cfg.with_(forcing=f))
+    x0, d, _ = initial_guess(pb)
+    score = forcing_score(pb, smack.solve(pb, x0, d, max_iterations=500, rel_tol=1e-10))
+    assert "north" in score and "north_dot" not in score and score["north"]["grad_ln_q"] > 0
+    res = tune_forcing(meas, cfg.with_(forcing=f), heads=["north", "east"], groups=[("north", "east")],
+                       max_evaluations=30)
+    assert res["converged"] and res["nll"] < res["nll_start"]
+    assert res["forcing"]["north"] < 0.3 * f["north"], res

@@ -815,7 +815,7 @@ def test_recorded_quantization_enters_the_weights(flat_truth):
     assert pb.sigma[pb.channels.index("h")] == 5.0 and not any("quantization" in n for n in pb.notes)
 
 
-def test_a_state_undetermined_at_the_solution_fails_the_verdict(flat_truth):
+def test_a_state_undetermined_at_the_solution_is_named(flat_truth):
     """SMACK asked whether the data determine every state only at its first nominal; an alpha
     scale factor with estimated winds (a helper's JSBSim record) was determined there (1-sigma
     0.02) and converged to 317 +- 354 with the vertical wind taking up the air-relative motion,
@@ -864,3 +864,13 @@ def test_the_front_door_refuses_arguments_it_would_have_misread(flat_truth):
     res = estimate(meas, {"channels": {"fit": list(example_config(4).fit),
                                        "known_inputs": ["wind_n", "wind_e", "wind_d"]}})
     assert res.success
+
+
+def test_a_variable_the_estimate_does_not_use_is_ignored(flat_truth):
+    """An unfitted tas without units refused an example-4 record once the contract's checks ran
+    at the front door; only what the estimate reads is checked."""
+    meas = sense(flat_truth, load_suite("example4"), seed=2)
+    meas["tas"] = ("time", flat_truth["tas"].interp(time=meas["time"]).values, {"sigma": 0.5})   # no units
+    assert estimate(meas, example=4).success
+    with pytest.raises(FlightDataError, match="variable 'tas' has no 'units' attribute"):
+        estimate(meas, example_config(4).with_(fit=example_config(4).fit + ("tas",)))

@@ -120,3 +120,22 @@ def test_metrics_read_units_and_refuse_a_truth_that_does_not_cover_the_estimate(
     assert np.all(np.isfinite(z))
     with pytest.raises(ValueError, match="example must be a paper example 1..5"):
         metrics.table2(est, truth, 6)
+
+
+def test_metrics_put_estimate_and_truth_on_one_clock():
+    """Estimate and truth with time origins of their own (a datetime64 estimate from 10 s into
+    the truth; two 'seconds since' epochs 5 s apart) are compared on the truth's clock: they
+    were compared at the same offsets from their own origins (psi 14 deg off for a copy of the
+    truth)."""
+    from testbed import metrics
+    from testbed.synthetic import kinematic_truth
+
+    truth = kinematic_truth(duration=60.0, rate=10.0, turn_deg=45.0)
+    t = truth["time"].values
+    epoch = np.datetime64("2026-01-01T00:00:00", "ns")
+    tr_dt = truth.assign_coords(time=("time", epoch + (t * 1e9).astype("timedelta64[ns]")))
+    est = tr_dt.isel(time=slice(100, None))                      # the truth itself, from 10 s on
+    assert np.max(np.abs(metrics.error_series(est, tr_dt, "psi"))) < 1e-9
+    a = truth.assign_coords(time=("time", t, {"units": "seconds since 2026-01-01 00:00:00"}))
+    b = truth.assign_coords(time=("time", t - 5.0, {"units": "seconds since 2026-01-01 00:00:05"}))
+    assert np.max(np.abs(metrics.error_series(b, a, "psi"))) < 1e-9

@@ -309,3 +309,19 @@ def test_a_file_whose_variables_are_in_a_group_says_so(tmp_path):
         g.createVariable("time", "f8", ("time",))[:] = [0.0, 1.0, 2.0]
     with pytest.raises(FlightDataError, match=r"only group\(s\) \['fdr'\]; the contract expects 'time'"):
         read_flight_data(path)
+
+
+def test_the_si_fast_path_refuses_what_the_full_path_refuses():
+    """A record already in SI skips the conversion, but not the checks: a text sensor_bias is
+    refused, and an integer or float32 attribute comes back a float (the quantization weight
+    ignored a float32 step on the fast path)."""
+    ds = convert_to_si(_ds())                                    # all SI now: the fast path
+    bad = ds.copy()
+    bad["h"] = bad["h"].copy()
+    bad["h"].attrs["sensor_bias"] = "n/a"
+    with pytest.raises(FlightDataError, match=r"attribute h\.sensor_bias = 'n/a' is text"):
+        convert_to_si(bad)
+    step = ds.copy()
+    step["h"] = step["h"].copy()
+    step["h"].attrs["sensor_quantization"] = np.float32(30.48)
+    assert type(convert_to_si(step)["h"].attrs["sensor_quantization"]) is float

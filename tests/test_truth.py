@@ -299,3 +299,23 @@ def test_missed_targets_are_noted():
     ok = dataclasses.replace(m, phases=(Phase("turn", 60.0, ("turn", np.radians(80.0)), ("climb_rate", 0.0),
                                               ("airspeed", 381 * KNOT)),))
     assert pilot_notes(ok, ds) == []
+
+
+def test_a_target_is_judged_over_the_phases_last_quarter():
+    """An airspeed that reaches its target only in the phase's last 2 s is a miss: the window is
+    the last quarter of the phase (here 15 s), at least its last 2 s (it was at most 2 s)."""
+    from testbed.sim.fly import pilot_notes
+    from testbed.sim.maneuver import Phase
+
+    t = np.arange(0.0, 60.0, 0.5)
+    n = t.size
+    tas = np.where(t < 57.0, 380.0, 390.0) * KNOT
+    ds = xr.Dataset({"tas": ("time", tas), "phi": ("time", np.zeros(n)), "psi": ("time", np.zeros(n)),
+                     "altitude": ("time", np.full(n, 6000.0)), "theta": ("time", np.zeros(n)),
+                     "alpha": ("time", np.zeros(n)), "az": ("time", np.full(n, -9.81)), "vd": ("time", np.zeros(n)),
+                     "wind_d": ("time", np.zeros(n)), "p": ("time", np.zeros(n)), "q": ("time", np.zeros(n))},
+                    coords={"time": t}, attrs={"gravity": 9.81})
+    m = dataclasses.replace(load_maneuver(), duration=60.0, phases=(
+        Phase("level", 60.0, ("bank", 0.0), ("climb_rate", 0.0), ("airspeed", 390 * KNOT)),))
+    notes = pilot_notes(m, ds)
+    assert len(notes) == 1 and "airspeed target 390 kt, flown 382" in notes[0]

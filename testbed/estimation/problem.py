@@ -196,6 +196,18 @@ def fill_gaps(meas: xr.Dataset, source: str = "<dataset>", factor: float = GAP_F
 SPARSE_TRACK_S = 2.0
 
 
+def _one_number(value) -> float | None:
+    """An attribute that is one finite number (a Python or numpy scalar, a 1-element array),
+    as float; None otherwise."""
+    if value is None or isinstance(value, (str, bytes, bool, np.bool_)):
+        return None
+    arr = np.asarray(value)
+    if arr.size != 1 or arr.dtype.kind not in "iuf":
+        return None
+    v = float(arr.reshape(()))
+    return v if np.isfinite(v) else None
+
+
 def _sparse_track_note(t, z, fit, cfg) -> str | None:
     """A note where the horizontal velocity comes mostly from the forcing weights: the track
     (radar or position) sampled every ``SPARSE_TRACK_S`` or more, no ax/ay, and the position
@@ -218,7 +230,8 @@ def _sparse_track_note(t, z, fit, cfg) -> str | None:
             "velocities come mostly from the forcing weights, here the defaults (tuned on a 737 with 1 Hz radar "
             "and accelerometers): for another aircraft or flight they may be too stiff and the velocity sigmas "
             "then understated (a C172 radar track: errors 3x its sigmas). Tune the position weights on a flight "
-            "like this one (testbed.estimation.tuning.tune_forcing) or loosen [forcing] north/east")
+            "like this one (testbed tune RECORD --config EST.toml --heads north east -o TUNED.toml) or loosen "
+            "[forcing] north/east")
 
 
 #: The sensor groups of the measurement model's geometry: one position per group.
@@ -1090,7 +1103,10 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     # the contract's checks and units at the front door, for a dataset built in memory too
     # (a datetime64 time, a time in ms, a truth in knots: each went its own way before)
     as_given = meas                                  # for messages in the file's own units
-    meas = convert_to_si(meas, source)
+    # only what the estimate reads: a variable it does not use is ignored, whatever is wrong
+    # with it (an unfitted tas without units refused an example-4 record)
+    used = set(config.fit) | set(config.known_inputs) | set(WIND_STATES) | {"h"}
+    meas = convert_to_si(meas[[v for v in meas.data_vars if v in used]], source)
     t = np.asarray(meas["time"].values, float)
     if t.ndim != 1 or len(t) < 4:
         raise FlightDataError(f"{source}: 'time' must be 1-D with at least 4 samples, got shape {t.shape}")
@@ -1241,8 +1257,8 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             si = f" ({float(s):.6g} {SI_UNITS[CHANNELS[c]]})" if unit != SI_UNITS[CHANNELS[c]] else ""
             raise FlightDataError(f"{source}: variable {c!r} has sigma {given.get('sigma')!r} {unit}{si}; "
                                   f"expected a positive number{exact}")
-        step = attrs.get("sensor_quantization")
-        if c not in cfg.measurement_sigma and isinstance(step, (int, float)) and step > 0:
+        step = _one_number(attrs.get("sensor_quantization"))
+        if c not in cfg.measurement_sigma and step is not None and step > 0:
             # the file's sigma is the white noise the sensor models applied; rounding to the
             # recorded step adds step^2/12 of variance (a Mode C altitude in 100-ft steps:
             # sigma 3.05 m, error 9.1 m, and h 2.8 sigmas off, "converged")

@@ -145,22 +145,25 @@ def heading_profile(problem, sol, *, width=3.0, rel_tol=1e-8, max_iterations=40)
         return None
     h = min(width * sigma_gn, np.pi / 2)
     J0 = float(sol.cost_history[-1])
+    found = None
     for _ in range(MAX_PROBES):
         rise, its, Xs = [], [], []
         for delta in (-h, h):
             Jp, res = _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn)
             if not res.converged or not np.isfinite(Jp):
-                return None
+                # a wider pair that does not converge keeps the last pair that did (none: None)
+                return found
             rise.append(max(Jp - J0, 0.0))
             its.append(res.iterations)
             Xs.append(res.X)
         total = rise[0] + rise[1]
         # a flat profile (no rise at all) leaves the heading undetermined: 100x Gauss-Newton
         sigma = h / np.sqrt(total) if total > 0 else 100.0 * sigma_gn
+        found = HeadingProfile(np.array([-h, h]), np.array(rise), np.array(its), float(sigma), sigma_gn,
+                               (Xs[1] - Xs[0]) / (2.0 * h))
         if not sigma > REPROBE_RATIO * h or h >= np.pi / 2:
             break
         # the quadratic read beyond twice its probes: probe again at the sigma it gives (a C172
         # record rose by 0.11-0.16 at +-9.5 deg, read as 18-27 deg; its estimates were 35-140 off)
         h = min(sigma, np.pi / 2)
-    U = (Xs[1] - Xs[0]) / (2.0 * h)
-    return HeadingProfile(np.array([-h, h]), np.array(rise), np.array(its), float(sigma), sigma_gn, U)
+    return found

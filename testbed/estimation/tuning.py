@@ -13,6 +13,8 @@ this rule on the tuning record described in docs/estimation.md.
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 from scipy.optimize import minimize
 
@@ -23,6 +25,13 @@ from .smack import negative_log_likelihood, solve
 
 __all__ = ["tune_forcing", "forcing_score", "ISOTROPIC_GROUPS"]
 
+
+#: Longest tuning record: :func:`forcing_score` holds its covariances whole (n^2 per sample).
+MAX_TUNING_SAMPLES = 20000
+#: What an evaluation whose solve does not converge costs, above the start's -log p.
+UNSOLVED_PENALTY = 1e4
+#: How far (decades) the search may take a weight from its start.
+SEARCH_DECADES = 6.0
 
 #: Heads whose weights the rule ties together: the horizontal axes are isotropic (a tuning
 #: flight's heading must not set different north and east weights for a flight on another
@@ -60,6 +69,11 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
         "converged": bool, "message": str, "groups": [[head, ...], ...]}``.
     """
     records = list(meas) if isinstance(meas, (list, tuple)) else [meas]
+    for rec in records:
+        if rec.sizes.get("time", 0) > MAX_TUNING_SAMPLES:
+            # forcing_score holds the whole record's covariances (~20 kB a sample at 25 states)
+            raise ValueError(f"tune_forcing: a tuning record of {rec.sizes['time']} samples; expected at most "
+                             f"{MAX_TUNING_SAMPLES} (tune on a stretch of the flight, or on several short ones)")
     if config.attitude != "euler":
         raise ValueError("tune_forcing: the rule tunes the Euler model's weights (attitude='euler'), "
                          f"got attitude={config.attitude!r}")
@@ -98,7 +112,10 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
                 x0, d, _ = initial_guess(pb)
                 sol = solve(pb, x0, d, max_iterations=cfg.max_iterations, rel_tol=1e-10)
             if not sol.converged:
-                cache[key] = (np.inf, np.zeros(len(groups)))
+                # a finite wall, not inf (L-BFGS-B stopped "converged" at its first inf, the start
+                # unchanged): its line search backs off from a weight the smoother cannot solve at
+                cache[key] = (UNSOLVED_PENALTY + (cache[start_key][0] if start_key in cache else 0.0),
+                              np.zeros(len(groups)))
                 return cache[key]
             warm[i] = (sol.x0, sol.d)
             val += negative_log_likelihood(pb, sol)
@@ -107,29 +124,37 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
         cache[key] = (val, grad)
         return cache[key]
 
+    start_key = tuple(np.round(start, 9))
     nll_start = nll(start)[0]
+    if not np.isfinite(nll_start) or start_key not in cache or cache[start_key][0] >= UNSOLVED_PENALTY:
+        raise ValueError("tune_forcing: SMACK does not converge on the tuning record(s) at the starting "
+                         "weights; fix the estimation of the record first (testbed estimate)")
     res = minimize(nll, start, jac=True, method="L-BFGS-B",
-                   bounds=[(x - 8.0, x + 8.0) for x in start],
+                   bounds=[(x - SEARCH_DECADES, x + SEARCH_DECADES) for x in start],
                    # 0.01 of -log p per decade of q: far below what moves an estimate
                    options={"maxfun": max_evaluations, "gtol": 1e-2, "ftol": 1e-12})
     forcing = dict(config.forcing)
     forcing.update(expand(res.x))
+    solved = res.fun < nll_start + UNSOLVED_PENALTY / 2
     return {"forcing": forcing, "nll": float(res.fun), "nll_start": float(nll_start),
-            "evaluations": len(cache), "converged": bool(res.success and np.isfinite(res.fun)),
+            "evaluations": len(cache), "converged": bool(res.success and solved),
             "message": str(res.message), "groups": [list(g) for g in groups]}
 
 
 def _head_blocks(problem):
     """``{head: positions in the discrete forcing d_k}`` of every chain the model drives (the
     chain's states among ``model.dyn``; ``Qd_k`` is block diagonal over chains, and a chain's
-    block is its head's weight times a matrix of the interval alone)."""
+    block is its head's weight times a matrix of the interval alone). The head is the
+    configuration's name (``north``), also where the model dropped the chain's first states
+    (no position channel: the chain begins at ``north_dot``), as the forcing's name says."""
     model = problem.model
     dyn = list(model.dyn)
     out = {}
     for j in range(model.G.shape[1]):
         driven = np.nonzero(model.G[:, j])[0]
         block = next(b for b in model._blocks() if driven[0] in b)
-        out[model.names[int(block[0])]] = np.array([dyn.index(int(s)) for s in block])
+        head = re.sub(r"_d+ot$", "", model.forcing_names[j])     # "north_dddot" -> "north"
+        out[head] = np.array([dyn.index(int(s)) for s in block])
     return out
 
 
@@ -194,3 +219,87 @@ def forcing_score(problem, sol):
         rho = float(energy / count)
         out[head] = {"rho": rho, "grad_ln_q": 0.5 * count * (1.0 - rho), "count": count}
     return out
+
+
+# -- CLI ----------------------------------------------------------------------------------
+def add_parser(subparsers):
+    """Add the ``tune`` verb to an argparse subparsers object (sets ``run``)."""
+    from pathlib import Path
+
+    p = subparsers.add_parser(
+        "tune", help="the forcing weights (Q) that maximize the likelihood of records like yours",
+        description="Tune the forcing-function weights (Q) by the rule of docs/estimation.md (maximum marginal "
+                    "likelihood, the horizontal axes tied) on one or more measurement records, and write an "
+                    "estimation file with them. Tune on a flight like the one to be analysed (the same aircraft "
+                    "and sensors), not on a record whose errors are then scored.")
+    p.add_argument("measurements", type=Path, nargs="+", help="tuning record(s) (contract NetCDF; a 'run' "
+                   "dimension counts as that many records)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--example", type=int, choices=range(1, 6), metavar="N", help="paper example N's channels")
+    g.add_argument("--config", type=Path, metavar="EST.toml", help="estimation file: its channels, parameters "
+                   "and starting weights")
+    p.add_argument("-o", "--output", type=Path, required=True, help="estimation file to write (TOML)")
+    p.add_argument("--each", action="store_true",
+                   help="tune every chain's weight alone (default: north = east and wind_n = wind_e tied)")
+    p.add_argument("--heads", nargs="+", default=None, metavar="HEAD",
+                   help="tune only these chains' weights (phi theta psi north east h wind_n wind_e wind_d; "
+                        "default: every chain the model has); the others keep the file's")
+    p.add_argument("--max-evaluations", type=int, default=100, metavar="N",
+                   help="most likelihood evaluations (each solves every record; default 100)")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the ``tune`` verb: 0 written, 1 the search did not converge (nothing written)."""
+    import datetime
+    import sys
+
+    from testbed.cli import check_output
+    from testbed.io import read_flight_data
+    from testbed.io.atomic import atomic_path
+
+    from .api import resolve_config
+    from .config import config_to_toml
+
+    check_output(args.output, inputs=list(args.measurements) + ([args.config] if args.config else []))
+    cfg = resolve_config(args.config, example=args.example)
+    records, names = [], []
+    for path in args.measurements:
+        ds = read_flight_data(path, kind=None)
+        if "run" in ds.dims:
+            records += [ds.isel(run=i) for i in range(ds.sizes["run"])]
+            names += [f"{path} [run {i}]" for i in range(ds.sizes["run"])]
+        else:
+            records.append(ds)
+            names.append(str(path))
+    if args.heads:
+        unknown = [h for h in args.heads if h not in cfg.forcing]
+        if unknown:
+            from testbed.config import ConfigError
+
+            raise ConfigError("<command line>", "--heads", f"{unknown} are not chain heads; expected some of "
+                              f"{list(cfg.forcing)}")
+    try:
+        res = tune_forcing(records, cfg, heads=args.heads, groups=None if args.each else ISOTROPIC_GROUPS,
+                           max_evaluations=args.max_evaluations)
+    except ValueError as exc:       # too long a record, or one SMACK does not solve at the start
+        from testbed.config import ConfigError
+
+        raise ConfigError("<command line>", "measurements", str(exc)) from None
+    rows = [f"  {h:8s} {cfg.forcing[h]:10.3g} -> {res['forcing'][h]:10.3g}" for g in res["groups"] for h in g]
+    print(f"-log p: {res['nll_start']:.6g} -> {res['nll']:.6g} in {res['evaluations']} evaluations "
+          f"({len(records)} record(s))\n  head     weight before -> after\n" + "\n".join(rows))
+    if not res["converged"]:
+        print(f"testbed tune: the search did not converge ({res['message']}); nothing written: raise "
+              "--max-evaluations, or check the records estimate with these channels", file=sys.stderr)
+        return 1
+    tuned = cfg.with_(forcing=res["forcing"])
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    header = [f"# forcing weights (Q) tuned by `testbed tune` {stamp}: maximum marginal likelihood",
+              f"# ({'each chain alone' if args.each else 'north = east, wind_n = wind_e'}), -log p {res['nll_start']:.6g} "
+              f"-> {res['nll']:.6g} in {res['evaluations']} evaluations, on:"] + [f"#   {n}" for n in names]
+    with atomic_path(args.output) as tmp:
+        tmp.write_text("\n".join(header) + "\n" + config_to_toml(tuned), encoding="utf-8")
+    print(f"wrote {args.output}")
+    return 0

@@ -364,9 +364,15 @@ def _already_si(ds: xr.Dataset) -> bool:
             return False
         if name in VARIABLES and "time" in ds.dims and (not var.dims or var.dims[-1] != "time"):
             return False                     # the full check names the problem
+        for a in CONVERTED_ATTRS + ("sensor_scale_factor", "sensor_delay"):
+            # what the full path leaves as a float (np.float64 is one): a text, an integer or a
+            # float32 attribute takes the full path (refused, or converted to float there)
+            v = attrs.get(a)
+            if v is not None and not (isinstance(v, float) or (isinstance(v, np.ndarray) and v.dtype == np.float64)):
+                return False
         if "sigma" in attrs:
             sig = np.asarray(attrs["sigma"])
-            if sig.size != 1 or sig.dtype.kind not in "iuf" or not float(sig.reshape(())) >= 0:
+            if sig.size != 1 or not float(sig.reshape(())) >= 0:
                 return False                 # the full check says what is wrong with it
     return True
 

@@ -175,8 +175,9 @@ def _from_file(path: Path, example: int, method: str, meas, listed) -> "Estimate
     mismatch = ""
     if listed is not None:
         message = listed.message
+        scalar = np.ndim(iterations) == 0 and isinstance(listed.iterations, (int, np.integer))
         if listed.status in ("converged", "not converged") and (
-                listed.status != status or (iterations is not None and listed.iterations is not None
+                listed.status != status or (scalar and iterations is not None
                                             and int(iterations) != int(listed.iterations))):
             mismatch = (f"{path.name} is not the file {MANIFEST} describes ({listed.status}, {listed.iterations} "
                         f"iterations there; {status}, {iterations} in the file: rewritten after the run?); the "

@@ -336,7 +336,7 @@ def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
         end = t[-1] if i == len(m.phases) - 1 else min(start + ph.duration, t[-1])
         if end <= start:
             break
-        tail = (t >= max(start + 0.75 * (end - start), end - 2.0)) & (t <= end)
+        tail = (t >= max(start, min(start + 0.75 * (end - start), end - 2.0))) & (t <= end)
         whole = (t >= start) & (t <= end)
         for mode, target in (ph.lateral, ph.vertical, ph.speed):
             if mode == "throttle" or not whole.any():

@@ -357,21 +357,18 @@ def open_client(scheduler=None, n_workers=None, connect_timeout_s: float | None 
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     client = Client(cluster)
-    client.run(ignore_terminal_interrupt)
+    try:
+        # a plugin, not a one-off call: a worker its nanny restarts ignores Ctrl-C too
+        from .worker import IgnoreTerminalInterrupt
+
+        client.register_plugin(IgnoreTerminalInterrupt(), name="testbed-ignore-sigint")
+    except BaseException:
+        client.close()
+        cluster.close()
+        raise
     return client, cluster
 
 
-def ignore_terminal_interrupt() -> None:
-    """Run on an embedded cluster's workers: ignore SIGINT. A Ctrl-C in a terminal reaches
-    every process of the foreground group, and each worker then tore itself down with
-    4-100 lines of CancelledError tracebacks while the sweep command was closing the cluster
-    in order anyway (the command alone handles the interrupt). Not on the workers of a
-    ``--scheduler``: those are the user's own processes."""
-    import signal
-    import threading
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def check_sweep_directory(study: Study, out_dir: str | Path, option: str = "-o") -> None:
