@@ -88,7 +88,8 @@ def _run_fly(args) -> int:
           f"{float(ds['time'][-1]):.0f} s at {ds.attrs['output_rate_hz']:g} Hz")
     if ds.attrs.get("pilot_notes"):
         # flown, but not as the file asked: say so (the file's pilot_notes attribute keeps it)
-        print(f"testbed fly: note: the pilot missed targets: {ds.attrs['pilot_notes']}", file=sys.stderr)
+        print(f"testbed fly: note: the flight is not quite the one the maneuver file asks for: "
+              f"{ds.attrs['pilot_notes']}", file=sys.stderr)
     return 0
 
 

@@ -480,3 +480,27 @@ def test_failure_banner_puts_the_verdict_first_and_the_notes_below():
     assert headline, out
     assert "note" not in headline.group(1) and "local misfit" in headline.group(2)
     assert "detail" not in _html_block(Banner("plain"))
+
+
+def test_an_unreadable_or_foreign_estimate_is_named_not_scored(run_dir, tmp_path):
+    """A 0-byte estimate file aborted the whole report (exit 2) where a missing one got a
+    banner; an estimate of another record with the same example, method and span (its title
+    names that record) was scored against this truth. Both are named and left out."""
+    import xarray as xr
+
+    from testbed.report.run_report import _banners
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    (copy / "estimates" / "example3_smack.nc").write_bytes(b"")
+    p = copy / "estimates" / "example4_smack.nc"
+    with xr.open_dataset(p) as ds:
+        ds = ds.load()
+    ds.attrs["title"] = "estimate (smack, euler) of: /elsewhere/md11_m4.nc"
+    ds.to_netcdf(p)
+    rf = load_run(copy)
+    e3, e4 = rf.estimates[(3, "smack")], rf.estimates[(4, "smack")]
+    assert e3.status == "unreadable" and e3.dataset is None
+    assert e4.status == "inconsistent" and "it is the estimate of md11_m4.nc, not of this run's example4.nc" in e4.message
+    text = " ".join(b.text for b in _banners(rf))
+    assert "Example 3, SMACK: the estimate CANNOT BE READ" in text and "Example 4, SMACK: the estimate IS NOT" in text

@@ -70,7 +70,7 @@ def test_shipped_names_resolve():
     (lambda d: d.update(estimation={"forcing": {"phi": -1.0}}), "estimation.forcing.phi", "positive"),
     (lambda d: d.update(estimation={"forcing": {"yaw": 1.0}}), "estimation.forcing.yaw", "unknown key"),
     (lambda d: d.update(estimation={"Q": 1.0}), "estimation.Q", "unknown key"),
-    (lambda d: d.update(duration_s=0.06), "duration_s", "at least 3 output steps"),
+    (lambda d: d.update(duration_s=0.15), "duration_s", "expected at least 1 s"),
     (lambda d: d.setdefault("limits", {}).update(alpha_max_deg=-20.0, alpha_min_deg=10.0), "limits.alpha_max_deg",
      "expected above limits.alpha_min_deg (10)"),
     (lambda d: d["phase"][0].update(bank_deg=89.0) if not any(k in d["phase"][0] for k in ("turn_deg", "heading_deg"))

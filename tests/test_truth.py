@@ -292,7 +292,7 @@ def test_missed_targets_are_noted():
         Phase("turn", 60.0, ("turn", np.radians(90.0)), ("climb_rate", 0.0), ("airspeed", 390 * KNOT)),))
     notes = pilot_notes(m, ds)
     assert len(notes) == 2
-    assert notes[0].startswith("phase 1 (turn, 0-60 s): turn target 90 deg, flown 80 deg")
+    assert notes[0].startswith("phase[0] (turn, 0-60 s): turn target 90 deg, flown 80 deg")
     assert "airspeed target 390 kt, flown 380 kt" in notes[1]
     longer = dataclasses.replace(m, duration=50.0)
     assert "the phases take 60 s and the flight duration_s is 50 s" in pilot_notes(longer, ds)[-1]

@@ -126,5 +126,6 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
         "unobserved_states": " ".join(problem.dropped),
         "weakly_determined": "; ".join(sol.unresolved or []),
         "wall_time_s": float(sol.wall_time_s), "gravity": float(problem.geometry.gravity),
+        "earth_model": "flat" if getattr(problem.geometry, "earth", None) is None else "round",
     }
     return xr.Dataset(data, coords=coords, attrs=attrs)

@@ -39,7 +39,7 @@ FAILED_STATUSES = ("not converged", "error")
 class EstimateEntry:
     example: int
     method: str
-    status: str  # converged | not converged | error | unavailable | missing | inconsistent
+    status: str  # converged | not converged | error | unavailable | missing | inconsistent | unreadable
     message: str
     iterations: object
     wall_time_s: float | None
@@ -153,8 +153,18 @@ def _from_file(path: Path, example: int, method: str, meas, listed) -> "Estimate
     span of the run's measurement file of that example (a helper's copy of another flight's,
     or another example's, estimate was scored without a word). Status, iterations and wall
     time are the file's; where the manifest (``listed``) says otherwise the message says so."""
-    ds = read_flight_data(path, kind="estimate")
+    try:
+        ds = read_flight_data(path, kind="estimate")
+    except FlightDataError as exc:
+        # one bad file is that estimate's problem, not the whole report's (it aborted, exit 2)
+        return EstimateEntry(example, method, "unreadable", f"{exc}; it is not scored", None, None, None)
     problems = []
+    of = str(ds.attrs.get("title", "")).rpartition(" of: ")[2]
+    expected = meas.encoding.get("source") if meas is not None else None
+    if of.endswith(".nc") and expected and Path(of).name != Path(str(expected)).name:
+        # the estimate names the record it was made from (another flight's, same example and span,
+        # was scored against this truth: airspeed 29.8 kt off, "converged")
+        problems.append(f"it is the estimate of {Path(of).name}, not of this run's {Path(str(expected)).name}")
     for key, want in (("example", example), ("method", method)):
         got = ds.attrs.get(key)
         if got is not None and str(got) != str(want):
@@ -414,10 +424,10 @@ def _banners(rf: RunFiles) -> list:
     if not rf.manifest:
         out.append(Banner(f"NO MANIFEST: {rf.run_dir / MANIFEST} is missing; this report shows the files found, "
                           "by their names and attributes, without the run's command, seed or times.", "error"))
-    bad = [e for e in rf.estimates.values() if e.status in FAILED_STATUSES + ("missing", "inconsistent")]
+    bad = [e for e in rf.estimates.values() if e.status in FAILED_STATUSES + ("missing", "inconsistent", "unreadable")]
     for e in bad:
         what = {"not converged": "DID NOT CONVERGE", "error": "FAILED", "missing": "IS MISSING",
-                "inconsistent": "IS NOT THIS RUN'S"}[e.status]
+                "inconsistent": "IS NOT THIS RUN'S", "unreadable": "CANNOT BE READ"}[e.status]
         why, notes = _split_notes(_why(e))
         out.append(Banner(f"Example {e.example}, {F.method_label(e.method)}: the estimate {what}"
                           + (f" (after {e.iterations} iterations)" if e.status == "not converged" else "")
@@ -637,8 +647,8 @@ def run_document(rf: RunFiles) -> Document:
         f"{h.min():.0f} to {h.max():.0f} m; {truth.sizes['time']} truth samples at "
         f"{1.0 / np.median(np.diff(t)):.0f} Hz."))
     if truth.attrs.get("pilot_notes"):
-        man_sec.blocks.append(Banner(f"The pilot missed targets of the maneuver file (the flight is not quite the "
-                                     f"one it asks for): {truth.attrs['pilot_notes']}", "note"))
+        man_sec.blocks.append(Banner(f"The flight is not quite the one the maneuver file asks for: "
+                                     f"{truth.attrs['pilot_notes']}", "note"))
     man_sec.blocks.append(FigureBlock(F.fig_ground_track(truth), "Ground track relative to the radar site (the "
                                       "origin of the flat frame).", ident="fig-track"))
     man_sec.blocks.append(FigureBlock(F.fig_flight_histories(truth), "Altitude, true airspeed, bank and heading "

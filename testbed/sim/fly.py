@@ -356,7 +356,7 @@ def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
                 got = float(np.mean(series[mode][tail]))
                 missed = abs(got - target) > TARGET_TOLERANCE[mode]
             if missed:
-                notes.append(f"phase {i + 1} ({ph.name}, {start:.0f}-{end:.0f} s): {mode.replace('_', ' ')} target "
+                notes.append(f"phase[{i}] ({ph.name}, {start:.0f}-{end:.0f} s): {mode.replace('_', ' ')} target "
                              f"{target * factor:.4g} {unit}, flown {got * factor:.4g} {unit}"
                              + (" (mean over the phase)" if mode in ("roll_rate", "pitch_rate") else
                                 " (at the phase's end)" if mode in ("turn", "heading") else

@@ -158,6 +158,11 @@ def resolve_maneuver(name_or_path: str | Path | None) -> Path:
     raise ConfigError(str(name_or_path), "", f"no such maneuver file; shipped maneuvers are {known}")
 
 
+#: The shortest flight: a second, and enough output steps for the truth's derivatives. [s]
+MIN_DURATION_S = 1.0
+MIN_OUTPUT_STEPS = 8
+
+
 def _one_of(t: Table, modes: tuple, units: dict, what: str, required: bool = True):
     present = [m for m in modes if t.has(m + units[m][0])]
     if len(present) > 1:
@@ -252,10 +257,11 @@ def parse_maneuver(data: dict, *, text: str = "", source: str = "<maneuver>") ->
     output_rate = t.get("output_rate_hz", float, 20.0, positive=True)
     integration_rate = t.get("integration_rate_hz", float, 120.0, positive=True)
     pilot_rate = t.get("pilot_rate_hz", float, 60.0, positive=True)
-    if duration * output_rate < 3.0:
-        # the truth's derivatives need 4 instants (a 0.01-s flight ended in a numpy traceback)
-        raise ConfigError(source, "duration_s", f"expected at least 3 output steps ({3.0 / output_rate:g} s at "
-                          f"output_rate_hz = {output_rate:g}), got {duration:g}")
+    shortest = max(MIN_DURATION_S, MIN_OUTPUT_STEPS / output_rate)
+    if duration < shortest:
+        # a 0.01-s flight ended in a numpy traceback, a 0.15-s one (4 instants) in gravity = nan
+        raise ConfigError(source, "duration_s", f"expected at least {shortest:g} s (1 s and {MIN_OUTPUT_STEPS} "
+                          f"output steps at output_rate_hz = {output_rate:g}), got {duration:g}")
     for key, rate in (("output_rate_hz", output_rate), ("pilot_rate_hz", pilot_rate)):
         ratio = integration_rate / rate
         if rate > integration_rate or abs(ratio - round(ratio)) > 1e-9:
