@@ -594,9 +594,10 @@ def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | No
                       for i, (v, c, a, b, n) in enumerate(bad[:top]))
     more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
     consts = [nm for nm in problem.names if is_parameter(nm)]
+    seen = (" (seen: an alpha delay of 1.1-1.5 s for 0.2, 10 sigmas, absorbing a climb onset the stiff pitch "
+            "weight cannot follow)" if any(nm.endswith("_delay") for nm in consts) else "")
     also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
-            "everywhere (seen: an alpha delay of 1 s, 5 sigma, absorbing a climb onset the stiff pitch weight "
-            "cannot follow): re-estimate with looser weights there, or without the window, and compare"
+            f"everywhere{seen}: re-estimate with looser weights (testbed tune) or without the window, and compare"
             if consts else "")
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
             "consistent fit gives about 1): the estimates there are biased beyond their sigmas -- forcing "
