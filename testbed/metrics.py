@@ -104,6 +104,13 @@ def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
     tt, origin_t = time_seconds(truth["time"], _source(truth))
     origin_e = origin_e or est["time"].attrs.get("time_origin")
     origin_t = origin_t or truth["time"].attrs.get("time_origin")
+    if bool(origin_e) != bool(origin_t):
+        # one clock absolute, the other not: where the two records start relative to each other
+        # is unknown (an estimate from 10 s into the truth was compared at its own 0: psi 14 deg)
+        which, other = (est, truth) if origin_e else (truth, est)
+        raise ValueError(f"the time of {_source(which)} counts from {origin_e or origin_t} and the time of "
+                         f"{_source(other)} from its own start; expected both on one clock (give both a time "
+                         "origin, or neither)")
     if origin_e and origin_t and origin_e != origin_t:
         # both on absolute clocks: on the truth's (a datetime64 estimate from 10 s into the
         # truth was compared 10 s early: psi 14 deg off)
@@ -124,8 +131,12 @@ def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
 
 def _seconds_between(earlier: str, later: str, est, truth) -> float:
     """``later - earlier`` in seconds, two ISO 8601 instants (time origins)."""
+    import warnings
+
     try:
-        a, b = (np.datetime64(str(o).strip().replace(" ", "T").rstrip("Z"), "ns") for o in (earlier, later))
+        with warnings.catch_warnings():      # an offset (+01:00) is applied; numpy warns it keeps no zone
+            warnings.simplefilter("ignore")
+            a, b = (np.datetime64(str(o).strip().replace(" ", "T").rstrip("Z"), "ns") for o in (earlier, later))
     except ValueError:
         raise ValueError(f"the time origins {earlier!r} ({_source(truth)}) and {later!r} ({_source(est)}) are not "
                          "both ISO 8601 instants; expected times on one clock") from None

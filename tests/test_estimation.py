@@ -660,3 +660,27 @@ def test_the_q_rule_tunes_a_chain_whose_position_is_not_a_state():
                        max_evaluations=30)
     assert res["converged"] and res["nll"] < res["nll_start"]
     assert res["forcing"]["north"] < 0.3 * f["north"], res
+
+
+def test_the_q_rule_is_not_fooled_by_a_large_likelihood_or_a_head_the_model_lacks(monkeypatch):
+    """-log p of 1e4 or more (two 600-s records) was taken for "SMACK does not converge at the
+    starting weights" and refused; a head the model does not have "tuned" to its start in one
+    evaluation, exit 0."""
+    from testbed.estimation import tuning
+
+    meas = sense(kinematic_truth(duration=60.0, rate=5.0, turn_deg=45.0), load_suite("example4"), seed=4)
+    cfg = example_config(4)
+    f = {**cfg.forcing, "north": 30 * cfg.forcing["north"], "east": 30 * cfg.forcing["east"]}
+    orig = tuning.negative_log_likelihood
+    monkeypatch.setattr(tuning, "negative_log_likelihood", lambda pb, sol: orig(pb, sol) + 1e5)
+    res = tuning.tune_forcing(meas, cfg.with_(forcing=f), heads=["north", "east"], groups=[("north", "east")],
+                              max_evaluations=30)
+    assert res["nll_start"] > 1e5 and res["converged"] and res["nll"] < res["nll_start"]
+    nowind = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"),
+                              known_inputs=("wind_n", "wind_e", "wind_d"))
+    exact = meas.copy()
+    for w in ("wind_n", "wind_e", "wind_d"):       # winds without a sigma: exact inputs, no wind chain
+        exact[w] = exact[w].copy()
+        exact[w].attrs.pop("sigma", None)
+    with pytest.raises(ValueError, match=r"has no chain \['wind_n'\]"):
+        tuning.tune_forcing(exact, nowind, heads=["wind_n"])

@@ -139,3 +139,6 @@ def test_metrics_put_estimate_and_truth_on_one_clock():
     a = truth.assign_coords(time=("time", t, {"units": "seconds since 2026-01-01 00:00:00"}))
     b = truth.assign_coords(time=("time", t - 5.0, {"units": "seconds since 2026-01-01 00:00:05"}))
     assert np.max(np.abs(metrics.error_series(b, a, "psi"))) < 1e-9
+    # one clock absolute and the other not: where they start relative to each other is unknown
+    with pytest.raises(ValueError, match="counts from 2026-01-01T00:00:10 and the time of .* from its own start"):
+        metrics.error_series(est, truth, "psi")

@@ -123,3 +123,26 @@ def test_a_profile_read_beyond_twice_its_probes_is_probed_again(ex2, monkeypatch
     assert second == pytest.approx(min(first / np.sqrt(0.04), np.pi / 2))
     assert prof.deltas[1] == pytest.approx(second)
     assert prof.sigma == pytest.approx(second / np.sqrt(2 * (1 - np.cos(second))))
+
+
+def test_a_wider_probe_that_fails_keeps_the_last_pair_and_says_so(ex2, monkeypatch):
+    """The re-probe's wider pair, the most nonlinear, may not converge: the profile is then the
+    last pair that did (it used to be dropped, and the narrow Gauss-Newton sigma passed the
+    verdict), with a note that its sigma reads the quadratic beyond twice its probes."""
+    from types import SimpleNamespace
+
+    from testbed.estimation import profile
+
+    sol = ex2.solution
+    J0 = float(sol.cost_history[-1])
+    calls = []
+
+    def fake_pinned(problem, s, delta, rel_tol, max_iterations, sigma_gn):
+        calls.append(delta)
+        ok = len(calls) <= 2
+        return J0 + 0.02 * (delta / (3 * sigma_gn)) ** 2, SimpleNamespace(converged=ok, iterations=1, X=s.X)
+
+    monkeypatch.setattr(profile, "_pinned", fake_pinned)
+    prof = profile.heading_profile(ex2.problem, sol)
+    assert prof is not None and prof.deltas[1] == pytest.approx(abs(calls[0]))
+    assert "did not converge" in prof.note and "beyond 2x its probes" in prof.note

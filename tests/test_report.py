@@ -504,3 +504,25 @@ def test_an_unreadable_or_foreign_estimate_is_named_not_scored(run_dir, tmp_path
     assert e4.status == "inconsistent" and "it is the estimate of md11_m4.nc, not of this run's example4.nc" in e4.message
     text = " ".join(b.text for b in _banners(rf))
     assert "Example 3, SMACK: the estimate CANNOT BE READ" in text and "Example 4, SMACK: the estimate IS NOT" in text
+
+
+def test_an_estimate_of_another_record_with_the_same_name_is_not_scored(run_dir, truth, tmp_path):
+    """Every run names its records example{N}.nc, so a copy of another run's estimate (same
+    example, method, span and file name) passed the name check and was scored (tas 32.7 kt off
+    for an MD-11's). The estimate records the digest of the record it was made from; here the
+    estimate of another noise draw of this very flight is told apart, and the run's own are not."""
+    from testbed.estimation import estimate
+    from testbed.io import write_flight_data
+    from testbed.sensors import load_suite, sense
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    other = sense(truth, load_suite("example3"), seed=99)
+    write_flight_data(other, tmp_path / "example3.nc")
+    from testbed.io import read_flight_data
+    est = estimate(read_flight_data(tmp_path / "example3.nc"), example=3)
+    write_flight_data(est.dataset, copy / "estimates" / "example3_smack.nc")
+    rf = load_run(copy)
+    e3 = rf.estimates[(3, "smack")]
+    assert e3.status == "inconsistent" and "its measurements_digest" in e3.message and e3.dataset is None
+    assert all(e.status != "inconsistent" for k, e in rf.estimates.items() if k != (3, "smack"))

@@ -294,8 +294,10 @@ def test_missed_targets_are_noted():
     assert len(notes) == 2
     assert notes[0].startswith("phase[0] (turn, 0-60 s): turn target 90 deg, flown 80 deg")
     assert "airspeed target 390 kt, flown 380 kt" in notes[1]
+    # a phase duration_s cuts short is not a missed target: only the mismatch is noted
     longer = dataclasses.replace(m, duration=50.0)
-    assert "the phases take 60 s and the flight duration_s is 50 s" in pilot_notes(longer, ds)[-1]
+    assert pilot_notes(longer, ds) == ["the phases take 60 s and the flight duration_s is 50 s: the flight ends "
+                                       "inside the phases"]
     ok = dataclasses.replace(m, phases=(Phase("turn", 60.0, ("turn", np.radians(80.0)), ("climb_rate", 0.0),
                                               ("airspeed", 381 * KNOT)),))
     assert pilot_notes(ok, ds) == []

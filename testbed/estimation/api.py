@@ -681,6 +681,8 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     if no_profile:
         notes.append(no_profile)
         ds.attrs["heading_sigma_note"] = no_profile
+    if success and ds.attrs.get("heading_profile_note"):
+        notes.append(str(ds.attrs["heading_profile_note"]))
     weak_heading = _heading_sigma_note(rise, ds) if success else None
     if weak_heading:
         notes.append(weak_heading)

@@ -255,11 +255,14 @@ def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
         "wall_time_s": float(getattr(sol, "wall_time_s", 0.0)),
         "gravity": float(problem.geometry.gravity),
         "earth_model": "flat" if problem.geometry.earth is None else "round",
+        "measurements_digest": str(getattr(problem, "record_digest", "")),
     }
     prof = getattr(sol, "heading_profile", None)
     if prof is not None:
         # the sigmas above include the widening along the heading's profile (profile.py)
         attrs["heading_profile_sigma_deg"] = float(np.degrees(prof.sigma))
+        if getattr(prof, "note", ""):
+            attrs["heading_profile_note"] = prof.note
         attrs["heading_gauss_newton_sigma_deg"] = float(np.degrees(prof.sigma_gn))
         attrs["heading_profile_rise"] = " ".join(f"{r:.4g}" for r in prof.rise)
     if extra_attrs:

@@ -77,6 +77,9 @@ class HeadingProfile:
     sigma: float
     sigma_gn: float
     U: np.ndarray
+    #: Set where the sigma reads the quadratic beyond REPROBE_RATIO probe widths because the
+    #: wider pair did not converge (the estimate file says so).
+    note: str = ""
 
     @property
     def covariance_gain(self) -> float:
@@ -125,7 +128,8 @@ def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
 
 def heading_profile(problem, sol, *, width=3.0, rel_tol=1e-8, max_iterations=40):
     """The :class:`HeadingProfile` at a converged SMACK solution (None if psi is not a state
-    or its Gauss-Newton information is zero, or a pinned solve does not converge).
+    or its Gauss-Newton information is zero, or the first pinned pair does not converge; where
+    a wider pair does not, the last pair that did, with its ``note``).
 
     Parameters
     ----------
@@ -151,7 +155,13 @@ def heading_profile(problem, sol, *, width=3.0, rel_tol=1e-8, max_iterations=40)
         for delta in (-h, h):
             Jp, res = _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn)
             if not res.converged or not np.isfinite(Jp):
-                # a wider pair that does not converge keeps the last pair that did (none: None)
+                # a wider pair that does not converge keeps the last pair that did (none: None),
+                # marked: its sigma is read beyond twice its probes
+                if found is not None:
+                    found.note = (f"the heading's profile sigma ({np.degrees(found.sigma):.3g} deg) reads the profile "
+                                  f"beyond {REPROBE_RATIO:g}x its probes (+-{np.degrees(found.deltas[1]):.3g} deg): "
+                                  f"the wider probe at +-{np.degrees(h):.3g} deg did not converge; the heading may be "
+                                  "less determined than that")
                 return found
             rise.append(max(Jp - J0, 0.0))
             its.append(res.iterations)

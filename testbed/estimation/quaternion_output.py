@@ -127,5 +127,6 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
         "weakly_determined": "; ".join(sol.unresolved or []),
         "wall_time_s": float(sol.wall_time_s), "gravity": float(problem.geometry.gravity),
         "earth_model": "flat" if getattr(problem.geometry, "earth", None) is None else "round",
+        "measurements_digest": str(getattr(problem, "record_digest", "")),
     }
     return xr.Dataset(data, coords=coords, attrs=attrs)

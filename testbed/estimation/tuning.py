@@ -77,8 +77,14 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
     if config.attitude != "euler":
         raise ValueError("tune_forcing: the rule tunes the Euler model's weights (attitude='euler'), "
                          f"got attitude={config.attitude!r}")
-    pb0 = build_problem(records[0], config)
+    sources = [str(rec.encoding.get("source", rec.attrs.get("title", f"record {i}"))) for i, rec in enumerate(records)]
+    pb0 = build_problem(records[0], config, sources[0])
     all_heads = [h for h in config.forcing if any(nm == h or nm.startswith(h + "_") for nm in pb0.names[:pb0.nd])]
+    strange = [h for h in (heads or []) if h not in all_heads]
+    if strange:
+        # a head the model does not have would "tune" to its start in one evaluation
+        raise ValueError(f"tune_forcing: the model of these channels has no chain {strange}; its chains are "
+                         f"{all_heads}")
     heads = list(heads or all_heads)
     if groups is None:
         groups = [(h,) for h in heads]
@@ -104,7 +110,7 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
         cfg = config.with_(forcing=f)
         val, grad = 0.0, np.zeros(len(groups))
         for i, rec in enumerate(records):
-            pb = build_problem(rec, cfg)
+            pb = build_problem(rec, cfg, sources[i])
             sol = None
             if warm[i] is not None:
                 sol = solve(pb, *warm[i], max_iterations=cfg.max_iterations, rel_tol=1e-10)
@@ -114,6 +120,7 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
             if not sol.converged:
                 # a finite wall, not inf (L-BFGS-B stopped "converged" at its first inf, the start
                 # unchanged): its line search backs off from a weight the smoother cannot solve at
+                unsolved.add(key)
                 cache[key] = (UNSOLVED_PENALTY + (cache[start_key][0] if start_key in cache else 0.0),
                               np.zeros(len(groups)))
                 return cache[key]
@@ -125,8 +132,9 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
         return cache[key]
 
     start_key = tuple(np.round(start, 9))
+    unsolved = set()
     nll_start = nll(start)[0]
-    if not np.isfinite(nll_start) or start_key not in cache or cache[start_key][0] >= UNSOLVED_PENALTY:
+    if start_key in unsolved or not np.isfinite(nll_start):
         raise ValueError("tune_forcing: SMACK does not converge on the tuning record(s) at the starting "
                          "weights; fix the estimation of the record first (testbed estimate)")
     res = minimize(nll, start, jac=True, method="L-BFGS-B",
@@ -135,7 +143,7 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
                    options={"maxfun": max_evaluations, "gtol": 1e-2, "ftol": 1e-12})
     forcing = dict(config.forcing)
     forcing.update(expand(res.x))
-    solved = res.fun < nll_start + UNSOLVED_PENALTY / 2
+    solved = tuple(np.round(res.x, 9)) not in unsolved
     return {"forcing": forcing, "nll": float(res.fun), "nll_start": float(nll_start),
             "evaluations": len(cache), "converged": bool(res.success and solved),
             "message": str(res.message), "groups": [list(g) for g in groups]}
@@ -244,7 +252,9 @@ def add_parser(subparsers):
     p.add_argument("--heads", nargs="+", default=None, metavar="HEAD",
                    help="tune only these chains' weights (phi theta psi north east h wind_n wind_e wind_d; "
                         "default: every chain the model has); the others keep the file's")
-    p.add_argument("--max-evaluations", type=int, default=100, metavar="N",
+    from testbed.cli import positive_int
+
+    p.add_argument("--max-evaluations", type=positive_int, default=100, metavar="N",
                    help="most likelihood evaluations (each solves every record; default 100)")
     p.set_defaults(run=run)
     return p
@@ -254,6 +264,7 @@ def run(args) -> int:
     """Run the ``tune`` verb: 0 written, 1 the search did not converge (nothing written)."""
     import datetime
     import sys
+    from pathlib import Path
 
     from testbed.cli import check_output
     from testbed.io import read_flight_data
@@ -269,10 +280,10 @@ def run(args) -> int:
         ds = read_flight_data(path, kind=None)
         if "run" in ds.dims:
             records += [ds.isel(run=i) for i in range(ds.sizes["run"])]
-            names += [f"{path} [run {i}]" for i in range(ds.sizes["run"])]
+            names += [f"{Path(path).resolve()} [run {i}]" for i in range(ds.sizes["run"])]
         else:
             records.append(ds)
-            names.append(str(path))
+            names.append(str(Path(path).resolve()))
     if args.heads:
         unknown = [h for h in args.heads if h not in cfg.forcing]
         if unknown:
@@ -283,10 +294,11 @@ def run(args) -> int:
     try:
         res = tune_forcing(records, cfg, heads=args.heads, groups=None if args.each else ISOTROPIC_GROUPS,
                            max_evaluations=args.max_evaluations)
-    except ValueError as exc:       # too long a record, or one SMACK does not solve at the start
+    except ValueError as exc:       # too long a record, one SMACK does not solve, a head the model lacks
         from testbed.config import ConfigError
 
-        raise ConfigError("<command line>", "measurements", str(exc)) from None
+        raise ConfigError("<command line>", "--heads" if "has no chain" in str(exc) else "measurements",
+                          str(exc)) from None
     rows = [f"  {h:8s} {cfg.forcing[h]:10.3g} -> {res['forcing'][h]:10.3g}" for g in res["groups"] for h in g]
     print(f"-log p: {res['nll_start']:.6g} -> {res['nll']:.6g} in {res['evaluations']} evaluations "
           f"({len(records)} record(s))\n  head     weight before -> after\n" + "\n".join(rows))
@@ -296,9 +308,11 @@ def run(args) -> int:
         return 1
     tuned = cfg.with_(forcing=res["forcing"])
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-    header = [f"# forcing weights (Q) tuned by `testbed tune` {stamp}: maximum marginal likelihood",
-              f"# ({'each chain alone' if args.each else 'north = east, wind_n = wind_e'}), -log p {res['nll_start']:.6g} "
-              f"-> {res['nll']:.6g} in {res['evaluations']} evaluations, on:"] + [f"#   {n}" for n in names]
+    tuned_groups = " ".join("=".join(g) for g in res["groups"])
+    start = f"the starting weights of {args.config.resolve()}" if args.config else f"example {args.example}'s weights"
+    header = [f"# forcing weights (Q) tuned by `testbed tune` {stamp}: maximum marginal likelihood of",
+              f"# {tuned_groups} (the others kept) from {start}; -log p {res['nll_start']:.6g} -> {res['nll']:.6g} in "
+              f"{res['evaluations']} evaluations, on:"] + [f"#   {n}" for n in names]
     with atomic_path(args.output) as tmp:
         tmp.write_text("\n".join(header) + "\n" + config_to_toml(tuned), encoding="utf-8")
     print(f"wrote {args.output}")

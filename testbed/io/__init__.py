@@ -12,6 +12,7 @@ from testbed.io.flightdata import (
     VariableSpec,
     convert_to_si,
     read_flight_data,
+    record_digest,
     time_seconds,
     validate_flight_data,
     variable_spec,
@@ -32,4 +33,5 @@ __all__ = [
     "validate_flight_data",
     "convert_to_si",
     "time_seconds",
+    "record_digest",
 ]

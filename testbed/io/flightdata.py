@@ -43,6 +43,7 @@ __all__ = [
     "validate_flight_data",
     "convert_to_si",
     "time_seconds",
+    "record_digest",
 ]
 
 #: Allowed values of the global ``kind`` attribute.
@@ -125,6 +126,23 @@ def variable_spec(name: str) -> VariableSpec | None:
             d = b.dimension if dim is None else dim
             return _spec(d, f"{suffix[1:].replace('_', ' ')} of {b.long_name}")
     return None
+
+
+def record_digest(ds: xr.Dataset, channels) -> str:
+    """A fingerprint of a record's ``channels`` (in SI, as :func:`convert_to_si` gives them)
+    and its ``time``: the first 16 hex digits of a SHA-256 over their float64 values (NaN as
+    one pattern). An estimate file records the digest of the record it was made from, so that
+    an estimate of another record with the same example, method and span is told apart."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.asarray(ds["time"].values, np.float64)).tobytes())
+    for c in channels:
+        v = np.asarray(ds[c].values, np.float64)
+        h.update(str(c).encode())
+        h.update(np.ascontiguousarray(np.where(np.isnan(v), np.inf, v)).tobytes())
+        h.update(np.ascontiguousarray(np.isnan(v)).tobytes())
+    return h.hexdigest()[:16]
 
 
 def time_seconds(t: xr.DataArray, source: str = "<dataset>") -> tuple[np.ndarray, str | None]:

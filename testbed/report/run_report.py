@@ -16,7 +16,7 @@ import numpy as np
 import xarray as xr
 
 from testbed.errors import FlightDataError
-from testbed.io import read_flight_data
+from testbed.io import read_flight_data, record_digest
 from testbed.io.atomic import atomic_path
 from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, table2
 
@@ -169,6 +169,14 @@ def _from_file(path: Path, example: int, method: str, meas, listed) -> "Estimate
         got = ds.attrs.get(key)
         if got is not None and str(got) != str(want):
             problems.append(f"its {key} attribute is {str(got)!r}, not {str(want)!r}")
+    digest = ds.attrs.get("measurements_digest")
+    if digest and meas is not None:
+        chans = [c for c in str(ds.attrs.get("fitted_channels", "")).split() if c in meas.data_vars]
+        if record_digest(meas, chans) != digest:
+            # the record it was made from is not this run's (another flight's estimate with the
+            # same example, method, span and file name was scored: tas 32.7 kt off)
+            problems.append(f"its measurements_digest {digest} is not that of this run's measurements of example "
+                            f"{example} ({record_digest(meas, chans)})")
     if meas is not None and ds.sizes.get("time") and meas.sizes.get("time"):
         te, tm = ds["time"].values, meas["time"].values
         if abs(float(te[0]) - float(tm[0])) > SPAN_TOLERANCE_S or abs(float(te[-1]) - float(tm[-1])) > SPAN_TOLERANCE_S:

@@ -324,7 +324,8 @@ def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
         "airspeed": ds["tas"].values, "bank": ds["phi"].values, "heading": ds["psi"].values,
         "climb_rate": np.gradient(ds["altitude"].values, t), "pitch": ds["theta"].values,
         "alpha": ds["alpha"].values, "load_factor": -ds["az"].values / g,
-        "flight_path": np.arcsin(np.clip(-(ds["vd"].values - ds["wind_d"].values) / np.maximum(ds["tas"].values, 1.0),
+        # the pilot's own definition (pilot.py): the climb rate as a fraction of airspeed, hdot = V sin(gamma)
+        "flight_path": np.arcsin(np.clip(np.gradient(ds["altitude"].values, t) / np.maximum(ds["tas"].values, 1.0),
                                          -1.0, 1.0)),
         "roll_rate": ds["p"].values, "pitch_rate": ds["q"].values,
     }
@@ -336,6 +337,10 @@ def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
         end = t[-1] if i == len(m.phases) - 1 else min(start + ph.duration, t[-1])
         if end <= start:
             break
+        if start + ph.duration > m.duration + 1e-6:
+            # cut off by duration_s: the flight ended, the pilot missed nothing (noted below)
+            start += ph.duration
+            continue
         tail = (t >= max(start, min(start + 0.75 * (end - start), end - 2.0))) & (t <= end)
         whole = (t >= start) & (t <= end)
         for mode, target in (ph.lateral, ph.vertical, ph.speed):
