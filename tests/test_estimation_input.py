@@ -874,3 +874,12 @@ def test_a_variable_the_estimate_does_not_use_is_ignored(flat_truth):
     assert estimate(meas, example=4).success
     with pytest.raises(FlightDataError, match="variable 'tas' has no 'units' attribute"):
         estimate(meas, example_config(4).with_(fit=example_config(4).fit + ("tas",)))
+
+
+def test_check_of_a_multi_run_file_says_it_is_run_0():
+    """--check of a file with K realizations returned run 0's report without saying so (and
+    computed all K); it checks run 0 and says that it is, and why that stands for all."""
+    tr = kinematic_truth(duration=180.0, rate=20.0)
+    meas = sense(tr, load_suite("example4"), seed=1, runs=3)
+    rep = estimate(meas, example=4, check_only=True)
+    assert rep.message.startswith("run 0 of 3 (the runs share the record's channels and instants")

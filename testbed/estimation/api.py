@@ -807,10 +807,15 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
     if "run" in meas.dims:
         if meas.sizes["run"] == 0:
             raise FlightDataError(f"{source}: dimension 'run' has no realization; expected at least one")
+        if check_only:
+            # what the channels and the maneuver determine is the same in every realization: the
+            # first run's check, said to be that (all were computed and run 0's returned unsaid)
+            first = _estimate_one(meas.isel(run=0), cfg, f"{source} [run 0]", True, lean)
+            first.message = (f"run 0 of {meas.sizes['run']} (the runs share the record's channels and instants; "
+                             f"only their noise differs):\n{first.message}")
+            return first
         results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {i}]", check_only, lean)
                    for i in range(meas.sizes["run"])]
-        if check_only:
-            return results[0]
         ok = all(r.success for r in results)
         dsets = [r.dataset for r in results]
         ds = None
