@@ -516,6 +516,10 @@ def run(args) -> int:
         print(f"testbed run: error: {exc}", file=sys.stderr)
         return 1
     man = read_manifest(run_dir)
+    notes = read_flight_data(run_dir / "truth.nc", kind="truth").attrs.get("pilot_notes")
+    if notes:           # as `testbed fly` says it (the report's maneuver page has it too)
+        print(f"testbed run: note: the flight is not quite the one the maneuver file asks for: {notes}",
+              file=sys.stderr)
     for key, e in man["estimates"].items():
         print(f"{key}: {e['status']}" + (f" ({e['iterations']} iterations, {e['wall_time_s']:.1f} s)"
                                           if e["status"] in ("converged", "not converged") else
