@@ -684,3 +684,13 @@ def test_the_q_rule_is_not_fooled_by_a_large_likelihood_or_a_head_the_model_lack
         exact[w].attrs.pop("sigma", None)
     with pytest.raises(ValueError, match=r"has no chain \['wind_n'\]"):
         tuning.tune_forcing(exact, nowind, heads=["wind_n"])
+
+
+def test_a_wind_direction_sigma_is_at_most_pi():
+    """Linearized, a wind direction's sigma is sigma_speed / speed: 28.9 rad at a calm. Beyond
+    pi any direction fits, so the output caps it there and says so; other sigmas pass as they are."""
+    from testbed.estimation.output import sigma_variable
+
+    dims, values, attrs = sigma_variable("wind_from", [0.1, 28.9], "rad", False)
+    assert dims == ("time",) and list(values) == [0.1, np.pi] and "at most pi" in attrs["long_name"]
+    assert list(sigma_variable("psi", [0.1, 28.9], "rad", False)[1]) == [0.1, 28.9]
