@@ -142,3 +142,21 @@ def test_metrics_put_estimate_and_truth_on_one_clock():
     # one clock absolute and the other not: where they start relative to each other is unknown
     with pytest.raises(ValueError, match="counts from 2026-01-01T00:00:10 and the time of .* from its own start"):
         metrics.error_series(est, truth, "psi")
+
+
+def test_a_truth_on_an_absolute_clock_scores_its_own_estimates():
+    """A truth whose time counts from an epoch: the sensor models dropped its time_origin, so
+    its estimates counted from their own start and the metrics (rightly) refused the pair,
+    failing `testbed run --truth` at its report and every sweep point. The record keeps the
+    truth's clock, its estimate too, and Table 2 is scored."""
+    from testbed import metrics
+    from testbed.estimation import estimate
+    from testbed.sensors import load_suite, sense
+
+    truth = kinematic_truth(duration=60.0, rate=10.0, turn_deg=45.0)
+    truth["time"].attrs["time_origin"] = "2026-01-01 00:00:00"
+    meas = sense(truth, load_suite("example4"), seed=1)
+    assert meas["time"].attrs["time_origin"] == "2026-01-01 00:00:00"
+    est = estimate(meas, example=4).dataset
+    assert est["time"].attrs["time_origin"] == "2026-01-01 00:00:00"
+    assert all(np.isfinite(v).all() for v in metrics.table2(est, truth, 4).values())

@@ -509,8 +509,9 @@ def test_an_unreadable_or_foreign_estimate_is_named_not_scored(run_dir, tmp_path
 def test_an_estimate_of_another_record_with_the_same_name_is_not_scored(run_dir, truth, tmp_path):
     """Every run names its records example{N}.nc, so a copy of another run's estimate (same
     example, method, span and file name) passed the name check and was scored (tas 32.7 kt off
-    for an MD-11's). The estimate records the digest of the record it was made from; here the
-    estimate of another noise draw of this very flight is told apart, and the run's own are not."""
+    for an MD-11's). The estimate records a summary of the record it was made from; here the
+    estimate of another noise draw of this very flight is told apart, and the run's own are not,
+    nor one of this record written in degrees and knots (a bit-exact digest called it foreign)."""
     from testbed.estimation import estimate
     from testbed.io import write_flight_data
     from testbed.sensors import load_suite, sense
@@ -524,5 +525,25 @@ def test_an_estimate_of_another_record_with_the_same_name_is_not_scored(run_dir,
     write_flight_data(est.dataset, copy / "estimates" / "example3_smack.nc")
     rf = load_run(copy)
     e3 = rf.estimates[(3, "smack")]
-    assert e3.status == "inconsistent" and "its measurements_digest" in e3.message and e3.dataset is None
+    assert e3.status == "inconsistent" and "its measurements_summary" in e3.message and e3.dataset is None
     assert all(e.status != "inconsistent" for k, e in rf.estimates.items() if k != (3, "smack"))
+
+
+def test_the_same_record_in_other_units_is_this_runs(run_dir, tmp_path):
+    """An estimate of the run's own example-3 record, written by hand in degrees and knots and
+    estimated from that file, is this run's (the conversion rounds in the last bits)."""
+    from testbed.estimation import estimate
+    from testbed.io import read_flight_data, write_flight_data
+    from testbed.units import KNOT
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    meas = read_flight_data(copy / "measurements" / "example3.nc")
+    hand = meas.copy()
+    for c in ("phi", "theta", "psi"):
+        hand[c] = ("time", np.degrees(meas[c].values), dict(meas[c].attrs, units="deg",
+                                                          sigma=float(np.degrees(meas[c].attrs["sigma"]))))
+    write_flight_data(hand, tmp_path / "example3.nc")
+    est = estimate(read_flight_data(tmp_path / "example3.nc"), example=3)
+    write_flight_data(est.dataset, copy / "estimates" / "example3_smack.nc")
+    assert load_run(copy).estimates[(3, "smack")].status == "converged"

@@ -834,7 +834,13 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             ds.attrs["message"] = " | ".join(r.message for r in results)
             # per-run verdict attributes, not run 0's (the concat keeps the first run's attrs)
             ds.attrs["reduced_chi2"] = np.array([float(d.attrs.get("reduced_chi2", np.nan)) for d in dsets])
-            for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined"):
+            # the summary of every run's record (run 0's alone told a report that the file was not
+            # this record's)
+            chans = [c for c in str(ds.attrs.get("fitted_channels", "")).split() if c in meas.data_vars]
+            from testbed.io import convert_to_si, record_summary
+
+            ds.attrs["measurements_summary"] = record_summary(convert_to_si(meas[chans], source), chans)
+            for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note"):
                 per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
                 ds.attrs.pop(key, None)
                 if per_run:

@@ -255,7 +255,7 @@ def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
         "wall_time_s": float(getattr(sol, "wall_time_s", 0.0)),
         "gravity": float(problem.geometry.gravity),
         "earth_model": "flat" if problem.geometry.earth is None else "round",
-        "measurements_digest": str(getattr(problem, "record_digest", "")),
+        "measurements_summary": str(getattr(problem, "record_summary", "")),
     }
     prof = getattr(sol, "heading_profile", None)
     if prof is not None:

@@ -36,7 +36,7 @@ import xarray as xr
 
 from testbed import frames
 from testbed.errors import FlightDataError
-from testbed.io.flightdata import convert_to_si, global_number, mask_outside_valid_range, record_digest
+from testbed.io.flightdata import convert_to_si, global_number, mask_outside_valid_range, record_summary
 from testbed.units import SI_UNITS, to_si
 
 from .config import EstimationConfig, EstimationConfigError
@@ -502,9 +502,9 @@ class RecordProblem:
     #: What the estimate should tell its user about how the record was read (e.g. a flat
     #: Earth taken because the file does not say where it is); set by :func:`build_problem`.
     notes: list = field(default_factory=list)
-    #: :func:`testbed.io.record_digest` of the fitted channels as read (before rows are added in
+    #: :func:`testbed.io.record_summary` of the fitted channels as read (before rows are added in
     #: dropouts): the estimate file records it, and a report checks it against its measurements.
-    record_digest: str = ""
+    record_summary: str = ""
 
     def __post_init__(self):
         """What both attitude models derive from the data: intervals, sample mask, angle
@@ -1163,7 +1163,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         if with_sigma:
             wind_fit = WIND_STATES
     fit = tuple(cfg.fit) + wind_fit
-    digest = record_digest(meas, [c for c in fit if c in meas.data_vars])
+    summary = record_summary(meas, [c for c in fit if c in meas.data_vars])
     gap_note = None
     if cfg.method == "smack":
         # rows in recorder dropouts, judged by the channels the estimate uses (a sparse event
@@ -1319,7 +1319,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, record_digest=digest,
+                   source=source, raw=raw, record_summary=summary,
                    notes=_notes(meas, cfg, fit, earth, model) + geometry_notes
                    + ([gap_note] if gap_note else [])
                    + ([gravity_note] if gravity_note and not model.has("h") and {"ax", "ay", "az"} & set(fit) else []))

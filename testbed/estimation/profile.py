@@ -150,7 +150,7 @@ def heading_profile(problem, sol, *, width=3.0, rel_tol=1e-8, max_iterations=40)
     h = min(width * sigma_gn, np.pi / 2)
     J0 = float(sol.cost_history[-1])
     found = None
-    for _ in range(MAX_PROBES):
+    for probe in range(MAX_PROBES):
         rise, its, Xs = [], [], []
         for delta in (-h, h):
             Jp, res = _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn)
@@ -173,6 +173,11 @@ def heading_profile(problem, sol, *, width=3.0, rel_tol=1e-8, max_iterations=40)
                                (Xs[1] - Xs[0]) / (2.0 * h))
         if not sigma > REPROBE_RATIO * h or h >= np.pi / 2:
             break
+        if probe == MAX_PROBES - 1:
+            # out of probes with the sigma still read beyond twice them: said, as for a failed probe
+            found.note = (f"the heading's profile sigma ({np.degrees(sigma):.3g} deg) reads the profile beyond "
+                          f"{REPROBE_RATIO:g}x its probes (+-{np.degrees(h):.3g} deg) after {MAX_PROBES} pairs; the "
+                          "heading may be less determined than that")
         # the quadratic read beyond twice its probes: probe again at the sigma it gives (a C172
         # record rose by 0.11-0.16 at +-9.5 deg, read as 18-27 deg; its estimates were 35-140 off)
         h = min(sigma, np.pi / 2)

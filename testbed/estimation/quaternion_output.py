@@ -127,6 +127,6 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
         "weakly_determined": "; ".join(sol.unresolved or []),
         "wall_time_s": float(sol.wall_time_s), "gravity": float(problem.geometry.gravity),
         "earth_model": "flat" if getattr(problem.geometry, "earth", None) is None else "round",
-        "measurements_digest": str(getattr(problem, "record_digest", "")),
+        "measurements_summary": str(getattr(problem, "record_summary", "")),
     }
     return xr.Dataset(data, coords=coords, attrs=attrs)

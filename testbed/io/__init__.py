@@ -12,7 +12,8 @@ from testbed.io.flightdata import (
     VariableSpec,
     convert_to_si,
     read_flight_data,
-    record_digest,
+    record_summary,
+    summaries_match,
     time_seconds,
     validate_flight_data,
     variable_spec,
@@ -33,5 +34,6 @@ __all__ = [
     "validate_flight_data",
     "convert_to_si",
     "time_seconds",
-    "record_digest",
+    "record_summary",
+    "summaries_match",
 ]

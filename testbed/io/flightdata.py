@@ -43,7 +43,8 @@ __all__ = [
     "validate_flight_data",
     "convert_to_si",
     "time_seconds",
-    "record_digest",
+    "record_summary",
+    "summaries_match",
 ]
 
 #: Allowed values of the global ``kind`` attribute.
@@ -128,21 +129,40 @@ def variable_spec(name: str) -> VariableSpec | None:
     return None
 
 
-def record_digest(ds: xr.Dataset, channels) -> str:
-    """A fingerprint of a record's ``channels`` (in SI, as :func:`convert_to_si` gives them)
-    and its ``time``: the first 16 hex digits of a SHA-256 over their float64 values (NaN as
-    one pattern). An estimate file records the digest of the record it was made from, so that
-    an estimate of another record with the same example, method and span is told apart."""
-    import hashlib
+def record_summary(ds: xr.Dataset, channels) -> str:
+    """A fingerprint of a record's ``channels`` (SI) and ``time``, robust to rounding: per
+    variable the count of finite samples, their mean and their RMS, as JSON. An estimate file
+    records the summary of the record it was made from, so that an estimate of another record
+    with the same example, method and span is told apart (:func:`summaries_match`); the same
+    record written in other units, or its time axis rounded, still matches."""
+    import json
 
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(np.asarray(ds["time"].values, np.float64)).tobytes())
-    for c in channels:
-        v = np.asarray(ds[c].values, np.float64)
-        h.update(str(c).encode())
-        h.update(np.ascontiguousarray(np.where(np.isnan(v), np.inf, v)).tobytes())
-        h.update(np.ascontiguousarray(np.isnan(v)).tobytes())
-    return h.hexdigest()[:16]
+    out = {}
+    for c in ["time", *channels]:
+        v = np.asarray(ds[c].values, np.float64).ravel()
+        v = v[np.isfinite(v)]
+        out[str(c)] = [int(v.size), float(np.mean(v)) if v.size else 0.0,
+                       float(np.sqrt(np.mean(v * v))) if v.size else 0.0]
+    return json.dumps(out, separators=(",", ":"))
+
+
+def summaries_match(a: str, b: str, rtol: float = 1e-6) -> bool:
+    """Whether two :func:`record_summary` strings describe the same record: the same
+    variables and counts, means and RMS equal to ``rtol`` of the RMS (plus 1e-9 absolute)."""
+    import json
+
+    try:
+        sa, sb = json.loads(a), json.loads(b)
+    except (TypeError, ValueError):
+        return False
+    if set(sa) != set(sb):
+        return False
+    for k in sa:
+        (na, ma, ra), (nb, mb, rb) = sa[k], sb[k]
+        tol = rtol * max(abs(ra), abs(rb)) + 1e-9
+        if na != nb or abs(ma - mb) > tol or abs(ra - rb) > tol:
+            return False
+    return True
 
 
 def time_seconds(t: xr.DataArray, source: str = "<dataset>") -> tuple[np.ndarray, str | None]:

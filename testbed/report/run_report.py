@@ -16,7 +16,7 @@ import numpy as np
 import xarray as xr
 
 from testbed.errors import FlightDataError
-from testbed.io import read_flight_data, record_digest
+from testbed.io import read_flight_data, record_summary, summaries_match
 from testbed.io.atomic import atomic_path
 from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, table2
 
@@ -128,7 +128,7 @@ def load_run(run_dir) -> RunFiles:
             if e.get("file"):
                 p = run_dir / e["file"]
                 if p.is_file():
-                    entry = _from_file(p, n, method, measurements.get(n), entry)
+                    entry = _from_file(p, n, method, measurements.get(n), entry, truth)
                 else:
                     entry.status, entry.message = "missing", f"{p} is missing"
                     entry.iterations = entry.wall_time_s = None
@@ -139,7 +139,7 @@ def load_run(run_dir) -> RunFiles:
             if not m:
                 continue
             n, method = int(m.group(1)), m.group(2)
-            estimates[(n, method)] = _from_file(p, n, method, measurements.get(n), None)
+            estimates[(n, method)] = _from_file(p, n, method, measurements.get(n), None, truth)
     return RunFiles(run_dir, manifest, truth, measurements, estimates)
 
 
@@ -147,7 +147,7 @@ def load_run(run_dir) -> RunFiles:
 SPAN_TOLERANCE_S = 1e-6
 
 
-def _from_file(path: Path, example: int, method: str, meas, listed) -> "EstimateEntry":
+def _from_file(path: Path, example: int, method: str, meas, listed, truth=None) -> "EstimateEntry":
     """The entry of an estimate file, checked against where it sits: its own ``example`` and
     ``method`` attributes must be those of its name (or manifest entry), and its time span the
     span of the run's measurement file of that example (a helper's copy of another flight's,
@@ -169,14 +169,21 @@ def _from_file(path: Path, example: int, method: str, meas, listed) -> "Estimate
         got = ds.attrs.get(key)
         if got is not None and str(got) != str(want):
             problems.append(f"its {key} attribute is {str(got)!r}, not {str(want)!r}")
-    digest = ds.attrs.get("measurements_digest")
-    if digest and meas is not None:
+    summary = ds.attrs.get("measurements_summary")
+    if summary and meas is not None:
         chans = [c for c in str(ds.attrs.get("fitted_channels", "")).split() if c in meas.data_vars]
-        if record_digest(meas, chans) != digest:
+        if not summaries_match(summary, record_summary(meas, chans)):
             # the record it was made from is not this run's (another flight's estimate with the
             # same example, method, span and file name was scored: tas 32.7 kt off)
-            problems.append(f"its measurements_digest {digest} is not that of this run's measurements of example "
-                            f"{example} ({record_digest(meas, chans)})")
+            problems.append(f"its measurements_summary (the record it was made from) is not that of this run's "
+                            f"measurements of example {example}")
+    if truth is not None:
+        e_origin = ds["time"].attrs.get("time_origin")
+        t_origin = truth["time"].attrs.get("time_origin")
+        if bool(e_origin) != bool(t_origin):
+            # one clock absolute and the other not: the metrics cannot put them on one clock
+            problems.append(f"its time counts from {e_origin} and the truth's from its own start" if e_origin else
+                            f"its time counts from its own start and the truth's from {t_origin}")
     if meas is not None and ds.sizes.get("time") and meas.sizes.get("time"):
         te, tm = ds["time"].values, meas["time"].values
         if abs(float(te[0]) - float(tm[0])) > SPAN_TOLERANCE_S or abs(float(te[-1]) - float(tm[-1])) > SPAN_TOLERANCE_S:

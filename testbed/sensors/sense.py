@@ -305,8 +305,13 @@ def sense(truth: xr.Dataset, suite: SensorSuite, *, seed: int = 0, runs: int | N
             arr = np.full((k, out_idx.size), np.nan)
             arr[:, np.searchsorted(out_idx, idx)] = values
         data_vars[ch.name] = (dims, arr[0] if runs is None else arr, _channel_attrs(ch, sigma, truth_hz))
-    coords = {"time": ("time", tr.time[out_idx], {"units": "s", "long_name": "time from the start of the record",
-                                                   "standard_name": "time"})}
+    time_attrs = {"units": "s", "long_name": "time from the start of the record", "standard_name": "time"}
+    origin = truth["time"].attrs.get("time_origin")
+    if origin:
+        # the truth's clock (its times are seconds since it): the record and its estimates keep
+        # it, so that they are scored against the truth on one clock (testbed.metrics)
+        time_attrs.update(time_origin=origin, long_name=f"time since {origin}")
+    coords = {"time": ("time", tr.time[out_idx], time_attrs)}
     if runs is not None:
         coords["run"] = ("run", np.arange(k), {"long_name": "realization of the measurement errors"})
     ds = xr.Dataset(data_vars, coords=coords, attrs=_global_attrs(truth, tr, suite, int(seed), k))
