@@ -438,15 +438,18 @@ def _undetermined_directions(problem, sol, attitude: str) -> list:
         if attitude == "quaternion" or getattr(sol, "X", None) is None:
             return unresolved
         back = getattr(sol, "backward_info", None)
-        M0 = back[1][0] if back is not None else smack.backward_pass(problem, sol.X, sol.d)[0]
+        # a record longer than a chunk has no backward_info: the chunked filter, not
+        # backward_pass, whose gains of every step took 500 MB more at 180,000 samples
+        A = (problem.P0_inv + back[1][0] if back is not None else
+             smack.initial_information(problem, sol.X, sol.d))
         return [f"{nm} (1-sigma {sg:.3g} SI at the solution, beyond any physical value)"
-                for nm, sg in smack.implausible_sigmas(problem.P0_inv + M0, problem.names)]
+                for nm, sg in smack.implausible_sigmas(A, problem.names)]
     if attitude == "quaternion":
         from .quaternion import initial_information
 
         A = initial_information(problem, sol.q0, sol.x0, sol.d)
     else:
-        A = problem.P0_inv + smack.backward_pass(problem, sol.X, sol.d)[0]
+        A = smack.initial_information(problem, sol.X, sol.d)      # chunked: no gains of every step
     return smack.undetermined_descriptions(A, problem.names)     # as SMACK names them
 
 

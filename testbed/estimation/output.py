@@ -23,7 +23,7 @@ from testbed import __version__, frames
 
 from .config import config_to_toml
 from .measurement import CHANNELS, channel_states, channel_value
-from .smack import _robust_inv, backward_pass, smoothed_covariance
+from .smack import _robust_inv, initial_information, smoothed_covariance
 
 __all__ = ["OUTPUT_QUANTITIES", "estimate_dataset"]
 
@@ -74,8 +74,9 @@ def _first_covariance(problem, sol):
         return got["P"]
     back = getattr(sol, "backward_info", None)
     # the solver's last backward filter when it kept one (one-chunk records), else a new pass
-    M0 = back[1][0] if back is not None else backward_pass(problem, sol.X, sol.d)[0]
-    P = _robust_inv(problem.P0_inv + M0)
+    A = (problem.P0_inv + back[1][0] if back is not None else
+         initial_information(problem, sol.X, sol.d))      # chunked: no gains of every step
+    P = _robust_inv(A)
     if widen is not None and widen[1] > 0:
         P = P + widen[1] * np.outer(widen[0][0], widen[0][0])   # the heading profile (profile.py)
     return P
