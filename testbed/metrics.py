@@ -85,40 +85,58 @@ def quantity_si(ds: xr.Dataset, name: str) -> np.ndarray:
 TIME_COVER_TOLERANCE_S = 1e-6
 
 
-def error_series(est: xr.Dataset, truth: xr.Dataset, name: str) -> np.ndarray:
-    """Estimate minus truth of quantity ``name`` at the estimate's instants, SI (angles wrapped).
+def time_origin(ds: xr.Dataset) -> str | None:
+    """The instant a dataset's ``time`` counts from (``seconds since X``, datetime64, or its
+    ``time_origin`` attribute), or None where it counts from its own start."""
+    return time_seconds(ds["time"], _source(ds))[1] or ds["time"].attrs.get("time_origin")
 
-    est : Dataset with ``time`` (and optionally ``run`` in front).
-    truth : Dataset with ``time``; interpolated linearly (angles through their unwrapped form).
-    Returns ndarray shaped like ``est[...]`` along (run, time).
+
+def aligned_times(est: xr.Dataset, truth: xr.Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_est, t_truth)`` in seconds on the truth's clock, checked: both on an absolute clock
+    (aligned by their origins) or neither, and the truth covering every estimate instant.
 
     Raises
     ------
     ValueError
-        The truth does not cover the estimate's instants (``np.interp`` would hold its end
+        One clock absolute and the other not (where the two start relative to each other is
+        unknown: an estimate from 10 s into the truth was compared at its own 0, psi 14 deg
+        off), or a truth that does not cover the estimate (``np.interp`` would hold its end
         values: a 90-s truth scored a 180-s estimate with a 29 deg heading error).
     FlightDataError
-        A variable without a ``units`` attribute of its dimension, or a bad ``time``.
+        A bad ``time``.
     """
-    te, origin_e = time_seconds(est["time"], _source(est))
-    tt, origin_t = time_seconds(truth["time"], _source(truth))
-    origin_e = origin_e or est["time"].attrs.get("time_origin")
-    origin_t = origin_t or truth["time"].attrs.get("time_origin")
+    te, _ = time_seconds(est["time"], _source(est))
+    tt, _ = time_seconds(truth["time"], _source(truth))
+    origin_e, origin_t = time_origin(est), time_origin(truth)
     if bool(origin_e) != bool(origin_t):
-        # one clock absolute, the other not: where the two records start relative to each other
-        # is unknown (an estimate from 10 s into the truth was compared at its own 0: psi 14 deg)
         which, other = (est, truth) if origin_e else (truth, est)
         raise ValueError(f"the time of {_source(which)} counts from {origin_e or origin_t} and the time of "
                          f"{_source(other)} from its own start; expected both on one clock (give both a time "
                          "origin, or neither)")
     if origin_e and origin_t and origin_e != origin_t:
-        # both on absolute clocks: on the truth's (a datetime64 estimate from 10 s into the
-        # truth was compared 10 s early: psi 14 deg off)
         te = te + _seconds_between(origin_t, origin_e, est, truth)
     if te.size and tt.size and (te[0] < tt[0] - TIME_COVER_TOLERANCE_S or te[-1] > tt[-1] + TIME_COVER_TOLERANCE_S):
         raise ValueError(f"the truth {_source(truth)} covers {tt[0]:.6g}-{tt[-1]:.6g} s and the estimate "
                          f"{_source(est)} {te[0]:.6g}-{te[-1]:.6g} s; expected a truth that covers every instant "
                          "of the estimate (the same flight, on the same time axis)")
+    return te, tt
+
+
+def error_series(est: xr.Dataset, truth: xr.Dataset, name: str, times=None) -> np.ndarray:
+    """Estimate minus truth of quantity ``name`` at the estimate's instants, SI (angles wrapped).
+
+    est : Dataset with ``time`` (and optionally ``run`` in front).
+    truth : Dataset with ``time``; interpolated linearly (angles through their unwrapped form).
+    times : ``aligned_times(est, truth)``, optional (computed here if not given; a caller scoring
+        several quantities of one pair passes it once).
+    Returns ndarray shaped like ``est[...]`` along (run, time).
+
+    Raises
+    ------
+    ValueError, FlightDataError
+        As :func:`aligned_times`; a variable without a ``units`` attribute of its dimension.
+    """
+    te, tt = aligned_times(est, truth) if times is None else times
     wrapped = QUANTITIES[name][3]
     tr = quantity_si(truth, name)
     if wrapped:
@@ -155,8 +173,9 @@ def table2(est: xr.Dataset, truth: xr.Dataset, example: int) -> dict:
     The statistics run over every estimate instant (and every run, when ``est`` has one).
     """
     out = {}
+    times = aligned_times(est, truth)
     for name in _rows(example):
-        d = error_series(est, truth, name) * QUANTITIES[name][2]
+        d = error_series(est, truth, name, times) * QUANTITIES[name][2]
         d = d[np.isfinite(d)]
         out[name] = (float(np.mean(d)), float(np.std(d)))
     return out
@@ -189,11 +208,12 @@ def table2_over_seeds(estimates, truths, example: int) -> dict:
     """
     if not isinstance(truths, (list, tuple)):
         truths = [truths] * len(estimates)
+    pair_times = [aligned_times(est, tr) for est, tr in zip(estimates, truths)]
     out = {}
     for name in _rows(example):
         per = []
-        for est, tr in zip(estimates, truths):
-            d = error_series(est, tr, name) * QUANTITIES[name][2]
+        for est, tr, times in zip(estimates, truths, pair_times):
+            d = error_series(est, tr, name, times) * QUANTITIES[name][2]
             d = d[np.isfinite(d)]
             per.append((float(np.mean(d)), float(np.std(d))))
         arr = np.array(per)

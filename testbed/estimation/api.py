@@ -437,11 +437,7 @@ def _undetermined_directions(problem, sol, attitude: str) -> list:
         # taking up the air-relative motion, J' lower than the true solution's)
         if attitude == "quaternion" or getattr(sol, "X", None) is None:
             return unresolved
-        back = getattr(sol, "backward_info", None)
-        # a record longer than a chunk has no backward_info: the chunked filter, not
-        # backward_pass, whose gains of every step took 500 MB more at 180,000 samples
-        A = (problem.P0_inv + back[1][0] if back is not None else
-             smack.initial_information(problem, sol.X, sol.d))
+        A = smack.solution_information(problem, sol)
         return [f"{nm} (1-sigma {sg:.3g} SI at the solution, beyond any physical value)"
                 for nm, sg in smack.implausible_sigmas(A, problem.names)]
     if attitude == "quaternion":

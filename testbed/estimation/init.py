@@ -28,6 +28,8 @@ from scipy.signal import oaconvolve
 
 from testbed import frames
 
+from .problem import misfit_window
+
 __all__ = ["initial_guess", "smooth_series"]
 
 
@@ -127,7 +129,7 @@ def smooth_series(t, y, *, derivatives=2, unwrap=False, window_s=6.0):
     # at least MIN_SAMPLES_PER_WINDOW of the series' own samples in a window: a radar every
     # 4.7 s on an 8 Hz record got a 6-s window of one or two plots, and the cubics' second
     # derivative of their linear interpolation put 154 m/s^2 peaks into the guess (truth: 6)
-    window_s = max(window_s, MIN_SAMPLES_PER_WINDOW * float(np.median(np.diff(tt))))
+    window_s = misfit_window(tt, window_s, MIN_SAMPLES_PER_WINDOW)
     ng = int(round((t[-1] - t[0]) / h)) + 1
     grid = t[0] + h * np.arange(ng)
     # a series without gaps on a regular clock is its own grid: no interpolation either way

@@ -23,7 +23,7 @@ from testbed import __version__, frames
 
 from .config import config_to_toml
 from .measurement import CHANNELS, channel_states, channel_value
-from .smack import _robust_inv, initial_information, smoothed_covariance
+from .smack import _robust_inv, smoothed_covariance, solution_information
 
 __all__ = ["OUTPUT_QUANTITIES", "estimate_dataset"]
 
@@ -72,11 +72,7 @@ def _first_covariance(problem, sol):
         smoothed_covariance(problem, sol.X, widen=widen,
                             consumer=lambda k0, k1, P: got.setdefault("P", P[0]) if k0 == 0 else None)
         return got["P"]
-    back = getattr(sol, "backward_info", None)
-    # the solver's last backward filter when it kept one (one-chunk records), else a new pass
-    A = (problem.P0_inv + back[1][0] if back is not None else
-         initial_information(problem, sol.X, sol.d))      # chunked: no gains of every step
-    P = _robust_inv(A)
+    P = _robust_inv(solution_information(problem, sol))
     if widen is not None and widen[1] > 0:
         P = P + widen[1] * np.outer(widen[0][0], widen[0][0])   # the heading profile (profile.py)
     return P

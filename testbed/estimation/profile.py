@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .smack import initial_information, solve, solve_initial_step
+from .smack import solution_information, solve, solve_initial_step
 
 __all__ = ["HeadingProfile", "heading_profile", "needs_heading_profile"]
 
@@ -100,13 +100,9 @@ def needs_heading_profile(problem) -> bool:
 
 def _gn_sigma_psi0(problem, sol) -> float:
     ip = problem.names.index("psi")
-    if sol.backward_info is not None:
-        M0 = sol.backward_info[1][0]
-    else:
-        M0 = initial_information(problem, sol.X, sol.d) - problem.P0_inv     # chunked
     e = np.zeros(problem.n)
     e[ip] = 1.0
-    var = -solve_initial_step(problem.P0_inv + M0, e)[ip]     # (A^+ e)_psi
+    var = -solve_initial_step(solution_information(problem, sol), e)[ip]     # (A^+ e)_psi
     return float(np.sqrt(var)) if var > 0 else float("inf")
 
 

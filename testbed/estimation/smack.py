@@ -613,6 +613,16 @@ def initial_information(problem, X, d) -> np.ndarray:
     return problem.P0_inv + _backward_checkpoints(problem, X, d, disc, inv)[0]
 
 
+def solution_information(problem, sol) -> np.ndarray:
+    """``P0^-1 + M_0`` at a SMACK-style solution (``X``, ``d``): the solver's last backward
+    filter where it kept one (records of one chunk), else :func:`initial_information` (never
+    :func:`backward_pass`, whose gains of every step took 500 MB at 180,000 samples)."""
+    back = getattr(sol, "backward_info", None)
+    if back is not None:
+        return problem.P0_inv + back[1][0]
+    return initial_information(problem, sol.X, sol.d)
+
+
 def delay_sigmas(problem, A) -> dict:
     """``{channel: 1-sigma of its delay}`` from the initial-state information ``A``
     (``P0^-1 + M_0``; a delay is a constant state, so its variance is the same at every

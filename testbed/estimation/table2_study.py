@@ -27,7 +27,7 @@ import time
 import numpy as np
 import xarray as xr
 
-from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, error_series
+from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, aligned_times, error_series
 
 __all__ = ["table2_study", "format_table2_study", "sigma_series"]
 
@@ -102,9 +102,10 @@ def table2_study(truth: xr.Dataset, seeds=range(20), methods=("smack",), example
                 n_ok += bool(res.success)
                 its.append(int(res.iterations))
                 est = res.dataset
+                times = aligned_times(est, truth)
                 for q in TABLE2_ROWS[ex]:
                     f = QUANTITIES[q][2]
-                    e = error_series(est, truth, q)
+                    e = error_series(est, truth, q, times)
                     s = sigma_series(est, q)
                     ok = np.isfinite(e) & np.isfinite(s)
                     per[q]["mean"].append(np.mean(e[ok]) * f)

@@ -18,7 +18,7 @@ import xarray as xr
 from testbed.errors import FlightDataError
 from testbed.io import read_flight_data, record_summary, summaries_match
 from testbed.io.atomic import atomic_path
-from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, table2
+from testbed.metrics import PAPER_TABLE2, QUANTITIES, TABLE2_ROWS, TIME_COVER_TOLERANCE_S, table2, time_origin
 
 from . import figures as F
 from .document import (Banner, Document, FigureBlock, Heading, Paragraph, Preformatted, Section, Table,
@@ -144,7 +144,7 @@ def load_run(run_dir) -> RunFiles:
 
 
 #: Estimate instants and the record's may differ by this much (rounding of a time axis). [s]
-SPAN_TOLERANCE_S = 1e-6
+SPAN_TOLERANCE_S = TIME_COVER_TOLERANCE_S
 
 
 def _from_file(path: Path, example: int, method: str, meas, listed, truth=None) -> "EstimateEntry":
@@ -178,8 +178,7 @@ def _from_file(path: Path, example: int, method: str, meas, listed, truth=None) 
             problems.append(f"its measurements_summary (the record it was made from) is not that of this run's "
                             f"measurements of example {example}")
     if truth is not None:
-        e_origin = ds["time"].attrs.get("time_origin")
-        t_origin = truth["time"].attrs.get("time_origin")
+        e_origin, t_origin = time_origin(ds), time_origin(truth)     # the metrics' own clocks
         if bool(e_origin) != bool(t_origin):
             # one clock absolute and the other not: the metrics cannot put them on one clock
             problems.append(f"its time counts from {e_origin} and the truth's from its own start" if e_origin else

@@ -320,13 +320,13 @@ def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
     only not the one the file asked for. Pure: the maneuver and its truth in, text out."""
     t = ds["time"].values
     g = float(ds.attrs.get("gravity", 9.80665))
+    hdot = np.gradient(ds["altitude"].values, t)
     series = {
         "airspeed": ds["tas"].values, "bank": ds["phi"].values, "heading": ds["psi"].values,
-        "climb_rate": np.gradient(ds["altitude"].values, t), "pitch": ds["theta"].values,
+        "climb_rate": hdot, "pitch": ds["theta"].values,
         "alpha": ds["alpha"].values, "load_factor": -ds["az"].values / g,
         # the pilot's own definition (pilot.py): the climb rate as a fraction of airspeed, hdot = V sin(gamma)
-        "flight_path": np.arcsin(np.clip(np.gradient(ds["altitude"].values, t) / np.maximum(ds["tas"].values, 1.0),
-                                         -1.0, 1.0)),
+        "flight_path": np.arcsin(np.clip(hdot / np.maximum(ds["tas"].values, 1.0), -1.0, 1.0)),
         "roll_rate": ds["p"].values, "pitch_rate": ds["q"].values,
     }
     units = {"airspeed": (1.0 / KNOT, "kt"), "climb_rate": (1.0, "m/s"), "load_factor": (1.0, "g"),
@@ -356,7 +356,7 @@ def pilot_notes(m: Maneuver, ds: xr.Dataset) -> list[str]:
                 missed = abs(got - target) > TARGET_TOLERANCE["turn"]
             elif mode == "heading":
                 got = float(series["heading"][whole][-1])
-                missed = abs(float(np.angle(np.exp(1j * (got - target))))) > TARGET_TOLERANCE["heading"]
+                missed = abs(float(frames.wrap_angle(got - target))) > TARGET_TOLERANCE["heading"]
             else:
                 got = float(np.mean(series[mode][tail]))
                 missed = abs(got - target) > TARGET_TOLERANCE[mode]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from testbed.metrics import QUANTITIES, error_series, sigma_name
+from testbed.metrics import QUANTITIES, aligned_times, error_series, sigma_name
 
 __all__ = ["TruthRef", "TaskSpec", "resolve_truth", "load_truth", "run_task", "score_estimate",
            "warm_up", "tune_process", "STATUS_CONVERGED", "STATUS_NOT_CONVERGED", "STATUS_ERROR", "PARAMETER_KINDS",
@@ -263,10 +263,11 @@ def score_estimate(est, meas, truth, quantities) -> tuple[dict, dict]:
     ``p_sigma`` (the estimator's 1-sigma) and ``p_true``, in the report unit of the channel.
     """
     values, units = {}, {}
+    times = aligned_times(est, truth)                             # once per estimate, not per quantity
     for q in quantities:
         _, unit, factor, _ = QUANTITIES[q]
         try:
-            err = error_series(est, truth, q)                     # SI
+            err = error_series(est, truth, q, times)              # SI
         except KeyError:  # the estimate does not hold what this quantity needs
             err = None
         d = np.array([]) if err is None else err * factor
