@@ -645,6 +645,29 @@ def test_an_unestimated_constant_error_is_found_by_its_score():
     assert not res.success and "a bias of psi" in res.message, res.message
 
 
+@pytest.mark.parametrize("example", [1, 2, 5])
+def test_the_bias_score_from_the_kept_filter_is_the_full_augmented_sweeps(example):
+    """smack.bias_score with the solver's kept backward filter computes only the biases' rows
+    (smack._bias_rows); at the same linearization it must give the full augmented sweep's
+    statistics to rounding (measured: equal to 7-9 digits, 1e-9 of a sigma)."""
+    from testbed.estimation import smack
+
+    meas = sense(kinematic_truth(), load_suite(f"example{example}"), seed=3)
+    res = estimate(meas, example=example)
+    pb, sol = res.problem, res.solution
+    disc, inv = smack._intervals(pb)
+    _, _, ck, _ = smack._backward_checkpoints(pb, sol.X, sol.d, disc, inv)   # the filter at sol.X itself
+    lin = pb.linearize(sol.X)
+    cand = [c for c in pb.channels if f"{c}_bias" not in pb.names]
+    full = smack.bias_score(pb, sol.X, sol.d, cand, lin=lin)
+    rows = smack.bias_score(pb, sol.X, sol.d, cand, lin=lin, backward=ck["info"])
+    assert [e["channel"] for e in rows] == [e["channel"] for e in full] and len(full) >= 6
+    for a, b in zip(full, rows):
+        assert b["z"] == pytest.approx(a["z"], rel=1e-7, abs=1e-6)      # in sigmas
+        assert b["bias_sigmas"] == pytest.approx(a["bias_sigmas"], rel=1e-7, abs=1e-6)
+        assert b["shift"] == pytest.approx(a["shift"], rel=1e-6, abs=1e-6) and b["state"] == a["state"]
+
+
 def test_a_bias_score_that_explains_little_of_the_misfit_is_only_a_note(monkeypatch):
     """A score test is only as good as the model: on the MD-11 turbulence turn at 10-20 Hz az
     and tas "biases" scored 6-9.6 while explaining 0.3 % of J' above a consistent fit's, and

@@ -180,6 +180,10 @@ def resolve_config(config=None, *, example=None, attitude=None, method=None) -> 
         cfg = cfg.with_(attitude=attitude, source=f"{cfg.source} with --attitude {attitude}")
     if method is not None and method != cfg.method:
         cfg = cfg.with_(method=method, source=f"{cfg.source} with --method {method}")
+    if cfg.forcing_dof is not None and (cfg.method != "smack" or cfg.attitude != "euler"):
+        raise EstimationConfigError(cfg.source, "forcing_model.distribution", (
+            'the Student-t forcing is estimated with method "smack" and attitude "euler"; got method '
+            f"{cfg.method!r}, attitude {cfg.attitude!r}"))
     return cfg
 
 
@@ -378,7 +382,7 @@ def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=No
 
         raw = quaternion_bias_score(problem, sol, cand)
     else:
-        raw = smack.bias_score(problem, sol.X, sol.d, cand, lin=lin)
+        raw = smack.bias_score(problem, sol.X, sol.d, cand, lin=lin, backward=getattr(sol, "backward_info", None))
     scored = [e for e in raw if abs(e["bias_sigmas"]) < BIAS_SIGMA_MAX * abs(e["z"])]     # sigma_b = bias / z
     if ds is not None:
         top = max(scored, key=lambda e: abs(e["z"]), default=None)
@@ -598,9 +602,12 @@ def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | No
     also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
             f"everywhere{seen}: re-estimate with looser weights (testbed tune) or without the window, and compare"
             if consts else "")
+    burst = ("" if getattr(problem, "forcing_scale", None) is not None else
+             ' (a maneuver\'s onset: the Student-t forcing, [forcing_model] distribution = "student-t" in an '
+             "estimation file, lets the forcing burst there and widens the sigmas where it does)")
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
             "consistent fit gives about 1): the estimates there are biased beyond their sigmas -- forcing "
-            f"weights (Q) too stiff for that part of the maneuver, or an event the model lacks{also}"), \
+            f"weights (Q) too stiff for that part of the maneuver{burst}, or an event the model lacks{also}"), \
         _gross_local_misfit(bad, t0)
 
 
@@ -736,6 +743,16 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
     t_solve = time.perf_counter()
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
+    if cfg.method == "smack" and cfg.forcing_dof is not None and sol.converged:
+        # heavy-tailed forcing: the scales of every interval's Q by EM from the Gaussian solution
+        from .robust import student_t_forcing
+
+        sol, robust = student_t_forcing(
+            pb, sol, cfg.forcing_dof, lambda p, x0_, d_: _smack_method(p, x0_, d_, check),
+            step=lambda p, x0_, d_: smack.solve(p, x0_, d_, max_iterations=1, rel_tol=cfg.rel_tol, check=check))
+        sol.forcing_model = robust
+        if not robust["converged"] and sol.converged:
+            pb.notes.append(robust["message"])
     if cfg.method == "smack" and cfg.delay:
         # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
         sol = smack.refine_delay_shifts(

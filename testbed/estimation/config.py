@@ -115,6 +115,9 @@ class EstimationConfig:
         Sensor positions from the c.g., body axes. [m] None: not stated; the estimate
         then takes the measurement file's ``sensor_location`` of the fitted channels, or
         the c.g. (``problem.resolve_geometry``).
+    forcing_dof : float or None
+        Degrees of freedom of the Student-t (heavy-tailed) forcing functions, estimated by EM
+        (:mod:`.robust`); None: the Gaussian forcing of Eq. 9 (``[forcing_model]`` table).
     max_iterations : int
     rel_tol : float
     earth_model : {"auto", "round", "flat"}
@@ -143,6 +146,7 @@ class EstimationConfig:
     measurement_sigma: dict = field(default_factory=dict)
     air_data_position: tuple | None = None
     accelerometer_position: tuple | None = None
+    forcing_dof: float | None = None
     max_iterations: int = 50
     rel_tol: float = 1e-9
     earth_model: str = "auto"
@@ -257,6 +261,7 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
         delay = _names(par, "delay", fit)
         par.done()
         forcing = {**DEFAULT_FORCING, **forcing_overrides(top.table("forcing", {}))}
+        forcing_dof = _forcing_model(top.table("forcing_model", {}), attitude, method)
         pr = top.table("prior", {})
         allowed_prior = set(ATTITUDE_AXES) | {f"{a}_dot" for a in ATTITUDE_AXES + POSITION_AXES} \
             | {f"{a}_ddot" for a in ATTITUDE_AXES + POSITION_AXES} | set(POSITION_AXES) | set(WIND_STATES) \
@@ -290,7 +295,32 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
                             prior_sigma=prior_sigma, prior_mean=prior_mean, measurement_sigma=ms,
                             air_data_position=r_air, accelerometer_position=r_acc,
                             max_iterations=max_it, rel_tol=rel_tol, example=example, earth_model=earth_model,
-                            estimated=estimated, source=str(source))
+                            estimated=estimated, source=str(source), forcing_dof=forcing_dof)
+
+
+#: Forcing-function distributions of the ``[forcing_model]`` table.
+FORCING_DISTRIBUTIONS = ("gaussian", "student-t")
+
+
+def _forcing_model(t: Table, attitude: str, method: str):
+    """``forcing_dof`` of a ``[forcing_model]`` table: ``distribution = "gaussian"`` (Eq. 9,
+    the default) or ``"student-t"`` with ``dof`` (> 0; default :data:`.robust.DEFAULT_DOF`)."""
+    from .robust import DEFAULT_DOF
+
+    dist = t.get("distribution", str, "gaussian", choices=FORCING_DISTRIBUTIONS)
+    if dist == "gaussian":
+        if t.has("dof"):
+            raise EstimationConfigError(t.source, t.key("dof"), 'degrees of freedom are for distribution = '
+                                        '"student-t"; the Gaussian forcing has none')
+        t.done()
+        return None
+    dof = t.get("dof", float, DEFAULT_DOF, positive=True)
+    t.done()
+    if attitude != "euler" or method != "smack":
+        raise EstimationConfigError(t.source, t.key("distribution"), (
+            'the Student-t forcing is estimated with method = "smack" and attitude = "euler"; got '
+            f"method = {method!r}, attitude = {attitude!r}"))
+    return float(dof)
 
 
 def load_config(path: str | Path) -> EstimationConfig:
@@ -325,6 +355,8 @@ def config_to_toml(cfg: EstimationConfig) -> str:
              f"bias = {_toml_value(list(cfg.bias))}", f"scale_factor = {_toml_value(list(cfg.scale_factor))}",
              f"delay = {_toml_value(list(cfg.delay))}", "", "[forcing]"]
     lines += [f"{k} = {float(v)!r}" for k, v in cfg.forcing.items()]
+    if cfg.forcing_dof is not None:
+        lines += ["", "[forcing_model]", 'distribution = "student-t"', f"dof = {float(cfg.forcing_dof)!r}"]
     lines += ["", "[prior]", f"sigma = {_toml_value(cfg.prior_sigma)}", f"mean = {_toml_value(cfg.prior_mean)}",
               "", "[measurement_sigma]"]
     lines += [f"{k} = {float(v)!r}" for k, v in cfg.measurement_sigma.items()]

@@ -262,6 +262,17 @@ def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
             attrs["heading_profile_note"] = prof.note
         attrs["heading_gauss_newton_sigma_deg"] = float(np.degrees(prof.sigma_gn))
         attrs["heading_profile_rise"] = " ".join(f"{r:.4g}" for r in prof.rise)
+    robust = getattr(sol, "forcing_model", None)
+    if robust is not None and problem.forcing_scale is not None:
+        # the heavy-tailed forcing (robust.py): its degrees of freedom and each interval's scale
+        attrs["forcing_model"] = f"student-t, {float(cfg.forcing_dof):g} degrees of freedom"
+        attrs["forcing_em"] = str(robust.get("message", ""))
+        for head, pos in robust["heads"].items():
+            v = np.full(problem.N, np.nan)
+            v[:-1] = problem.forcing_scale[:, pos[0]]
+            data[f"forcing_scale_{head}"] = ("time", v, {
+                "long_name": f"multiplier of the {head} chain's forcing covariance Q over the interval from "
+                             "this instant (Student-t forcing: above 1 where the forcing bursts)", "units": "1"})
     if extra_attrs:
         attrs.update(extra_attrs)
     return xr.Dataset(data, coords=coords, attrs=attrs)

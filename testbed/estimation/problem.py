@@ -505,6 +505,11 @@ class RecordProblem:
     #: :func:`testbed.io.record_summary` of the fitted channels as read (before rows are added in
     #: dropouts): the estimate file records it, and a report checks it against its measurements.
     record_summary: str = ""
+    #: Multiplier of each interval's forcing covariance per discrete forcing component
+    #: (N-1, nd), constant over a chain's block, or None (every interval's Qd as Q and dt give
+    #: it). Set by the heavy-tailed forcing model (:mod:`.robust`); every pass reads it through
+    #: ``smack._intervals`` and :meth:`Problem.forcing_whitened`.
+    forcing_scale: np.ndarray | None = None
 
     def __post_init__(self):
         """What both attitude models derive from the data: intervals, sample mask, angle
@@ -989,6 +994,8 @@ class Problem(RecordProblem):
     def forcing_whitened(self, d) -> np.ndarray:
         """``C_k^-1 d_k`` (N-1, nd), so that the forcing cost is half its squared norm."""
         d = np.asarray(d, float)
+        if self.forcing_scale is not None:
+            d = d / np.sqrt(self.forcing_scale)          # Qd_k = D^1/2 Qd D^1/2: C_k^-1 = C^-1 D^-1/2
         out = np.empty_like(d)
         uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
         for u_i, u in enumerate(uniq):

@@ -49,8 +49,9 @@ class ReferenceSystem:
         self.N, self.n, self.nd = pb.N, pb.n, pb.nd
         N, n, nd = self.N, self.n, self.nd
         self.nc = n - nd
-        uniq, self.inv = np.unique(np.round(pb.dts, 12), return_inverse=True)
-        self.disc = [pb.model.discretize(u) for u in uniq]
+        from .smack import _intervals
+
+        self.disc, self.inv = _intervals(pb)        # with the heavy-tailed model's scales, if any
         for Phi, *_ in self.disc:
             if not np.array_equal(Phi[nd:], np.eye(n)[nd:]):
                 raise ValueError("reference solver: the constant parameters of the state model are not "

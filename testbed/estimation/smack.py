@@ -112,9 +112,30 @@ class SmackSolution:
 
 
 def _intervals(problem):
-    uniq, inv = np.unique(np.round(problem.dts, 12), return_inverse=True)
-    disc = [problem.model.discretize(u) for u in uniq]
-    return disc, inv
+    """``(disc, inv)``: the distinct discretizations ``(Phi, Qd, Qd_inv, C_inv)`` of the
+    record's intervals and the index of each interval's (N-1,). Intervals differ by their
+    length and, where the problem has a ``forcing_scale`` (the heavy-tailed forcing model),
+    by their forcing covariance's multipliers."""
+    dts = np.round(problem.dts, 12)
+    scale = getattr(problem, "forcing_scale", None)
+    if scale is None:
+        uniq, inv = np.unique(dts, return_inverse=True)
+        return [problem.model.discretize(u) for u in uniq], inv
+    uniq, inv = np.unique(np.column_stack([dts, scale]), axis=0, return_inverse=True)
+    disc = [scaled_discretization(problem.model.discretize(row[0]), row[1:]) for row in uniq]
+    return disc, np.asarray(inv).ravel()
+
+
+def scaled_discretization(disc, scale):
+    """A discretization ``(Phi, Qd, Qd_inv, C_inv)`` with its forcing covariance multiplied
+    by ``scale`` (nd,), constant over each chain's block: ``Qd_s = D^1/2 Qd D^1/2`` with
+    ``D = diag(scale)`` (Qd is block diagonal over the chains, so this scales each block),
+    ``Qd_s^-1 = D^-1/2 Qd^-1 D^-1/2`` and ``C_s^-1 = C^-1 D^-1/2`` (``C_s = D^1/2 C`` is still
+    lower triangular)."""
+    Phi, Qd, Qd_inv, C_inv = disc
+    r = np.sqrt(np.asarray(scale, float))
+    rr = np.outer(r, r)
+    return Phi, Qd * rr, Qd_inv / rr, C_inv / r[None, :]
 
 
 def _transitions(disc, inv, k0, k1):
@@ -986,8 +1007,9 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
     """
     N, n, nd = problem.N, problem.n, problem.nd
     disc, inv = _intervals(problem)
-    Ainv = {i: problem.model.transition(-float(np.round(u, 12))) for i, u in
-            enumerate(np.unique(np.round(problem.dts, 12)))}
+    dt_of = np.empty(len(disc))
+    dt_of[inv] = np.round(problem.dts, 12)              # each discretization's interval length
+    Ainv = {i: problem.model.transition(-float(u)) for i, u in enumerate(dt_of)}
     AinvT = {i: np.ascontiguousarray(A.T) for i, A in Ainv.items()}
     PhiT = {i: np.ascontiguousarray(dc[0].T) for i, dc in enumerate(disc)}
     chunks = [(k0, min(N, k0 + CHUNK)) for k0 in range(0, N, CHUNK)]
@@ -1095,12 +1117,13 @@ def negative_log_likelihood(problem, sol: SmackSolution) -> float:
     lam, _, D = _scaled_eig(A)
     lam = np.maximum(lam, 1e-300)
     ld_A = float(np.sum(np.log(lam)) + 2.0 * np.sum(np.log(D)))
-    uniq, counts = np.unique(np.round(problem.dts, 12), return_counts=True)
-    ld_Q = sum(c * np.linalg.slogdet(problem.model.discretize(u)[1])[1] for u, c in zip(uniq, counts))
+    disc, inv = _intervals(problem)
+    counts = np.bincount(inv, minlength=len(disc))
+    ld_Q = sum(c * np.linalg.slogdet(dc[1])[1] for dc, c in zip(disc, counts) if c)
     return float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
 
 
-def bias_score(problem, X, d, channels, lin=None):
+def bias_score(problem, X, d, channels, lin=None, backward=None):
     """Score test of an unestimated constant bias on each of ``channels`` at a converged solution.
 
     The problem is augmented with one constant bias per channel (in units of the channel's
@@ -1114,6 +1137,11 @@ def bias_score(problem, X, d, channels, lin=None):
 
     ``z_c^2 / 2`` is the fall of J' one Gauss-Newton step with the bias would give. ``lin``,
     optional: ``problem.linearize(X)`` of the whole record, if the caller has it.
+    ``backward``, optional: the solver's last backward filter ``(Y, M, S, K)`` of the whole
+    record (``SmackSolution.backward_info``); with ``lin`` it gives the biases' rows of the
+    augmented filter without a second sweep of the problem's own states
+    (:func:`_bias_rows`: ~1 ms against ~6 ms). Its information is the last nominal's (one
+    accepted step before ``X``, a fall of J' below rel_tol), the gradients are at ``X``.
 
     Returns
     -------
@@ -1129,6 +1157,10 @@ def bias_score(problem, X, d, channels, lin=None):
     cols = [problem.channels.index(c) for c in chans]
     nb = len(chans)
     na = n + nb
+    if (backward is not None and lin is not None and len(lin.r) == N and len(backward[1]) == N
+            and N > 1 and backward[1].shape[1] == n):
+        return bias_statistics(*_with_prior(problem, *_bias_rows(problem, d, lin, backward, cols), X[0]),
+                               n, chans, problem.names)
     disc, inv = _intervals(problem)
     disc_a = []
     for Phi, Qd, Qd_inv, *rest in disc:
@@ -1146,6 +1178,65 @@ def bias_score(problem, X, d, channels, lin=None):
         info = bias_augmented_information(H, r, problem.mask[k0:k1], cols)
         M, a, _ = _sweep_back(shape, X, d, disc_a, inv, k0, k1, M, a, info=info)
     return bias_statistics(*_with_prior(problem, M, a, X[0]), n, chans, problem.names)
+
+
+def _bias_rows(problem, d, lin, backward, cols):
+    """The augmented initial-state information and gradient of :func:`bias_score` from a
+    kept backward filter ``(Y, M, S, K)``.
+
+    A constant bias has no forcing and an identity transition, so the augmented filter's
+    ``S_k`` and gains on the states are the problem's own; only its new rows need a
+    recursion. With ``A_k = (I - E K_k) Phi_k`` (the forward pass's closed loop), ``C``
+    the states-bias block, ``D`` the bias block and ``a``/``c`` the gradient parts (the
+    bordered sweep of :func:`_sweep_back`, written out)::
+
+        C_k = A_k' C_{k+1} + H_k' Hb_k,       a_k = A_k' (a_{k+1} - M_{k+1} E d_k) - H_k' r_k
+        D_0 = sum_k Hb_k' Hb_k - sum_k C_{k+1}' E S_k^-1 E' C_{k+1}
+        c_0 = -sum_k Hb_k' r_k - sum_k (C_{k+1}' E kappa_k + ((I - E K_k)' C_{k+1})' E d_k)
+
+    with ``kappa_k = S_k^-1 E' a_{k+1}``. One product per step in the loop, the rest batched.
+    Returns ``(M_aug, a_aug)`` at the first sample (n + nb), as the full sweep would.
+    """
+    n, nd, N = problem.n, problem.nd, problem.N
+    _, Mk, S, K = backward
+    H, r, mask = lin.H, lin.r, problem.mask
+    nb = len(cols)
+    disc, inv = _intervals(problem)
+    m = N - 1
+    A = _closed_loop(_transitions(disc, inv, 0, m), K[:m], nd)
+    At = np.ascontiguousarray(np.swapaxes(A, 1, 2))
+    mb = mask[:, cols].astype(float)                       # (N, nb): Hb_k is this on the channel's row
+    Hc = H[:, cols, :]                                     # (N, nb, n)
+    Yxb = np.swapaxes(Hc, 1, 2) * mb[:, None, :]           # H_k' Hb_k (N, n, nb)
+    y = (np.swapaxes(H, 1, 2) @ r[:, :, None])[:, :, 0]   # H_k' r_k
+    yb = mb * r[:, cols]                                   # Hb_k' r_k
+    # Z_k = [C_k, a_k] (n, nb + 1) = A_k' Z_{k+1} + add_k; Z_{k+1} of every interval is kept
+    # for the batched sums
+    add = np.zeros((N, n, nb + 1))
+    add[:, :, :nb] = Yxb
+    add[:, :, nb] = -y
+    add[:m, :, nb] -= (At @ (Mk[1:, :, :nd] @ d[:m, :, None]))[:, :, 0]
+    Znext = np.empty((m, n, nb + 1))
+    Z = add[N - 1].copy()
+    matmul = np.matmul
+    for k in range(m - 1, -1, -1):
+        Znext[k] = Z
+        Z = matmul(At[k], Z)
+        Z += add[k]
+    C1, a1 = Znext[:, :nd, :nb], Znext[:, :nd, nb]         # E' C_{k+1}, E' a_{k+1}
+    S_inv = np.linalg.inv(S[:m])                           # one batched inversion (two solves cost 2x)
+    SinvC = S_inv @ C1                                     # S_k^-1 E' C_{k+1}
+    kappa = (S_inv @ a1[:, :, None])[:, :, 0]
+    UC = C1 - np.swapaxes(K[:m, :, :nd], 1, 2) @ C1        # E' (I - E K_k)' C_{k+1}
+    D = np.diag(mb.sum(axis=0)) - np.sum(np.swapaxes(C1, 1, 2) @ SinvC, axis=0)
+    c = (-yb.sum(axis=0) - np.sum((np.swapaxes(C1, 1, 2) @ kappa[:, :, None])[:, :, 0], axis=0)
+         - np.sum((np.swapaxes(UC, 1, 2) @ d[:m, :, None])[:, :, 0], axis=0))
+    Ma = np.empty((n + nb, n + nb))
+    Ma[:n, :n] = Mk[0]
+    Ma[:n, n:] = Z[:, :nb]
+    Ma[n:, :n] = Z[:, :nb].T
+    Ma[n:, n:] = 0.5 * (D + D.T)
+    return Ma, np.concatenate([Z[:, nb], c])
 
 
 def bias_augmented_information(H, r, mask, cols):

@@ -197,25 +197,11 @@ def forcing_score(problem, sol):
         ``{head: {"rho": float, "grad_ln_q": float, "count": int}}`` for every chain head
         with a forcing function.
     """
-    from . import smack
-
-    N, n, nd = problem.N, problem.n, problem.nd
+    N = problem.N
     if N < 2:
         return {}
     m = N - 1
-    disc, inv = smack._intervals(problem)
-    info = smack._info_blocks(problem, sol.X, 0, N)
-    K = np.zeros((N, nd, n))
-    kappa = np.zeros((N, nd))
-    M_rec = np.empty((N, n, n))
-    S_rec = np.empty((N, nd, nd))
-    smack._sweep_back(problem, sol.X, sol.d, disc, inv, 0, N, None, None, K=K, kappa=kappa, info=info,
-                      record_M=M_rec, record_S=S_rec)
-    P = smack._forward_covariance(problem, disc, inv, info[0], M_rec, S_rec, K)
-    if P is None:
-        P = smack.smoothed_covariance(problem, sol.X)
-    KPhi = K[:m] @ smack._transitions(disc, inv, 0, m)              # (m, nd, n)
-    C = np.linalg.inv(S_rec[:m]) + KPhi @ P[:m] @ np.swapaxes(KPhi, 1, 2)
+    disc, inv, C = smoothed_forcing_covariance(problem, sol)
     d = np.asarray(sol.d, float)
     out = {}
     for head, pos in _head_blocks(problem).items():
@@ -227,6 +213,36 @@ def forcing_score(problem, sol):
         rho = float(energy / count)
         out[head] = {"rho": rho, "grad_ln_q": 0.5 * count * (1.0 - rho), "count": count}
     return out
+
+
+def smoothed_forcing_covariance(problem, sol, backward=None):
+    """``(disc, inv, C)``: the record's discretizations (``smack._intervals``) and the
+    smoothed covariance of each interval's discrete forcing, ``C_k = S_k^-1 + K_k Phi_k P_k
+    Phi_k' K_k'`` (N-1, nd, nd), at a converged solution (see :func:`forcing_score`).
+    ``backward``: the solver's kept backward filter ``(Y, M, S, K)`` at (nearly) ``sol.X``,
+    which saves the sweep; else one is run at ``sol.X``."""
+    from . import smack
+
+    N, n, nd = problem.N, problem.n, problem.nd
+    m = N - 1
+    disc, inv = smack._intervals(problem)
+    if backward is not None and len(backward) == 4 and len(backward[1]) == N:
+        Y, M_rec, S_rec, K = backward
+    else:
+        info = smack._info_blocks(problem, sol.X, 0, N)
+        Y = info[0]
+        K = np.zeros((N, nd, n))
+        kappa = np.zeros((N, nd))
+        M_rec = np.empty((N, n, n))
+        S_rec = np.empty((N, nd, nd))
+        smack._sweep_back(problem, sol.X, sol.d, disc, inv, 0, N, None, None, K=K, kappa=kappa, info=info,
+                          record_M=M_rec, record_S=S_rec)
+    P = smack._forward_covariance(problem, disc, inv, Y, M_rec, S_rec, K)
+    if P is None:
+        P = smack.smoothed_covariance(problem, sol.X)
+    KPhi = K[:m] @ smack._transitions(disc, inv, 0, m)              # (m, nd, n)
+    C = np.linalg.inv(S_rec[:m]) + KPhi @ P[:m] @ np.swapaxes(KPhi, 1, 2)
+    return disc, inv, C
 
 
 # -- CLI ----------------------------------------------------------------------------------
