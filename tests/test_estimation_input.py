@@ -906,3 +906,50 @@ def test_check_of_a_multi_run_file_says_it_is_run_0():
     meas = sense(tr, load_suite("example4"), seed=1, runs=3)
     rep = estimate(meas, example=4, check_only=True)
     assert rep.message.startswith("run 0 of 3 (the runs share the record's channels and instants")
+
+
+@pytest.mark.parametrize("channel", ["alpha", "h", "psi"])
+def test_a_frozen_channel_fails_the_estimate_by_name(channel):
+    """A channel stuck at one value for the last 60 s "converged" (a user's logger: alpha at
+    2.0 deg, wind_d 6.8 sigmas off, no note at all); it now fails, naming it. The same values
+    declared as a recorder's resolution (sensor_quantization) are data, not a fault."""
+    meas = sense(kinematic_truth(), load_suite("example1"), seed=2)
+    v = meas[channel].values.copy()
+    v[120:] = v[120]
+    stuck = meas.copy(deep=True)
+    stuck[channel] = ("time", v, dict(meas[channel].attrs))
+    res = estimate(stuck, example=1)
+    assert not res.success and res.message.startswith(f"frozen data: {channel} repeats one value"), res.message
+    assert "over 60 samples" in res.message or "over 61 samples" in res.message
+    assert estimate(meas, example=1).success                     # the record before it froze
+    declared = stuck.copy(deep=True)
+    declared[channel].attrs["sensor_quantization"] = 1e-6
+    assert "frozen" not in estimate(declared, example=1).message
+
+
+def test_instants_written_twice_are_refused_by_name():
+    """Clocks merged by np.unique left a step of 4e-15 s: a LinAlgError in the initial guess."""
+    meas = sense(kinematic_truth(), load_suite("example1"), seed=2)
+    t = meas["time"].values.astype(float).copy()
+    t[50] = t[49] + 4e-15
+    bad = meas.assign_coords(time=("time", t, dict(meas["time"].attrs)))
+    with pytest.raises(FlightDataError, match=r"'time': samples [0-9.]+e-15 s apart at index 50 \(t = 49 s\).*merge the samples"):
+        estimate(bad, example=1)
+
+
+def test_a_heading_prior_is_taken_on_the_records_branch():
+    """A heading prior of -1 deg on a record logged 0..360 cost J' its 2 pi offset (J' 18821
+    against 2636) and failed the fit; a prior on another branch than either logging now gives
+    the same estimate for both."""
+    meas = sense(kinematic_truth(), load_suite("example1"), seed=2)
+    psi = meas["psi"].values
+    cfg = example_config(1)
+    cfg = cfg.with_(prior_sigma={"psi": np.radians(20.0)}, prior_mean={"psi": float(np.angle(np.exp(1j * psi[0]))) - 2 * np.pi})
+    results = []
+    for wrapped in (np.angle(np.exp(1j * psi)), np.mod(psi, 2 * np.pi)):
+        m = meas.copy(deep=True)
+        m["psi"] = ("time", wrapped, dict(meas["psi"].attrs))
+        res = estimate(m, cfg)
+        assert res.success, res.message
+        results.append(res.cost_history[-1])
+    assert results[1] == pytest.approx(results[0], rel=1e-6)

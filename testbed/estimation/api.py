@@ -669,7 +669,10 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
     heading = _flat_heading_message(problem, rise) or _flat_profile_message(getattr(sol, "heading_profile", None))
-    for bad in (misfit, undetermined, heading):
+    stuck = getattr(problem, "frozen", None)
+    frozen = ("frozen data: " + "; ".join(stuck) + " -- the estimate follows the held value and trades it with "
+              "the states and winds (not to be trusted)") if stuck else None
+    for bad in (frozen, misfit, undetermined, heading):
         if success and bad:
             success, message = False, bad
             ds.attrs["converged"] = 0

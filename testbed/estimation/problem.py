@@ -82,7 +82,7 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     return EarthModel.at_site(np.radians(lat), alt)
 
 
-def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
+def earth_model_note(meas: xr.Dataset, choice: str, fit, calibration=()) -> str | None:
     """A note when the flat Earth is taken only because the record does not say where it
     is (no ``origin_lat``, no ``earth_model = "flat"``) and accelerometers are fitted: on
     real flight data Earth rotation and the local vertical's tilt then enter the specific
@@ -94,9 +94,14 @@ def earth_model_note(meas: xr.Dataset, choice: str, fit) -> str | None:
         return None
     if str(meas.attrs.get("earth_model", "")).strip().lower() == "flat":
         return None
+    air = [p for p in calibration if p.split("_")[0] in ("tas", "alpha", "beta")]
+    also = (f"; the estimated air-data calibration ({', '.join(air)}) takes up these errors and the missing "
+            "gravity at altitude (measured on the default flight, example 2 without origin_lat: the tas scale "
+            "factor +1.9 to +2.5 %, 5-7 of its sigmas, 'converged')" if air else "")
     return ("flat Earth taken for the accelerometers (the file has no global attribute origin_lat): for real "
             "flight data give the site's latitude in degrees as origin_lat (and origin_alt in m) for the "
-            "rotating round-Earth model, or declare earth_model = \"flat\" where the data are flat by construction")
+            "rotating round-Earth model, or declare earth_model = \"flat\" where the data are flat by construction"
+            + also)
 
 
 #: An interval longer than this many median steps is a gap that :func:`fill_gaps` fills.
@@ -314,7 +319,7 @@ def resolve_geometry(meas, cfg, fit, source):
 
 def _notes(meas, cfg, fit, earth, model) -> list:
     """The notes of :attr:`RecordProblem.notes` for a record read with a config."""
-    notes = [earth_model_note(meas, cfg.earth_model, fit)]
+    notes = [earth_model_note(meas, cfg.earth_model, fit, cfg.parameter_names)]
     if earth is not None and {"ax", "ay", "az"} & set(fit) and not model.has("north"):
         # measurement.EarthModel: without position states the vertical is the site's
         notes.append("no position is estimated, so the accelerometers' local vertical is the site's: its tilt "
@@ -510,6 +515,9 @@ class RecordProblem:
     #: it). Set by the heavy-tailed forcing model (:mod:`.robust`); every pass reads it through
     #: ``smack._intervals`` and :meth:`Problem.forcing_whitened`.
     forcing_scale: np.ndarray | None = None
+    #: Fitted channels that look frozen (:func:`frozen_stretch`), one sentence each: the
+    #: verdict fails such an estimate.
+    frozen: list = field(default_factory=list)
 
     def __post_init__(self):
         """What both attitude models derive from the data: intervals, sample mask, angle
@@ -1053,6 +1061,39 @@ class Problem(RecordProblem):
                 "forcing": 0.5 * float(np.sum(fw * fw))}
 
 
+#: A fitted channel whose finite samples repeat one value exactly over at least this many
+#: samples and this many seconds is taken as frozen (:func:`frozen_stretch`): noise of its
+#: stated sigma makes two equal readings in a row improbable and ten impossible. Measured: a
+#: heading frozen for the last 60 s of a turn, an altimeter stuck at one value and alpha stuck
+#: at 2.0 deg all "converged" (psi 8.6 deg off, h 314 m, wind_d 6.8 sigmas).
+FROZEN_MIN_SAMPLES = 10
+FROZEN_MIN_SECONDS = 10.0
+
+
+def frozen_stretch(t, values):
+    """The longest run of equal consecutive finite samples of a channel, as ``(count, t_first,
+    t_last, value)`` if it holds at least :data:`FROZEN_MIN_SAMPLES` samples over at least
+    :data:`FROZEN_MIN_SECONDS`, else None. NaN (no sample) between them does not break a run."""
+    idx = np.flatnonzero(np.isfinite(values))
+    if idx.size < FROZEN_MIN_SAMPLES:
+        return None
+    v = values[idx]
+    change = np.flatnonzero(v[1:] != v[:-1]) + 1
+    starts = np.r_[0, change]
+    ends = np.r_[change, v.size]                      # exclusive
+    k = int(np.argmax(ends - starts))
+    count = int(ends[k] - starts[k])
+    ta, tb = float(t[idx[starts[k]]]), float(t[idx[ends[k] - 1]])
+    if count < FROZEN_MIN_SAMPLES or tb - ta < FROZEN_MIN_SECONDS:
+        return None
+    return count, ta, tb, float(v[starts[k]])
+
+
+#: Shortest time step ``estimate`` takes (a record's instants closer than this are one instant
+#: written twice). [s]
+MIN_TIME_STEP_S = 1e-6
+
+
 def smooth_random_walk(t, z, sigma, q):
     """Fixed-interval (RTS) smoothing of a scalar random walk ``x' = w`` (intensity ``q``)
     measured as ``z = x + v`` (1-sigma ``sigma``), NaN where no sample.
@@ -1126,6 +1167,14 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         k = int(np.argmin(np.diff(t)))
         raise FlightDataError(f"{source}: 'time' must be strictly increasing; t[{k}]={float(t[k]):.10g} >= "
                               f"t[{k+1}]={float(t[k+1]):.10g}")
+    if np.min(np.diff(t)) < MIN_TIME_STEP_S:
+        # clocks merged by np.unique left steps of 4e-15 s; the forcing's discretization over
+        # such a step is not positive definite (a LinAlgError deep in the initial guess)
+        k = int(np.argmin(np.diff(t)))
+        raise FlightDataError(f"{source}: variable 'time': samples {float(t[k + 1] - t[k]):.3g} s apart at index "
+                              f"{k + 1} (t = {float(t[k]):.10g} s); expected steps of at "
+                              f"least {MIN_TIME_STEP_S:g} s: merge the samples of one instant into one row (NaN in "
+                              "the channels a sensor did not sample there)")
     stated_g = meas.attrs.get("gravity")
     gravity = global_number("gravity", frames.G0 if stated_g is None else stated_g, source)
     earth = earth_model_of(meas, config.earth_model, source)
@@ -1143,7 +1192,9 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         else:
             gravity_note = ("the record states no 'gravity' and has no altitude 'h': normal gravity at the site's "
                             "origin_alt is taken for the accelerometers, less by 3.1e-6 m/s^2 per m of the flight's "
-                            "height above it (0.06 % per 2000 m, which an airspeed scale factor takes up)")
+                            "height above it (0.06 % per 2000 m; an estimated airspeed scale factor takes up about 3 "
+                            "times that: +0.8 to +1.5 % on the default flight at 6 km, 2-4 of its sigmas): state "
+                            "'gravity' or give 'h'")
         gravity = float(earth.gravity(h_mean)[0])
 
     cfg = config
@@ -1245,6 +1296,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     sigma = np.empty(len(fit))
     raw = {"time": dict(meas["time"].attrs)}
     quantized = {}
+    frozen = []
     for j, c in enumerate(fit):
         vals, attrs = channel_si(meas, c, source)
         if np.any(np.isinf(vals)):
@@ -1278,6 +1330,17 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         z[:, j] = vals
         sigma[j] = s
         raw[c] = attrs
+        held = _one_number(attrs.get("sensor_hold"))
+        if not (step is not None and step > 0) and not held and c not in WIND_STATES:
+            # a forecast wind may be constant by design, a held (sensor_hold) or quantized channel
+            # repeats its values; an instrument's noisy reading does not
+            hit = frozen_stretch(t, vals)
+            if hit is not None:
+                count, ta, tb, value = hit
+                frozen.append(f"{c} repeats one value ({value:.6g} {SI_UNITS[CHANNELS[c]]}) exactly over {count} "
+                              f"samples, {ta - t[0]:.6g}-{tb - t[0]:.6g} s into the record, while its sigma says "
+                              f"{float(s):.3g}: a frozen sensor or a held value (set those samples to NaN), or a "
+                              "recorder's resolution (state it as the variable's sensor_quantization)")
     wind_input = None
     if cfg.winds_known and not wind_fit:
         cols = []
@@ -1326,7 +1389,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, record_summary=summary,
+                   source=source, raw=raw, record_summary=summary, frozen=frozen,
                    notes=_notes(meas, cfg, fit, earth, model) + geometry_notes
                    + ([gap_note] if gap_note else [])
                    + ([gravity_note] if gravity_note and not model.has("h") and {"ax", "ay", "az"} & set(fit) else []))
