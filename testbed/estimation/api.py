@@ -311,6 +311,32 @@ def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
     return sorted(out, reverse=True)
 
 
+#: A channel whose robust squared residual scale (:func:`_channel_misfits`' measure) is below
+#: this fits far better than its stated sigma allows: the sigma looks overstated. Measured on
+#: the presets (examples 1-5, JSBSim and analytic flights, seeds 1-2): 0.14 at the least (the
+#: accelerometers, whose samples the loose acceleration forcing follows closely); angle sigmas
+#: written in degrees and read as rad (57x) gave 3e-4.
+CHANNEL_OVERFIT_NOTE = 0.02
+
+
+def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | None:
+    """A note naming the fitted channels whose residuals are far smaller than their sigma."""
+    r = np.asarray(resid, float)
+    mask = np.asarray(problem.mask, bool)
+    low = []
+    for j, c in enumerate(problem.channels):
+        if int(mask[:, j].sum()) >= min_samples:
+            v = float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN)
+            if v < CHANNEL_OVERFIT_NOTE:
+                low.append(f"{c} ({v:.2g})")
+    if not low:
+        return None
+    return ("the residuals of " + ", ".join(low) + " are far smaller than their stated sigmas (squared residual "
+            f"in sigmas, median / 0.455, below {CHANNEL_OVERFIT_NOTE:g}; the presets' least is 0.14): the sigma "
+            "looks overstated (a [measurement_sigma] in degrees, which the estimation file reads as SI, rad?), the "
+            "channel is underweighted and the estimates' sigmas too wide")
+
+
 def _channel_misfit_verdict(bad) -> tuple[str | None, str | None]:
     """(failure message or None, note or None) of :func:`_channel_misfits`."""
     if not bad:
@@ -659,6 +685,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     channel_fail, channel_note = (_channel_misfit_verdict(_channel_misfits(problem, sol, resid=resid))
                                   if resid is not None else (None, None))
     misfit = misfit or channel_fail
+    overstated = _overstated_sigma_note(problem, sol, resid) if resid is not None else None
     local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
     # a stretch the model does not describe at all explains what a bias score would see there
     if success and not misfit and not gross and not undetermined:
@@ -680,6 +707,8 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     notes = list(getattr(problem, "notes", []) or [])
     if channel_note:
         notes.append(channel_note)
+    if overstated:
+        notes.append(overstated)
     if bias_note:
         notes.append(bias_note)
     if chi2 < MIN_REDUCED_CHI2 and not misfit:

@@ -1154,6 +1154,11 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     # the contract's checks and units at the front door, for a dataset built in memory too
     # (a datetime64 time, a time in ms, a truth in knots: each went its own way before)
     as_given = meas                                  # for messages in the file's own units
+    absent = [c for c in config.fit if c not in meas.data_vars]
+    if absent:
+        # named with everything the file holds (the list was of the variables the estimate reads)
+        raise FlightDataError(f"{source}: variable {absent[0]!r} is missing; the estimation needs it "
+                              f"(fitted: {list(config.fit)}; the file has: {sorted(str(v) for v in meas.data_vars)})")
     # only what the estimate reads: a variable it does not use is ignored, whatever is wrong
     # with it (an unfitted tas without units refused an example-4 record)
     used = set(config.fit) | set(config.known_inputs) | set(WIND_STATES) | {"h"}
@@ -1306,9 +1311,13 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         # the estimation file's [measurement_sigma] is the analyst's statement: it overrides the file's
         s = cfg.measurement_sigma.get(c, attrs["sigma"])
         if s is None:
+            how = (f"give the variable a 'sigma' attribute (its 1-sigma in its units), or estimate with an "
+                   f"estimation file (--config EST.toml: a paper example's channels with [measurement_sigma] {c})"
+                   if str(cfg.source).startswith("--example") else
+                   f"give the variable a 'sigma' attribute or [measurement_sigma] {c} in {cfg.source}")
             raise FlightDataError(f"{source}: variable {c!r} has no 'sigma' attribute and the estimation "
                                   f"config ({cfg.source}) gives no [measurement_sigma] {c}; the fit needs "
-                                  "a 1-sigma weight for every fitted channel")
+                                  f"a 1-sigma weight for every fitted channel: {how}")
         if not (np.isfinite(s) and s > 0):
             if c in cfg.measurement_sigma:
                 raise EstimationConfigError(cfg.source, f"measurement_sigma.{c}",
