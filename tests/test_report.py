@@ -547,3 +547,34 @@ def test_the_same_record_in_other_units_is_this_runs(run_dir, tmp_path):
     est = estimate(read_flight_data(tmp_path / "example3.nc"), example=3)
     write_flight_data(est.dataset, copy / "estimates" / "example3_smack.nc")
     assert load_run(copy).estimates[(3, "smack")].status == "converged"
+
+
+# -- the report of one estimate (real flight data: no truth) ----------------------------------
+def test_report_of_one_estimate_file_without_truth(run_dir, tmp_path):
+    """`testbed report EST.nc --measurements MEAS.nc`: an estimate of real data has no truth;
+    its report shows the estimate with its sigmas, verdict, constants, residuals and cost, and
+    refuses to draw a measurement record the estimate was not made from."""
+    from testbed.report import main
+    from testbed.report.estimate_report import fig_estimate_histories
+
+    est = run_dir / "estimates" / "example2_smack.nc"
+    meas = run_dir / "measurements" / "example2.nc"
+    assert main([str(est), "--measurements", str(meas), "-o", str(tmp_path / "out")]) == 0
+    html = (tmp_path / "out" / "example2_smack_report.html").read_text()
+    assert (tmp_path / "out" / "example2_smack_report.pdf").stat().st_size > 10_000
+    assert {"status", "params", "residuals", "fig-histories", "fig-residuals", "fig-cost"} <= _ids(html)
+    assert "IS NOT THE RECORD" not in html and "tas scale factor" in html
+    # another example's record is not this estimate's: flagged, not drawn
+    assert main([str(est), "--measurements", str(run_dir / "measurements" / "example3.nc"),
+                 "-o", str(tmp_path / "other")]) == 0
+    other = (tmp_path / "other" / "example2_smack_report.html").read_text()
+    assert "IS NOT THE RECORD THIS ESTIMATE WAS MADE FROM" in other
+    # beside the estimate by default; the options are for an estimate file only
+    copy = tmp_path / "copy.nc"
+    shutil.copy(est, copy)
+    assert main([str(copy)]) == 0 and (tmp_path / "copy_report.html").is_file()
+    assert main([str(run_dir), "--measurements", str(meas)]) == 2
+    from testbed.io import read_flight_data
+
+    fig = fig_estimate_histories(read_flight_data(est), ["phi", "psi", "tas", "wind_from"], read_flight_data(meas))
+    assert F.text_overlaps(fig) == []

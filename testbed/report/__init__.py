@@ -21,18 +21,26 @@ __all__ = ["build_report", "build_run_report", "load_run", "run_document", "add_
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``report`` verb to an argparse subparsers object (sets ``run``)."""
     p = subparsers.add_parser(
-        "report", help="rebuild a run's (or a sweep's) report.html and report.pdf from its files",
+        "report", help="rebuild a run's (or a sweep's, or one estimate's) report.html and report.pdf from its files",
         description="Rebuild DIR/report.html and DIR/report.pdf from the files alone; nothing is flown or "
                     "estimated. DIR is a run directory made by `testbed run` (truth.nc, measurements/, "
-                    "estimates/, run.json) or a sweep directory made by `testbed sweep` (result.nc).")
+                    "estimates/, run.json) or a sweep directory made by `testbed sweep` (result.nc). Given one "
+                    "estimate file instead (an estimate of real flight data, with no truth), the report shows "
+                    "the estimate, its sigmas, verdict, instrument errors, residuals and cost.")
     p.add_argument("run_dir", type=Path, metavar="DIR",
-                   help="run directory made by `testbed run`, or sweep directory (or its result.nc) made by "
-                        "`testbed sweep`")
+                   help="run directory made by `testbed run`, sweep directory (or its result.nc) made by "
+                        "`testbed sweep`, or one estimate file (kind = estimate: real flight data, no truth)")
+    p.add_argument("--measurements", type=Path, default=None, metavar="MEAS.nc",
+                   help="with an estimate file: the measurement file it was made from (checked against the "
+                        "estimate, then drawn beside it)")
+    p.add_argument("-o", "--output-dir", type=Path, default=None, metavar="OUT",
+                   help="with an estimate file: where its report goes (default: beside the estimate, "
+                        "NAME_report.html and NAME_report.pdf)")
     p.set_defaults(run=run)
     return p
 
 
-def build_report(path) -> tuple[Path, Path]:
+def build_report(path, *, measurements=None, output_dir=None) -> tuple[Path, Path]:
     """``report.html`` and ``report.pdf`` of a run directory (made by ``testbed run``) or of a
     sweep directory or its ``result.nc`` (made by ``testbed sweep``), from the files alone.
 
@@ -59,9 +67,15 @@ def build_report(path) -> tuple[Path, Path]:
         except FlightDataError as exc:
             raise FlightDataError(f"{exc}: {d} is not a directory, nor a sweep result; {expected}") from None
         if kind == "sweep":
+            _only_for_estimates(measurements, output_dir, d)
             return build_sweep_report(d)
+        if kind == "estimate":
+            from testbed.report.estimate_report import build_estimate_report
+
+            return build_estimate_report(d, measurements, output_dir)
         what = f"a NetCDF file of kind {kind!r}" if kind else "a NetCDF file"
         raise FlightDataError(f"{d}: not a directory ({what}); {expected}")
+    _only_for_estimates(measurements, output_dir, d)
     if (d / "result.nc").is_file():
         try:
             kind = result_kind(d / "result.nc")
@@ -82,9 +96,19 @@ def build_report(path) -> tuple[Path, Path]:
     return build_run_report(d)
 
 
+def _only_for_estimates(measurements, output_dir, d):
+    if measurements is not None or output_dir is not None:
+        from testbed.config import ConfigError
+
+        raise ConfigError("<command line>", "--measurements" if measurements is not None else "--output-dir",
+                          f"is for the report of one estimate file; {d} is a run or sweep, whose report is "
+                          "written in its own directory from its own files")
+
+
 def run(args) -> int:
     """Run the ``report`` verb: 0 when both files were written."""
-    html_path, pdf_path = build_report(args.run_dir)
+    html_path, pdf_path = build_report(args.run_dir, measurements=getattr(args, "measurements", None),
+                                       output_dir=getattr(args, "output_dir", None))
     print(f"wrote {html_path} and {pdf_path}")
     return 0
 
