@@ -382,6 +382,18 @@ def test_sensitivity_ends_average_the_same_points(tmp_path):
     assert rate["ratio"] == pytest.approx(1.0)
 
 
+def test_no_slope_where_a_setting_has_no_result(tmp_path):
+    """An interrupted sweep with 2 of 4 settings done printed a slope of -0.17 over them under
+    the full range "0.1 -> 1.0" (the complete sweep's: -0.06); the slope is of every setting or
+    none."""
+    ds = _synthetic_result(tmp_path)
+    noise = ds["noise_scale"].values
+    ds["status"].loc[{"noise_scale": noise[np.argsort(noise.astype(float))[1]]}] = store.STATUS_NOT_RUN
+    rows = {(r["axis"], r["method"]): r for r in sensitivity_rows(ds) if r["quantity"] == "wind_speed_error_dev"}
+    r = rows[("noise_scale", "smack")]
+    assert np.isfinite(r["error_first"]) and np.isfinite(r["error_last"]) and not np.isfinite(r["loglog_slope"])
+
+
 def test_cli_parser_and_bad_study(tmp_path):
     from testbed.study.cli import add_parser, run
 
@@ -580,6 +592,13 @@ def test_one_sweep_per_directory_and_unreadable_chunks_set_aside(tmp_path):
                 pass
     with sweep_lock(tmp_path / "sweep"):   # released: free again
         pass
+    import glob
+    import hashlib
+    import tempfile
+
+    where = str((tmp_path / "sweep").resolve())
+    lock = Path(tempfile.gettempdir()) / f"testbed-sweep-{hashlib.sha1(where.encode()).hexdigest()[:16]}.lock"
+    assert not lock.exists(), glob.glob(str(lock))   # removed by its holder (490 were left in /tmp)
     s = study()
     pts = points(s)
     rec = _fake_record([0, 1, 2], 0.0)
@@ -589,8 +608,13 @@ def test_one_sweep_per_directory_and_unreadable_chunks_set_aside(tmp_path):
     cut.write_bytes(good.read_bytes()[:200])
     other = good.with_name(store.chunk_name("feedbeef", "smack", [0]))
     other.write_bytes(b"")
-    assert store.set_aside_unreadable(tmp_path, {p.key for p in pts}) == [cut.name]
+    # a chunk copied over another point's name was merged as that point's (wind errors 0.30 kt off)
+    swapped = good.with_name(store.chunk_name(pts[2].key, "smack", [0, 1, 2]))
+    swapped.write_bytes(good.read_bytes())
+    assert store.set_aside_unreadable(tmp_path, {p.key for p in pts}) == sorted([cut.name, swapped.name])
     assert not cut.exists() and cut.with_name(cut.name + ".unreadable").exists()
+    assert not swapped.exists() and swapped.with_name(swapped.name + ".mismatched").exists()
+    assert good.exists()
     assert other.exists()                      # not this study's: left alone
     done = store.scan_done(tmp_path)
     assert done[(pts[0].key, "smack")] == {0, 1, 2} and (pts[1].key, "smack") not in done
@@ -622,3 +646,29 @@ def test_a_new_result_removes_the_report_of_the_old(tmp_path):
     _finish(s, points(s), tmp_path, SweepOutcome(out_dir=tmp_path, result_path=tmp_path / store.RESULT_NAME), ())
     assert (tmp_path / store.RESULT_NAME).is_file()
     assert not (tmp_path / "report.html").exists() and not (tmp_path / "report.pdf").exists()
+
+
+def test_a_scheduler_address_is_checked_when_nothing_is_left_to_compute():
+    from testbed.study.engine import check_scheduler_address
+
+    check_scheduler_address("tcp://127.0.0.1:8786")
+    for bad in ("foo", "http://host:1"):
+        with pytest.raises(ConfigError, match=r"--scheduler: .* is not a dask scheduler's address"):
+            check_scheduler_address(bad)
+
+
+def test_a_sweep_where_every_estimate_raised_is_counted(tmp_path):
+    """Every estimate with status -1 (a suite without a channel the example fits) exited 0
+    with "wrote ...: 1 of 1 estimates"; the CLI now counts them and exits 1 when all raised."""
+    import xarray as xr
+
+    from testbed.study.cli import _errors_in
+
+    msg = np.array([["FlightDataError: variable 'range' is missing", "ok"]], dtype=object)
+    ds = xr.Dataset({"status": (("a", "seed"), np.array([[-1, 1]], dtype=np.int8)),
+                     "message": (("a", "seed"), msg)})
+    ds.to_netcdf(tmp_path / "r.nc")
+    assert _errors_in(tmp_path / "r.nc") == (1, 2, "FlightDataError: variable 'range' is missing")
+    ds["status"][:] = -1
+    ds.to_netcdf(tmp_path / "all.nc")
+    assert _errors_in(tmp_path / "all.nc")[:2] == (2, 2)

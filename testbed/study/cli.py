@@ -45,6 +45,23 @@ def _sigterm_as_interrupt():
         STOP_REQUESTED.clear()
 
 
+def _errors_in(result_path) -> tuple[int, int, str]:
+    """(estimates with status -1, estimates run, the first one's message) of a result file."""
+    import numpy as np
+    import xarray as xr
+
+    try:
+        with xr.open_dataset(result_path) as ds:
+            status = ds["status"].values
+            messages = ds["message"].values
+    except (OSError, ValueError, KeyError):
+        return 0, 0, ""
+    bad = status == -1
+    run = int(np.count_nonzero(status != -2))
+    first = str(messages[bad].ravel()[0]) if bad.any() else ""
+    return int(np.count_nonzero(bad)), run, first
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``sweep`` verb to an argparse subparsers object (sets ``run``)."""
     from testbed.cli import positive_int
@@ -111,6 +128,16 @@ def run(args) -> int:
           f"({outcome.estimates_computed} computed now in {outcome.wall_time_s:.1f} s{rate})")
     for f in outcome.failures:
         print(f"testbed sweep: task failed: {f}", file=sys.stderr)
+    errors, total, example = _errors_in(outcome.result_path)
+    if errors:
+        # status -1 is a finding of a sweep, not its failure; but a sweep where every estimate
+        # raised (a suite that lacks a channel the example fits) exited 0 without a word
+        print(f"testbed sweep: {errors} of {total} estimates raised an error (status -1), e.g.: {example}",
+              file=sys.stderr)
+        if errors == total:
+            print("testbed sweep: no estimate of this sweep could be made; fix the study (its sensors, examples or "
+                  "axes) and run it again", file=sys.stderr)
+            return 1
     if not outcome.complete:
         print("testbed sweep: the result is incomplete; run the same command again to complete it",
               file=sys.stderr)

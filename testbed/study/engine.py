@@ -258,6 +258,18 @@ LOCAL_CLUSTER_CONFIG = {
 CLOSE_TIMEOUT_S = 10
 
 
+def check_scheduler_address(address: str) -> None:
+    """ConfigError (``--scheduler``) unless ``address`` is a dask address (``tcp://HOST:PORT``,
+    or another of dask's schemes); nothing is contacted."""
+    from distributed.comm import get_address_host_port
+
+    try:
+        get_address_host_port(address)
+    except ValueError as exc:
+        raise ConfigError("<command line>", "--scheduler", f"{address!r} is not a dask scheduler's address ({exc}); "
+                          "expected tcp://HOST:PORT") from None
+
+
 def _probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
     """Fail fast where nothing listens at a ``tcp://HOST:PORT`` address: dask's client would
     retry a refused connection for its whole 30 s timeout. Raises OSError (connection
@@ -424,25 +436,36 @@ def sweep_lock(out_dir: Path, option: str = "-o"):
 
     where = str(Path(out_dir).resolve())
     path = Path(tempfile.gettempdir()) / f"testbed-sweep-{hashlib.sha1(where.encode()).hexdigest()[:16]}.lock"
-    try:
-        # readable and writable by everyone: another user's sweep into a shared directory must
-        # be able to take the lock later (the file stays; an flock needs no write access)
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        with contextlib.suppress(OSError):
-            os.fchmod(fd, 0o666)
-        f = os.fdopen(fd, "r+")
-    except PermissionError:
-        f = open(path)                   # another user's file without write access: lock read-only
-    try:
+    while True:
+        try:
+            # readable and writable by everyone: another user's sweep into a shared directory must
+            # be able to take the lock later (an flock needs no write access)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            with contextlib.suppress(OSError):
+                os.fchmod(fd, 0o666)
+            f = os.fdopen(fd, "r+")
+        except PermissionError:
+            f = open(path)               # another user's file without write access: lock read-only
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             f.seek(0)
             holder = f.read().strip() or "another process"
+            f.close()
             raise ConfigError("<command line>", option,
                               f"another `testbed sweep` (pid {holder}) is running into {where}; expected no other "
                               "sweep there at once (both would compute every estimate): wait for it, or stop it "
                               "and run this command again to resume") from None
+        # the holder before us removes the file as it releases it (490 were left in /tmp): a lock
+        # taken on a file no longer at the path is no lock; take the one there now
+        try:
+            same = os.fstat(f.fileno()).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        f.close()
+    try:
         if f.writable():
             f.seek(0)
             f.truncate()
@@ -450,6 +473,8 @@ def sweep_lock(out_dir: Path, option: str = "-o"):
             f.flush()
         yield
     finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)              # while still held: no one else holds a lock on this file
         f.close()
 
 
@@ -532,8 +557,8 @@ def _run_sweep_locked(study, out_dir, scheduler, client, n_workers, seeds_per_ta
     bad = store.set_aside_unreadable(out_dir, keys)
     if bad:
         print(f"testbed sweep: note: {len(bad)} chunk file(s) in {out_dir / store.CHUNK_DIR} cannot be read (cut "
-              f"short by a crash?), e.g. {bad[0]}: renamed to *.unreadable; their estimates are computed again",
-              file=log)
+              "short by a crash?) or hold another point's estimates than their name says (copied over?), e.g. "
+              f"{bad[0]}: renamed to *.unreadable / *.mismatched; their estimates are computed again", file=log)
     done = store.scan_done(out_dir)  # reads only: no directory yet is no chunk yet
     foreign = sum(1 for (k, _m) in done if k not in keys)
     if foreign:
@@ -554,6 +579,10 @@ def _run_sweep_locked(study, out_dir, scheduler, client, n_workers, seeds_per_ta
                 if tasks_needed(study, points, truths, done, methods):
                     own_client, cluster = open_client(scheduler, n_workers)
                     client = own_client
+                elif scheduler:
+                    # nothing left to compute, so nothing to connect to; the address is still
+                    # checked (a typo was taken without a word when the sweep was complete)
+                    check_scheduler_address(scheduler)
             _prepare(study, out_dir)
             prepared = True
             if client is not None:

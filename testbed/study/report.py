@@ -397,8 +397,10 @@ def sensitivity_rows(ds: xr.Dataset) -> list[dict]:
                     slope = np.nan
                     if numeric and np.all(vals > 0):
                         m = np.isfinite(c) & (c > 0)
-                        if m.sum() >= 2 and np.ptp(np.log(vals[m])) > 0:
-                            slope = float(np.polyfit(np.log(vals[m]), np.log(c[m]), 1)[0])
+                        # every setting or none: a slope over the settings an interrupted sweep
+                        # finished (2 of 4) read -0.17 under "0.1 -> 1.0", the full sweep's -0.06
+                        if m.all() and m.sum() >= 2 and np.ptp(np.log(vals)) > 0:
+                            slope = float(np.polyfit(np.log(vals), np.log(c), 1)[0])
                     rows.append({"axis": axis, "quantity": name, "label": label, "method": str(method),
                                  "example": int(example), "first_value": coord.values[0],
                                  "last_value": coord.values[-1], "error_first": float(first),
@@ -443,7 +445,8 @@ def sensitivity_table(rows: list[dict], axis: str | None = None):
                  notes="Error at the axis's smallest and largest setting (first and last label of a measurement "
                        "set): median over seeds of converged estimates, then mean over the other axes' settings "
                        "that have a result at every setting of this axis that has any (the same points at both ends). The slope "
-                       "is the least-squares fit of ln(error) against ln(setting) over every value. Highlighted: "
+                       "is the least-squares fit of ln(error) against ln(setting) over every value (none, —, where a setting "
+                       "has no result). Highlighted: "
                        "the error changes by a factor of 2 or more.",
                  ident=f"sens-{axis}" if axis else "sensitivity", align="lll")
 

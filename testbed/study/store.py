@@ -170,8 +170,11 @@ def write_chunk(out_dir: Path, ds: xr.Dataset) -> Path:
 
 def set_aside_unreadable(out_dir: Path, keys) -> list:
     """Rename the chunks of point ``keys`` that cannot be read (a file cut short by a crash,
-    or emptied) to ``NAME.unreadable``, so that their estimates are computed again instead
-    of blocking every resume; returns the names set aside."""
+    or emptied) to ``NAME.unreadable``, and those whose contents are not what their name says
+    (their ``point_key`` / ``method`` attributes or seeds: a chunk copied over another's name
+    was merged as that point's, wind errors 0.30 kt off) to ``NAME.mismatched``, so that their
+    estimates are computed again instead of blocking or corrupting every resume; returns the
+    names set aside."""
     import netCDF4
 
     bad = []
@@ -182,13 +185,22 @@ def set_aside_unreadable(out_dir: Path, keys) -> list:
         parsed = parse_chunk_name(p.name)
         if not parsed or parsed[0] not in keys:
             continue
+        key, method, seeds = parsed
+        suffix = None
         try:
             with netCDF4.Dataset(p) as nc:
-                ok = "seed" in nc.variables and "status" in nc.variables
+                if not ("seed" in nc.variables and "status" in nc.variables):
+                    suffix = ".unreadable"
+                else:
+                    attrs = {a: nc.getncattr(a) for a in nc.ncattrs()}
+                    held = [int(x) for x in np.asarray(nc.variables["seed"][:]).ravel()]
+                    if (str(attrs.get("point_key")) != key or str(attrs.get("method")) != method
+                            or held != list(seeds)):
+                        suffix = ".mismatched"
         except (OSError, RuntimeError, ValueError):
-            ok = False
-        if not ok:
-            os.replace(p, p.with_name(p.name + ".unreadable"))
+            suffix = ".unreadable"
+        if suffix:
+            os.replace(p, p.with_name(p.name + suffix))
             bad.append(p.name)
     return bad
 
