@@ -123,9 +123,15 @@ def verb_main(verb: str, argv=None) -> int:
 
 def main(argv=None) -> int:
     """Entry point of the ``testbed`` command; returns the exit code."""
-    from testbed.sim.fly import FlightError
+    try:
+        # the verbs' imports (numpy, xarray, scipy, dask) take a second or two: a Ctrl-C in them
+        # printed a bare KeyboardInterrupt traceback (exit -2)
+        from testbed.sim.fly import FlightError
 
-    parser = build_parser()
+        parser = build_parser()
+    except KeyboardInterrupt:
+        print("testbed: interrupted", file=sys.stderr)
+        return 130
     args = parser.parse_args(argv)
     try:
         return int(args.run(args) or 0)
