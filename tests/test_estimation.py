@@ -694,3 +694,20 @@ def test_a_wind_direction_sigma_is_at_most_pi():
     dims, values, attrs = sigma_variable("wind_from", [0.1, 28.9], "rad", False)
     assert dims == ("time",) and list(values) == [0.1, np.pi] and "at most pi" in attrs["long_name"]
     assert list(sigma_variable("psi", [0.1, 28.9], "rad", False)[1]) == [0.1, 28.9]
+
+
+def test_tune_keeps_an_angle_prior_on_the_records_branch():
+    """initial_guess puts a heading prior on the record's branch; tune's warm-started
+    evaluations build fresh problems and kept the configured branch, so -log p jumped by
+    the prior's 2 pi offset between evaluations and L-BFGS-B stopped ABNORMAL."""
+    from testbed.estimation.tuning import tune_forcing
+    from testbed.sensors import load_suite, sense
+    from testbed.synthetic import kinematic_truth
+
+    meas = sense(kinematic_truth(), load_suite("example1"), seed=3)
+    psi = meas["psi"].values
+    meas["psi"] = ("time", np.mod(psi, 2 * np.pi), dict(meas["psi"].attrs))
+    cfg = example_config(1).with_(prior_sigma={"psi": np.radians(20.0)},
+                                  prior_mean={"psi": float(np.angle(np.exp(1j * psi[0]))) - 2 * np.pi})
+    res = tune_forcing(meas, cfg, heads=["phi"], max_evaluations=25)
+    assert res["converged"], res["message"]

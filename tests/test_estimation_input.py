@@ -908,8 +908,9 @@ def test_check_of_a_multi_run_file_says_it_is_run_0():
     assert rep.message.startswith("run 0 of 3 (the runs share the record's channels and instants")
 
 
-@pytest.mark.parametrize("channel", ["alpha", "h", "psi"])
-def test_a_frozen_channel_fails_the_estimate_by_name(channel):
+@pytest.mark.parametrize("channel,attitude", [("alpha", "euler"), ("h", "euler"), ("psi", "euler"),
+                                              ("alpha", "quaternion")])
+def test_a_frozen_channel_fails_the_estimate_by_name(channel, attitude):
     """A channel stuck at one value for the last 60 s "converged" (a user's logger: alpha at
     2.0 deg, wind_d 6.8 sigmas off, no note at all); it now fails, naming it. The same values
     declared as a recorder's resolution (sensor_quantization) are data, not a fault."""
@@ -918,13 +919,13 @@ def test_a_frozen_channel_fails_the_estimate_by_name(channel):
     v[120:] = v[120]
     stuck = meas.copy(deep=True)
     stuck[channel] = ("time", v, dict(meas[channel].attrs))
-    res = estimate(stuck, example=1)
+    res = estimate(stuck, example=1, attitude=attitude)
     assert not res.success and res.message.startswith(f"frozen data: {channel} repeats one value"), res.message
     assert "over 60 samples" in res.message or "over 61 samples" in res.message
-    assert estimate(meas, example=1).success                     # the record before it froze
+    assert estimate(meas, example=1, attitude=attitude).success     # the record before it froze
     declared = stuck.copy(deep=True)
     declared[channel].attrs["sensor_quantization"] = 1e-6
-    assert "frozen" not in estimate(declared, example=1).message
+    assert "frozen" not in estimate(declared, example=1, attitude=attitude).message
 
 
 def test_instants_written_twice_are_refused_by_name():

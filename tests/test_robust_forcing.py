@@ -125,3 +125,61 @@ def test_student_t_forcing_gives_honest_sigmas_at_the_climb_onset():
     # the pitch chain's scale bursts at the onset and stays near 1 (or below) in the steady turn
     assert np.nanmax(theta_scale[onset]) >= 8.0
     assert np.nanmedian(theta_scale[(t > 60) & (t < 120)]) <= 1.0
+
+
+def _meas(seed=2):
+    from testbed.synthetic import kinematic_truth
+
+    return sense(kinematic_truth(), load_suite("example1"), seed=seed)
+
+
+def test_student_t_is_refused_where_only_the_wind_sees_the_heading():
+    """Example 2 (no heading, position or radar channel): the bursts absorbed the wind's
+    variation that determines the heading (a C172's 75 deg off at a sigma of 4 deg, passing)."""
+    from testbed.synthetic import kinematic_truth
+
+    meas = sense(kinematic_truth(), load_suite("example2"), seed=1)
+    with pytest.raises(EstimationConfigError, match=r"forcing_model.distribution: the Student-t forcing is refused "
+                                                    r"where only the wind's variation determines the heading"):
+        estimate(meas, example_config(2).with_(forcing_dof=1.0))
+
+
+def test_student_t_does_not_pass_a_fit_the_gaussian_fails():
+    """Sigmas stated a third of the noise: the Gaussian fit fails (2J'/m ~ 9); the bursts must
+    not make it a success (an F-16 record passed under them with alpha 3.4 sigmas off RMS)."""
+    meas = _meas()
+    cfg = example_config(1)
+    small = {c: float(meas[c].attrs["sigma"]) / 3.0 for c in cfg.fit}
+    res = estimate(meas, cfg.with_(measurement_sigma=small, forcing_dof=1.0))
+    assert not res.success and "under the configured forcing weights 2J'/m" in res.message, res.message
+
+
+def test_student_t_records_what_it_did():
+    meas = _meas()
+    # settled at once (a huge nu is the Gaussian): still recorded as the Student-t, scales 1
+    res = estimate(meas, example_config(1).with_(forcing_dof=1e9))
+    assert res.success and res.dataset.attrs["forcing_model"].startswith("student-t")
+    assert np.all(res.dataset["forcing_scale_theta"].values[:-1] == 1.0)
+    # the Gaussian start did not converge: said, not dropped
+    res = estimate(meas, example_config(1).with_(forcing_dof=1.0, max_iterations=1))
+    assert not res.success and "the Student-t forcing was not applied" in res.message
+    assert "not applied" in res.dataset.attrs["forcing_model"]
+    # where the forcing burst is named (the bursts absorb what the fit checks would see)
+    res = estimate(meas, example_config(1).with_(forcing_dof=1.0))
+    import re
+
+    assert res.success and re.search(r"the Student-t forcing burst \(Q multiplied by 16 or more\) at \w+ at "
+                                     r"[\d.]+-[\d.]+ s \(Q x [\d.e+]+\)", res.message), res.message
+    assert "[forcing_model]" not in res.message          # not advised to the one who asked for it
+
+
+def test_a_long_record_is_refused_before_the_solve():
+    from testbed.estimation.tuning import MAX_TUNING_SAMPLES
+    from testbed.synthetic import kinematic_truth
+
+    tr = kinematic_truth(duration=(MAX_TUNING_SAMPLES + 10) / 100.0, rate=100.0)
+    meas = tr[list(example_config(1).fit)]               # the truth itself as a 100 Hz record
+    for c in meas.data_vars:
+        meas[c].attrs["sigma"] = 0.01
+    with pytest.raises(EstimationConfigError, match=r"forcing_model.distribution: .*a record of \d+ samples"):
+        estimate(meas, example_config(1).with_(forcing_dof=1.0))

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from testbed.config import ConfigError
 from testbed.study import store
 from testbed.study.engine import plan, run_sweep
 from testbed.study.spec import parse_study
@@ -194,6 +195,9 @@ def test_interrupted_study_resumes_without_redoing(tmp_path):
 
     again = run_sweep(study, sweep, progress=False, cache_dir=cache)  # all done: no cluster, no work
     assert again.estimates_computed == 0 and again.tasks == 0 and again.complete
+    # nothing to connect to, yet a --scheduler that is not an address is still refused
+    with pytest.raises(ConfigError, match=r"--scheduler: 'foo' is not a dask scheduler's address"):
+        run_sweep(study, sweep, progress=False, cache_dir=cache, scheduler="foo")
 
 
 def _first_key(study, cache):

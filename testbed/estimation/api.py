@@ -27,10 +27,12 @@ from .config import (ATTITUDE_MODELS, EstimationConfig, EstimationConfigError, c
                      is_parameter, load_config)
 from .examples import example_config
 from .init import initial_guess
+from .tuning import MAX_TUNING_SAMPLES
 from .observability import check_observability
 from .output import estimate_dataset
 from .problem import build_problem, misfit_window
 from .measurement import CHANNELS
+from .state_models import WIND_STATES
 from testbed.errors import FlightDataError
 from testbed.units import SI_UNITS
 from . import smack
@@ -325,6 +327,8 @@ def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | 
     mask = np.asarray(problem.mask, bool)
     low = []
     for j, c in enumerate(problem.channels):
+        if c in WIND_STATES:
+            continue       # a forecast wind's sigma is its forecast's error, often far above the fit's
         if int(mask[:, j].sum()) >= min_samples:
             v = float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN)
             if v < CHANNEL_OVERFIT_NOTE:
@@ -628,7 +632,7 @@ def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | No
     also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
             f"everywhere{seen}: re-estimate with looser weights (testbed tune) or without the window, and compare"
             if consts else "")
-    burst = ("" if getattr(problem, "forcing_scale", None) is not None else
+    burst = ("" if getattr(problem.config, "forcing_dof", None) is not None else
              ' (a maneuver\'s onset: the Student-t forcing, [forcing_model] distribution = "student-t" in an '
              "estimation file, lets the forcing burst there and widens the sigmas where it does)")
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
@@ -696,10 +700,20 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     misfit = misfit or bias_fail
     rise = _heading_rise(problem, sol) if success and not misfit and not undetermined else None
     heading = _flat_heading_message(problem, rise) or _flat_profile_message(getattr(sol, "heading_profile", None))
+    robust = getattr(sol, "forcing_model", None) or {}
+    g_chi2 = robust.get("gaussian_reduced_chi2")
+    absorbed = None
+    if robust.get("applied") and g_chi2 is not None and g_chi2 > MAX_REDUCED_CHI2:
+        # the Student-t is not a licence to fit anything: an F-16 record whose Gaussian fit failed
+        # (2J'/m 43-57) passed under it with alpha 3.4 sigmas off RMS
+        absorbed = (f"not converged: the fit does not describe the data -- under the configured forcing weights "
+                    f"2J'/m = {g_chi2:.3g} (limit {MAX_REDUCED_CHI2:g}), and the Student-t forcing's bursts absorb the "
+                    "misfit rather than describe a maneuver: mis-stated sigmas, an unmodelled instrument error, or "
+                    "a flight the forcing weights do not suit (testbed tune)")
     stuck = getattr(problem, "frozen", None)
     frozen = ("frozen data: " + "; ".join(stuck) + " -- the estimate follows the held value and trades it with "
               "the states and winds (not to be trusted)") if stuck else None
-    for bad in (frozen, misfit, undetermined, heading):
+    for bad in (frozen, absorbed, misfit, undetermined, heading):
         if success and bad:
             success, message = False, bad
             ds.attrs["converged"] = 0
@@ -751,6 +765,32 @@ def _call_method(method, problem, x0, d, check):
     return method(problem, x0, d, check=check) if takes else method(problem, x0, d)
 
 
+def _student_t(pb, sol, cfg, check):
+    """The Student-t forcing's EM from the Gaussian solution ``sol`` (robust.py), with what
+    the verdict needs to say about it on ``sol.forcing_model``."""
+    from .robust import burst_note, student_t_forcing
+
+    if not sol.converged:
+        # said, not dropped in silence: the file's forcing_model tells what was estimated
+        sol.forcing_model = {"applied": False, "heads": {}, "converged": False,
+                             "message": "the Student-t forcing was not applied: the Gaussian solution it starts from "
+                                        "did not converge"}
+        pb.notes.append(sol.forcing_model["message"])
+        return sol
+    gauss_chi2 = goodness_of_fit(pb, float(sol.cost_history[-1]), attitude=cfg.attitude)[0]
+    sol, robust = student_t_forcing(
+        pb, sol, cfg.forcing_dof, lambda p, x0_, d_: _smack_method(p, x0_, d_, check),
+        step=lambda p, x0_, d_: smack.solve(p, x0_, d_, max_iterations=1, rel_tol=cfg.rel_tol, check=check))
+    robust.update(applied=True, gaussian_reduced_chi2=gauss_chi2)
+    sol.forcing_model = robust
+    if not robust["converged"] and sol.converged:
+        pb.notes.append(robust["message"])
+    bursts = burst_note(pb, robust["heads"])
+    if bursts:
+        pb.notes.append(bursts)
+    return sol
+
+
 def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
@@ -761,6 +801,21 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         raise EstimationConfigError(cfg.source, "method", f"unknown method {cfg.method!r}; available: "
                                     f"{sorted(METHODS)}")
     pb = build_problem(meas, cfg, source)
+    if cfg.forcing_dof is not None and pb.heading_seen_by_wind_only:
+        # its bursts absorb the wind's variation, the one signal that determines the heading
+        # here: a C172 heading 75 deg off at a sigma of 4 deg, an F-16's 150 deg off at 1 deg,
+        # "converged" (the Gaussian's profile sigmas were 35-38 deg, or the verdict failed)
+        raise EstimationConfigError(cfg.source, "forcing_model.distribution", (
+            "the Student-t forcing is refused where only the wind's variation determines the heading (no heading, "
+            "position or radar channel is fitted, as in example 2): its bursts absorb that variation, and the "
+            "heading came out tens of degrees off with a sigma of a few; fit psi or a position or radar channel, "
+            "or use the Gaussian forcing"))
+    if cfg.forcing_dof is not None and pb.N > MAX_TUNING_SAMPLES:
+        # refused before the solve, by the table that asks for it (a ValueError after the whole
+        # Gaussian solve, and a traceback, before)
+        raise EstimationConfigError(cfg.source, "forcing_model.distribution", (
+            f"the Student-t forcing's E-step holds the record's covariances whole: a record of {pb.N} samples, "
+            f"expected at most {MAX_TUNING_SAMPLES} (estimate stretches of the flight, or the Gaussian forcing)"))
     x0, d, Xg = initial_guess(pb)
     check = euler_singularity(pb)
     if check_only:
@@ -775,16 +830,8 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         return EstimateResult(None, False, msg, 0, [J], cfg, pb, None, time.perf_counter() - t0)
     t_solve = time.perf_counter()
     sol = _call_method(METHODS[cfg.method], pb, x0, d, check)
-    if cfg.method == "smack" and cfg.forcing_dof is not None and sol.converged:
-        # heavy-tailed forcing: the scales of every interval's Q by EM from the Gaussian solution
-        from .robust import student_t_forcing
-
-        sol, robust = student_t_forcing(
-            pb, sol, cfg.forcing_dof, lambda p, x0_, d_: _smack_method(p, x0_, d_, check),
-            step=lambda p, x0_, d_: smack.solve(p, x0_, d_, max_iterations=1, rel_tol=cfg.rel_tol, check=check))
-        sol.forcing_model = robust
-        if not robust["converged"] and sol.converged:
-            pb.notes.append(robust["message"])
+    if cfg.method == "smack" and cfg.forcing_dof is not None:
+        sol = _student_t(pb, sol, cfg, check)
     if cfg.method == "smack" and cfg.delay:
         # the delayed channels' whole-sample re-indexing: the neighbouring shifts, re-solved
         sol = smack.refine_delay_shifts(
@@ -888,7 +935,8 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             from testbed.io import convert_to_si, record_summary
 
             ds.attrs["measurements_summary"] = record_summary(convert_to_si(meas[chans], source), chans)
-            for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note"):
+            for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note",
+                        "forcing_model", "forcing_em"):
                 per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
                 ds.attrs.pop(key, None)
                 if per_run:

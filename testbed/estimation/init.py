@@ -297,6 +297,18 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
     return ang
 
 
+def align_angle_priors(problem, x0) -> None:
+    """Put the a-priori means of the angles (phi, psi) on the branch of ``x0`` (in place on
+    ``problem.x0_prior``): a heading prior of -1 deg on a record logged 0..360 cost J' its 2 pi
+    offset and failed the fit. Called by :func:`initial_guess`, and wherever a fresh problem
+    is solved from a warm start instead (``testbed tune``'s evaluations)."""
+    names = problem.names
+    for a in ("phi", "psi"):
+        if a in names and problem.P0_inv[names.index(a), names.index(a)] > 0:
+            i = names.index(a)
+            problem.x0_prior[i] += 2.0 * np.pi * np.round((x0[i] - problem.x0_prior[i]) / (2.0 * np.pi))
+
+
 def initial_guess(problem):
     """Initial ``(x0, d)`` of a :class:`~testbed.estimation.problem.Problem`.
 
@@ -418,12 +430,7 @@ def initial_guess(problem):
                 setv(nm, smooth_series(t, w[:, i], derivatives=0)[0])
 
     x0 = Xg[0].copy()
-    # an angle's a-priori mean on the branch of the guess: a heading prior of -1 deg on a record
-    # logged 0..360 cost J' its 2 pi offset and failed the fit
-    for a in ("phi", "psi"):
-        if a in names and problem.P0_inv[names.index(a), names.index(a)] > 0:
-            i = names.index(a)
-            problem.x0_prior[i] += 2.0 * np.pi * np.round((x0[i] - problem.x0_prior[i]) / (2.0 * np.pi))
+    align_angle_priors(problem, x0)
     d = np.empty((N - 1, problem.nd))
     disc_idx = np.unique(np.round(problem.dts, 12), return_inverse=True)
     for ui, u in enumerate(disc_idx[0]):

@@ -263,10 +263,12 @@ def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
         attrs["heading_gauss_newton_sigma_deg"] = float(np.degrees(prof.sigma_gn))
         attrs["heading_profile_rise"] = " ".join(f"{r:.4g}" for r in prof.rise)
     robust = getattr(sol, "forcing_model", None)
-    if robust is not None and problem.forcing_scale is not None:
+    if robust is not None:
         # the heavy-tailed forcing (robust.py): its degrees of freedom and each interval's scale
-        attrs["forcing_model"] = f"student-t, {float(cfg.forcing_dof):g} degrees of freedom"
+        attrs["forcing_model"] = (f"student-t, {float(cfg.forcing_dof):g} degrees of freedom" if robust.get("applied")
+                                  else "gaussian (Eq. 9): the Student-t asked for was not applied")
         attrs["forcing_em"] = str(robust.get("message", ""))
+    if robust is not None and robust.get("applied") and problem.forcing_scale is not None:
         for head, pos in robust["heads"].items():
             v = np.full(problem.N, np.nan)
             v[:-1] = problem.forcing_scale[:, pos[0]]

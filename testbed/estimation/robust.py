@@ -33,7 +33,7 @@ import numpy as np
 
 from .tuning import MAX_TUNING_SAMPLES, _head_blocks, smoothed_forcing_covariance
 
-__all__ = ["student_t_forcing", "SCALE_QUANTUM", "MAX_EM_ITERATIONS", "DEFAULT_DOF"]
+__all__ = ["student_t_forcing", "burst_note", "SCALE_QUANTUM", "MAX_EM_ITERATIONS", "DEFAULT_DOF", "BURST_SCALE"]
 
 #: Scales are rounded to powers of 2 ** SCALE_QUANTUM (a factor 1.41 in Q, 1.19 in the forcing's
 #: sigma; quarter powers took twice the EM iterations for the same normalized errors).
@@ -112,6 +112,7 @@ def student_t_forcing(problem, sol, dof, resolve, max_em=MAX_EM_ITERATIONS, step
     total = int(sol.iterations)
     prev = np.ones((m, nd)) if problem.forcing_scale is None else problem.forcing_scale.copy()
     info = {"em_iterations": 0, "converged": False, "message": "", "heads": heads}
+    seen = {prev.tobytes()}
     for em in range(1, max_em + 1):
         new = np.ones((m, nd))
         for head, e in forcing_energies(problem, sol).items():
@@ -124,6 +125,13 @@ def student_t_forcing(problem, sol, dof, resolve, max_em=MAX_EM_ITERATIONS, step
         if moved.max() <= SCALE_QUANTUM + 1e-9 and np.mean(moved > 0) < SETTLED_FRACTION:
             info.update(converged=True, message=f"the forcing's scales settled in {em - 1} EM iterations")
             break
+        if new.tobytes() in seen:
+            # back to an earlier set of (quantized) scales: the iteration cycles between sets a
+            # quantum apart (example 2 ran to its cap of 30 with the same estimate at 60 and 120)
+            info.update(converged=True, message=f"the forcing's scales settled in {em - 1} EM iterations (they "
+                                                f"returned to an earlier set, a quantum apart)")
+            break
+        seen.add(new.tobytes())
         problem.forcing_scale = new
         nxt = (step or resolve)(problem, sol.x0, sol.d)
         total += int(nxt.iterations)
@@ -138,6 +146,8 @@ def student_t_forcing(problem, sol, dof, resolve, max_em=MAX_EM_ITERATIONS, step
         info["em_iterations"] = max_em
         info["message"] = (f"the forcing's scales still moved after {max_em} EM iterations (by one quantum, "
                            f"2^{SCALE_QUANTUM:g}, in a few intervals: the estimate is that of the last scales)")
+    if problem.forcing_scale is None:
+        problem.forcing_scale = np.ones((m, nd))     # settled at once: the Gaussian's, recorded as such
     if step is not None:
         fin = resolve(problem, sol.x0, sol.d)
         total += int(fin.iterations)
@@ -147,3 +157,36 @@ def student_t_forcing(problem, sol, dof, resolve, max_em=MAX_EM_ITERATIONS, step
         sol = fin
     sol.iterations = total
     return sol, info
+
+
+#: :func:`burst_note` names the stretches where a chain's Q is multiplied by this or more.
+BURST_SCALE = 16.0
+
+
+def burst_note(problem, heads, top: int = 5) -> str | None:
+    """A note naming where the Student-t forcing burst (a chain's scale of Q at least
+    :data:`BURST_SCALE`): a maneuver's onset, or a sensor fault the forcing absorbed. The
+    Gaussian's local-misfit and bias checks do not see what the bursts absorb (a 5-s step of
+    5 m/s in tas, a 1 deg step in theta: "converged" without a note), so the note says where
+    to look."""
+    scale = problem.forcing_scale
+    if scale is None:
+        return None
+    t = problem.t
+    found = []
+    for head, pos in heads.items():
+        s = scale[:, pos[0]]
+        hot = s >= BURST_SCALE
+        if not hot.any():
+            continue
+        edges = np.flatnonzero(np.diff(np.r_[0, hot.astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2]):         # intervals a .. b-1
+            found.append((float(s[a:b].max()), head, float(t[a] - t[0]), float(t[b] - t[0])))
+    if not found:
+        return None
+    found.sort(reverse=True)
+    where = ", ".join(f"{h} at {a:.4g}-{b:.4g} s (Q x {v:.3g})" for v, h, a, b in found[:top])
+    more = f" and {len(found) - top} more" if len(found) > top else ""
+    return (f"the Student-t forcing burst (Q multiplied by {BURST_SCALE:g} or more) at {where}{more}: a maneuver's "
+            "onset, or a sensor fault the forcing absorbed (a step or a held value in a channel; the checks of the "
+            "fit do not see what a burst absorbs): compare the measured channels there")

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .config import EstimationConfig
-from .init import initial_guess
+from .init import align_angle_priors, initial_guess
 from .problem import build_problem
 from .smack import negative_log_likelihood, solve
 
@@ -113,6 +113,7 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
             pb = build_problem(rec, cfg, sources[i])
             sol = None
             if warm[i] is not None:
+                align_angle_priors(pb, warm[i][0])       # as initial_guess does: the same J' every time
                 sol = solve(pb, *warm[i], max_iterations=cfg.max_iterations, rel_tol=1e-10)
             if sol is None or not sol.converged:
                 x0, d, _ = initial_guess(pb)

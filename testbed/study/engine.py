@@ -445,7 +445,10 @@ def sweep_lock(out_dir: Path, option: str = "-o"):
                 os.fchmod(fd, 0o666)
             f = os.fdopen(fd, "r+")
         except PermissionError:
-            f = open(path)               # another user's file without write access: lock read-only
+            try:
+                f = open(path)           # another user's file without write access: lock read-only
+            except FileNotFoundError:    # removed by its holder in between: create our own
+                continue
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
