@@ -75,7 +75,7 @@ SI_UNITS: dict[str, str] = {
 def _table() -> dict[str, Unit]:
     length = {"m": 1.0, "meter": 1.0, "meters": 1.0, "metre": 1.0, "metres": 1.0,
               "km": 1000.0, "ft": FOOT, "feet": FOOT, "foot": FOOT,
-              "nmi": NAUTICAL_MILE}
+              "nmi": NAUTICAL_MILE, "nautical_mile": NAUTICAL_MILE, "nautical_miles": NAUTICAL_MILE}
     time = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0,
             "ms": 1e-3, "msec": 1e-3, "millisecond": 1e-3, "milliseconds": 1e-3,
             # xarray encodes datetime64 times as "nanoseconds since ..." (or micro-): CF's units too
@@ -92,8 +92,9 @@ def _table() -> dict[str, Unit]:
         t[k] = Unit("time", f)
     for k, f in angle.items():
         t[k] = Unit("angle", f)
-    # Rates are written with the short time symbols only ("ft s-1", "deg/s", "ft/min").
-    rate_times = {"s": 1.0, "sec": 1.0, "min": 60.0, "h": 3600.0, "hr": 3600.0}
+    # Rates: "ft s-1", "deg/s", "ft/min", "degrees/second" ("NM", nanometres in SI, is left out)
+    rate_times = {"s": 1.0, "sec": 1.0, "second": 1.0, "min": 60.0, "minute": 60.0, "h": 3600.0, "hr": 3600.0,
+                  "hour": 3600.0}
     for k, f in length.items():
         for tk, tf in rate_times.items():
             t[f"{k} {tk}-1"] = Unit("velocity", f / tf)
@@ -105,6 +106,8 @@ def _table() -> dict[str, Unit]:
     for k in ("kt", "kts", "kn", "knot", "knots"):
         t[k] = Unit("velocity", KNOT)
     t["km h-1"] = Unit("velocity", 1000.0 / 3600.0)
+    t["mph"] = Unit("velocity", 0.44704)               # statute miles per hour
+    t["fpm"] = Unit("velocity", FOOT / 60.0)           # feet per minute (a vertical speed)
     t["kph"] = Unit("velocity", 1000.0 / 3600.0)
     for k in ("g", "g0", "gee", "g_n"):
         t[k] = Unit("acceleration", G0)
@@ -160,6 +163,7 @@ def normalize_unit(unit: str) -> str:
     s = str(unit).strip().lower().replace("**", "").replace("^", "")
     s = re.sub(r"(?<=[a-z])[.*\u00b7](?=[a-z])", " ", s)  # "m.s-1", "m*s-1" -> "m s-1"
     s = _SLASH.sub(lambda m: f" {m[1]}-{m[2] or '1'}", s)
+    s = re.sub(r"\b([a-z]+)-1 \1-1\b", r"\1-2", s)      # "m/s/s" -> "m s-2"
     return " ".join(s.split())
 
 
@@ -207,7 +211,9 @@ def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = 
         raise FlightDataError(f"{source}: variable {name!r} has no 'units' attribute; expected {expect}")
     u = parse_unit(unit)
     if u is None:
-        raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, which is not a known unit; "
+        hint = (" ('NM' reads as nanometres in SI and as nautical miles in aviation: write 'nmi')"
+                if normalize_unit(unit) == "nm" else "")
+        raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, which is not a known unit{hint}; "
                               f"expected {expect}")
     if u.dimension != dimension:
         raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, {_article(u.dimension)} "

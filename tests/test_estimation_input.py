@@ -974,3 +974,12 @@ def test_a_missing_channel_is_named_with_what_the_file_holds():
     del nosig["tas"].attrs["sigma"]
     with pytest.raises(FlightDataError, match=r"no 'sigma' attribute.*--config EST.toml"):
         estimate(nosig, example=1)
+
+
+def test_an_az_of_plus_one_g_is_asked_about_its_sign():
+    meas = sense(kinematic_truth(), load_suite("example1"), seed=2)
+    flipped = meas.copy(deep=True)
+    flipped["az"] = ("time", -meas["az"].values, dict(meas["az"].attrs))
+    res = estimate(flipped, example=1)
+    assert not res.success and "is its sign flipped?" in res.message
+    assert "sign flipped" not in estimate(meas, example=1).message

@@ -34,6 +34,10 @@ def test_constants_exact_definitions():
         ("1", "dimensionless", 1.0), ("", "dimensionless", 1.0),
         ("s", "time", 1.0), ("min", "time", 60.0),
         ("hPa", "pressure", 100.0), ("K", "temperature", 1.0),
+        # a user's logger (refused before): "degrees/second", "m/s/s", "fpm", "mph", nautical miles
+        ("degrees/second", "angular_rate", np.pi / 180), ("m/s/s", "acceleration", 1.0),
+        ("ft/s/s", "acceleration", 0.3048), ("fpm", "velocity", 0.3048 / 60), ("mph", "velocity", 0.44704),
+        ("nautical_miles", "length", 1852.0), ("ft/minute", "velocity", 0.3048 / 60),
     ],
 )
 def test_unit_table(unit, dimension, factor):
@@ -120,3 +124,10 @@ def test_the_expected_unit_is_named_with_its_article():
     assert "a acceleration" not in str(err.value)
     with pytest.raises(FlightDataError, match=r"'m', a length unit; expected an angular rate unit"):
         to_si(np.array([1.0]), "m", dimension="angular_rate", name="p")
+
+
+def test_nm_is_refused_with_its_ambiguity_named():
+    from testbed.errors import FlightDataError
+
+    with pytest.raises(FlightDataError, match=r"nanometres in SI and as nautical miles.*write 'nmi'"):
+        to_si(np.ones(2), "NM", dimension="length", name="range", source="f.nc")

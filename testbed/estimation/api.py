@@ -444,9 +444,12 @@ def _bias_score_verdict(problem, sol, attitude: str, resid=None, lin=None, ds=No
                       "; or of ".join(parts) + f", but it would explain under {100 * BIAS_SHARE_FAIL:g} % of the "
                       "misfit: more likely errors the model does not describe elsewhere (turbulence, forcing "
                       "weights too stiff) than a bias, and estimating one may make the estimate worse")
+    accel = any(e["channel"] in ("ax", "ay", "az") for e in real)
     what = ("the data show an unestimated constant error: a bias of " + "; or of ".join(parts) +
             ". Estimate it (parameters.bias in an estimation file) or correct the channel (e.g. magnetic "
-            "against true heading, a vane's misalignment)")
+            "against true heading, a vane's misalignment" +
+            ("; for an accelerometer also the gravity the record implies: a 'gravity' attribute, or origin_lat "
+             "for normal gravity at the site -- 9.80665 is taken without them" if accel else "") + ")")
     if attitude == "euler" and max(e["shift"] for e in real) > BIAS_SHIFT_FAIL:
         # the quaternion model's scores run closer to the limit on clean data (4.5 against
         # the Euler model's 2.2 on the C172x turn): a note there, never a failure

@@ -1379,6 +1379,14 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         if model.has(s):
             x0_prior[model.index(s)] = mu
     cfg, geometry_notes = resolve_geometry(meas, cfg, fit, source)
+    if "az" in fit:
+        az = z[:, list(fit).index("az")]
+        if np.isfinite(az).any() and np.nanmedian(az) > 0.5 * frames.G0:
+            # the contract's specific force is about -g in level flight (body z down): a logger's
+            # +1 g failed the fit (2J'/m 5450) without a hint
+            geometry_notes.append(f"az is {np.nanmedian(az):+.3g} m s-2 on its median: the contract's specific force "
+                                  "is about -9.8 m s-2 in level flight (body z axis down; what an accelerometer "
+                                  "reads is f = a - g): is its sign flipped?")
     sparse = _sparse_track_note(t, z, fit, cfg)
     if sparse:
         geometry_notes.append(sparse)
