@@ -321,6 +321,18 @@ def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
 CHANNEL_OVERFIT_NOTE = 0.02
 
 
+def _looks_noiseless(problem, resid) -> bool:
+    """Whether most fitted channels' residuals are far below their sigmas (a simulation's
+    noiseless check): there a constant rate repeats exactly, which is no frozen sensor."""
+    if resid is None:
+        return False
+    r = np.asarray(resid, float)
+    mask = np.asarray(problem.mask, bool)
+    scales = [float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN) for j in range(len(problem.channels))
+              if mask[:, j].any()]
+    return bool(scales) and float(np.median(scales)) < CHANNEL_OVERFIT_NOTE
+
+
 def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | None:
     """A note naming the fitted channels whose residuals are far smaller than their sigma."""
     r = np.asarray(resid, float)
@@ -714,14 +726,22 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                     "misfit rather than describe a maneuver: mis-stated sigmas, an unmodelled instrument error, or "
                     "a flight the forcing weights do not suit (testbed tune)")
     stuck = getattr(problem, "frozen", None)
-    frozen = ("frozen data: " + "; ".join(stuck) + " -- the estimate follows the held value and trades it with "
-              "the states and winds (not to be trusted)") if stuck else None
+    frozen = frozen_note = None
+    if stuck and not _looks_noiseless(problem, resid):
+        frozen = ("frozen data: " + "; ".join(stuck) + " -- the estimate follows the held value and trades it with "
+                  "the states and winds (not to be trusted)")
+    elif stuck:
+        # a noiseless record (a simulation's check, 2J'/m ~ 1e-3) repeats a constant rate exactly
+        frozen_note = ("the record looks noiseless (most channels' residuals far below their sigmas), so these exact "
+                       "repeats may be exact values: " + "; ".join(stuck))
     for bad in (frozen, absorbed, misfit, undetermined, heading):
         if success and bad:
             success, message = False, bad
             ds.attrs["converged"] = 0
             ds.attrs["message"] = message
     notes = list(getattr(problem, "notes", []) or [])
+    if frozen_note:
+        notes.append(frozen_note)
     if channel_note:
         notes.append(channel_note)
     if overstated:
