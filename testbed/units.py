@@ -211,7 +211,7 @@ def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = 
         raise FlightDataError(f"{source}: variable {name!r} has no 'units' attribute; expected {expect}")
     u = parse_unit(unit)
     if u is None:
-        hint = (" ('NM' reads as nanometres in SI and as nautical miles in aviation: write 'nmi')"
+        hint = (f" ({str(unit).strip()!r} reads as nanometres in SI and as nautical miles in aviation: write 'nmi')"
                 if normalize_unit(unit) == "nm" else "")
         raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, which is not a known unit{hint}; "
                               f"expected {expect}")

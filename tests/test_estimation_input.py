@@ -926,6 +926,12 @@ def test_a_frozen_channel_fails_the_estimate_by_name(channel, attitude):
     declared = stuck.copy(deep=True)
     declared[channel].attrs["sensor_quantization"] = 1e-6
     assert "frozen" not in estimate(declared, example=1, attitude=attitude).message
+    if channel == "alpha" and attitude == "euler":
+        # an FDR's alpha in 0.35 deg steps (sigma 0.1 deg) repeats by rounding: not frozen
+        fdr = meas.copy(deep=True)
+        step = np.radians(0.35)
+        fdr["alpha"] = ("time", np.round(meas["alpha"].values / step) * step, dict(meas["alpha"].attrs))
+        assert "frozen" not in estimate(fdr, example=1).message
 
 
 def test_instants_written_twice_are_refused_by_name():

@@ -129,5 +129,5 @@ def test_the_expected_unit_is_named_with_its_article():
 def test_nm_is_refused_with_its_ambiguity_named():
     from testbed.errors import FlightDataError
 
-    with pytest.raises(FlightDataError, match=r"nanometres in SI and as nautical miles.*write 'nmi'"):
+    with pytest.raises(FlightDataError, match=r"'NM' reads as nanometres in SI and as nautical miles.*write 'nmi'"):
         to_si(np.ones(2), "NM", dimension="length", name="range", source="f.nc")

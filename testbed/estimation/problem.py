@@ -1089,6 +1089,16 @@ def frozen_stretch(t, values):
     return count, ta, tb, float(v[starts[k]])
 
 
+def recorded_step(values) -> float:
+    """The step a channel's values are recorded in: the smallest difference between its
+    distinct finite values (0 where fewer than two). A logger's resolution shows as the values
+    lying on such steps; noise of any size leaves differences far below its sigma."""
+    v = np.unique(values[np.isfinite(values)])
+    if v.size < 2:
+        return 0.0
+    return float(np.min(np.diff(v)))
+
+
 #: Shortest time step ``estimate`` takes (a record's instants closer than this are one instant
 #: written twice). [s]
 MIN_TIME_STEP_S = 1e-6
@@ -1176,7 +1186,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         # clocks merged by np.unique left steps of 4e-15 s; the forcing's discretization over
         # such a step is not positive definite (a LinAlgError deep in the initial guess)
         k = int(np.argmin(np.diff(t)))
-        raise FlightDataError(f"{source}: variable 'time': samples {float(t[k + 1] - t[k]):.3g} s apart at index "
+        raise FlightDataError(f"{source}: variable 'time': samples {float(t[k + 1] - t[k]):.6g} s apart at index "
                               f"{k + 1} (t = {float(t[k]):.10g} s); expected steps of at "
                               f"least {MIN_TIME_STEP_S:g} s: merge the samples of one instant into one row (NaN in "
                               "the channels a sensor did not sample there)")
@@ -1327,7 +1337,9 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             given = as_given[c].attrs if c in as_given else meas[c].attrs
             unit = str(given.get("units", ""))
             si = f" ({float(s):.6g} {SI_UNITS[CHANNELS[c]]})" if unit != SI_UNITS[CHANNELS[c]] else ""
-            raise FlightDataError(f"{source}: variable {c!r} has sigma {given.get('sigma')!r} {unit}{si}; "
+            raw_sigma = given.get("sigma")
+            shown = repr(float(raw_sigma)) if isinstance(raw_sigma, (int, float, np.number)) else repr(raw_sigma)
+            raise FlightDataError(f"{source}: variable {c!r} has sigma {shown} {unit}{si}; "
                                   f"expected a positive number{exact}")
         step = _one_number(attrs.get("sensor_quantization"))
         if c not in cfg.measurement_sigma and step is not None and step > 0:
@@ -1340,16 +1352,20 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         sigma[j] = s
         raw[c] = attrs
         held = _one_number(attrs.get("sensor_hold"))
-        if not (step is not None and step > 0) and not held and c not in WIND_STATES:
+        if not (step is not None and step > 0) and not held and not c.startswith("wind"):
             # a forecast wind may be constant by design, a held (sensor_hold) or quantized channel
             # repeats its values; an instrument's noisy reading does not
             hit = frozen_stretch(t, vals)
-            if hit is not None:
+            lattice = recorded_step(vals)
+            if hit is not None and not (lattice > 0.5 * s):
+                # values on steps coarser than half the sigma repeat by rounding (an FDR alpha in
+                # 0.35 deg steps, sigma 0.1 deg): not a frozen sensor
                 count, ta, tb, value = hit
-                frozen.append(f"{c} repeats one value ({value:.6g} {SI_UNITS[CHANNELS[c]]}) exactly over {count} "
+                unit = SI_UNITS[CHANNELS[c]]
+                frozen.append(f"{c} repeats one value ({value + 0.0:.6g} {unit}) exactly over {count} "
                               f"samples, {ta - t[0]:.6g}-{tb - t[0]:.6g} s into the record, while its sigma says "
-                              f"{float(s):.3g}: a frozen sensor or a held value (set those samples to NaN), or a "
-                              "recorder's resolution (state it as the variable's sensor_quantization)")
+                              f"{float(s):.3g} {unit}: a frozen sensor or a held value (set those samples to NaN), or "
+                              "a recorder's resolution (state it as the variable's sensor_quantization)")
     wind_input = None
     if cfg.winds_known and not wind_fit:
         cols = []

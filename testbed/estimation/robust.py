@@ -163,30 +163,29 @@ def student_t_forcing(problem, sol, dof, resolve, max_em=MAX_EM_ITERATIONS, step
 BURST_SCALE = 16.0
 
 
-def burst_note(problem, heads, top: int = 5) -> str | None:
+def burst_note(problem, heads, per_chain: int = 6) -> str | None:
     """A note naming where the Student-t forcing burst (a chain's scale of Q at least
-    :data:`BURST_SCALE`): a maneuver's onset, or a sensor fault the forcing absorbed. The
-    Gaussian's local-misfit and bias checks do not see what the bursts absorb (a 5-s step of
-    5 m/s in tas, a 1 deg step in theta: "converged" without a note), so the note says where
-    to look."""
+    :data:`BURST_SCALE`), chain by chain in time order: a maneuver's onset, or a sensor fault
+    the forcing absorbed. The Gaussian's local-misfit and bias checks do not see what the
+    bursts absorb (a 5-s step of 5 m/s in tas, a 1 deg step in theta: "converged" without a
+    note), so the note says where to look (every window, not the largest few: a fault's burst
+    at 100 s was lost among a climb onset's)."""
     scale = problem.forcing_scale
     if scale is None:
         return None
     t = problem.t
-    found = []
+    parts = []
     for head, pos in heads.items():
         s = scale[:, pos[0]]
         hot = s >= BURST_SCALE
         if not hot.any():
             continue
         edges = np.flatnonzero(np.diff(np.r_[0, hot.astype(int), 0]))
-        for a, b in zip(edges[::2], edges[1::2]):         # intervals a .. b-1
-            found.append((float(s[a:b].max()), head, float(t[a] - t[0]), float(t[b] - t[0])))
-    if not found:
+        wins = [f"{t[a] - t[0]:.4g}-{t[b] - t[0]:.4g}" for a, b in zip(edges[::2], edges[1::2])]
+        more = f" and {len(wins) - per_chain} more" if len(wins) > per_chain else ""
+        parts.append(f"{head} (Q x up to {float(s.max()):.3g}) at {', '.join(wins[:per_chain])}{more} s")
+    if not parts:
         return None
-    found.sort(reverse=True)
-    where = ", ".join(f"{h} at {a:.4g}-{b:.4g} s (Q x {v:.3g})" for v, h, a, b in found[:top])
-    more = f" and {len(found) - top} more" if len(found) > top else ""
-    return (f"the Student-t forcing burst (Q multiplied by {BURST_SCALE:g} or more) at {where}{more}: a maneuver's "
-            "onset, or a sensor fault the forcing absorbed (a step or a held value in a channel; the checks of the "
-            "fit do not see what a burst absorbs): compare the measured channels there")
+    return (f"the Student-t forcing burst (Q multiplied by {BURST_SCALE:g} or more) in {'; '.join(parts)}: a "
+            "maneuver's onset, or a sensor fault the forcing absorbed (a step or a held value in a channel; the "
+            "checks of the fit do not see what a burst absorbs): compare the measured channels there")

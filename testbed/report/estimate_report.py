@@ -209,8 +209,10 @@ def estimate_document(est: xr.Dataset, est_path: Path, meas: xr.Dataset | None =
                                      "factors and delays of the table above)" if meas is not None else "") + "."), ident="fig-histories"))
     if "h" in est:
         h, hs = est["h"].values, est["h_sigma"].values if "h_sigma" in est else np.full(t.shape, np.nan)
+        sig = (f", 1σ {np.nanmedian(hs):.2g} m (median)" if np.isfinite(hs).any() else
+               " (no per-instant sigmas: a lean estimate)")
         hist.blocks.append(Paragraph(f"Height above the origin's tangent plane (h): {np.nanmin(h):.0f} to "
-                                     f"{np.nanmax(h):.0f} m, 1σ {np.nanmedian(hs):.2g} m (median)."))
+                                     f"{np.nanmax(h):.0f} m{sig}."))
     if any(v.startswith("forcing_scale_") for v in est.data_vars):
         hist.blocks.append(FigureBlock(fig_forcing_scales(est), (
             "Where the forcing bursts: each interval's multiplier of the configured Q (Student-t forcing, EM); above "
