@@ -989,3 +989,14 @@ def test_an_az_of_plus_one_g_is_asked_about_its_sign():
     res = estimate(flipped, example=1)
     assert not res.success and "is its sign flipped?" in res.message
     assert "sign flipped" not in estimate(meas, example=1).message
+
+
+def test_a_loggers_no_sample_value_is_named():
+    """A raw -9999 in tas (no _FillValue declared) ended as a bare Gauss-Newton failure."""
+    meas = sense(kinematic_truth(), load_suite("example1"), seed=2)
+    bad = meas.copy(deep=True)
+    v = bad["tas"].values.copy()
+    v[50:53] = -9999.0
+    bad["tas"] = ("time", v, dict(meas["tas"].attrs))
+    res = estimate(bad, example=1)
+    assert not res.success and "tas holds -9999 in 3 sample(s): a logger's no-sample value" in res.message

@@ -1089,6 +1089,29 @@ def frozen_stretch(t, values):
     return count, ta, tb, float(v[starts[k]])
 
 
+#: Values loggers write for "no sample" (as written in the file, any unit).
+SENTINELS = (-9999.0, -999.0, -99999.0, 9999.0, 99999.0, -32768.0, 32767.0, 65535.0)
+
+
+def _sentinel_note(meas, fit) -> str | None:
+    """A note naming fitted channels that hold a logger's "no sample" value as data (a raw
+    -9999 in tas ended as a bare Gauss-Newton failure): declare it as the variable's
+    ``_FillValue`` / ``missing_value``, or a ``valid_min`` / ``valid_max``."""
+    hits = []
+    for c in fit:
+        if c not in meas.data_vars:
+            continue
+        v = np.asarray(meas[c].values, float)
+        for s in SENTINELS:
+            n = int(np.count_nonzero(v == s))
+            if n:
+                hits.append(f"{c} holds {s:g} in {n} sample(s)")
+    if not hits:
+        return None
+    return ("; ".join(hits) + ": a logger's no-sample value read as data? declare it as the variable's _FillValue or "
+            "missing_value (or bound it with valid_min / valid_max), or set those samples to NaN")
+
+
 def recorded_step(values) -> float:
     """The step a channel's values are recorded in: the smallest difference between its
     distinct finite values (0 where fewer than two). A logger's resolution shows as the values
@@ -1395,6 +1418,9 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         if model.has(s):
             x0_prior[model.index(s)] = mu
     cfg, geometry_notes = resolve_geometry(meas, cfg, fit, source)
+    sentinel = _sentinel_note(as_given, fit)
+    if sentinel:
+        geometry_notes.append(sentinel)
     if "az" in fit:
         az = z[:, list(fit).index("az")]
         if np.isfinite(az).any() and np.nanmedian(az) > 0.5 * frames.G0:
