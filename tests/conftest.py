@@ -1,9 +1,18 @@
 """Fixtures shared by several test modules."""
 from __future__ import annotations
 
+import signal
+
 import pytest
 
 from testbed.synthetic import kinematic_truth
+
+# A test run started in the background by a non-interactive shell (`cmd &`, nohup) inherits
+# SIGINT ignored, and Python then installs no KeyboardInterrupt handler: the tests of Ctrl-C
+# handling would see nothing. Restore Python's own handler (children spawned later get the
+# default disposition back on exec).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
