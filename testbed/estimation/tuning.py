@@ -330,6 +330,12 @@ def run(args) -> int:
     header = [f"# forcing weights (Q) tuned by `testbed tune` {stamp}: maximum marginal likelihood of",
               f"# {tuned_groups} (the others kept) from {start}; -log p {res['nll_start']:.6g} -> {res['nll']:.6g} in "
               f"{res['evaluations']} evaluations, on:"] + [f"#   {n}" for n in names]
+    if cfg.forcing_dof is not None:
+        # the rule's likelihood is the Gaussian forcing's; the file keeps its [forcing_model]
+        header.append("# (tuned under the Gaussian forcing: the Student-t forcing of [forcing_model] takes these "
+                      "weights as the scale it multiplies per interval)")
+        print("testbed tune: note: the weights are tuned under the Gaussian forcing; the file's Student-t forcing "
+              "takes them as its scale", file=sys.stderr)
     with atomic_path(args.output) as tmp:
         tmp.write_text("\n".join(header) + "\n" + config_to_toml(tuned), encoding="utf-8")
     print(f"wrote {args.output}")
