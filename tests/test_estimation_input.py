@@ -965,7 +965,7 @@ def test_a_heading_prior_is_taken_on_the_records_branch():
 def test_sigmas_written_in_degrees_are_noted_as_overstated():
     """[measurement_sigma] angles of 0.1 meant as degrees are read as 0.1 rad (57x): it
     "converged" with no note, phi 0.89 deg off RMS against 0.04. The residuals' scale names
-    them (the presets' least is 0.14; here 1e-3-2e-2); a clean estimate has no such note."""
+    them (the shipped maneuvers' least is 0.05; here 1e-3-2e-2); a clean estimate has no such note."""
     meas = sense(kinematic_truth(), load_suite("example1"), seed=2)
     res = estimate(meas, example_config(1).with_(measurement_sigma={"phi": 0.1, "theta": 0.1, "psi": 0.1}))
     assert "the residuals of phi" in res.message and "theta" in res.message and "overstated" in res.message

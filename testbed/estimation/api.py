@@ -316,8 +316,9 @@ def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
 #: A channel whose robust squared residual scale (:func:`_channel_misfits`' measure) is below
 #: this fits far better than its stated sigma allows: the sigma looks overstated. Measured on
 #: the presets (examples 1-5, JSBSim and analytic flights, seeds 1-2): 0.14 at the least (the
-#: accelerometers, whose samples the loose acceleration forcing follows closely); angle sigmas
-#: written in degrees and read as rad (57x) gave 3e-4.
+#: accelerometers, whose samples the loose acceleration forcing follows closely); on every
+#: shipped maneuver (examples 1-5, seeds 0-29 on the C172x turn) 0.052 (the C172x's alpha);
+#: angle sigmas written in degrees and read as rad (57x) gave 3e-4.
 CHANNEL_OVERFIT_NOTE = 0.02
 
 
@@ -348,7 +349,7 @@ def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | 
     if not low:
         return None
     return ("the residuals of " + ", ".join(low) + " are far smaller than their stated sigmas (squared residual "
-            f"in sigmas, median / 0.455, below {CHANNEL_OVERFIT_NOTE:g}; the presets' least is 0.14): the sigma "
+            f"in sigmas, median / 0.455, below {CHANNEL_OVERFIT_NOTE:g}; on the shipped maneuvers at least 0.05): the sigma "
             "looks overstated (a [measurement_sigma] in degrees, which the estimation file reads as SI, rad?), the "
             "channel is underweighted and the estimates' sigmas too wide")
 
@@ -647,7 +648,10 @@ def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | No
     also = (f"; the constants ({', '.join(consts)}) are fitted to the whole record and may carry this misfit "
             f"everywhere{seen}: re-estimate with looser weights (testbed tune) or without the window, and compare"
             if consts else "")
-    burst = ("" if getattr(problem.config, "forcing_dof", None) is not None else
+    cfg = problem.config
+    allowed = (cfg.method == "smack" and cfg.attitude == "euler"
+               and not getattr(problem, "heading_seen_by_wind_only", False))
+    burst = ("" if getattr(cfg, "forcing_dof", None) is not None or not allowed else
              ' (a maneuver\'s onset: the Student-t forcing, [forcing_model] distribution = "student-t" in an '
              "estimation file, lets the forcing burst there and widens the sigmas where it does)")
     return (f"local misfit: the fit does not follow {where}{more} (mean squared residual in sigmas; a "
