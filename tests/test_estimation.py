@@ -671,8 +671,13 @@ def test_the_q_rule_is_not_fooled_by_a_large_likelihood_or_a_head_the_model_lack
     meas = sense(kinematic_truth(duration=60.0, rate=5.0, turn_deg=45.0), load_suite("example4"), seed=4)
     cfg = example_config(4)
     f = {**cfg.forcing, "north": 30 * cfg.forcing["north"], "east": 30 * cfg.forcing["east"]}
-    orig = tuning.negative_log_likelihood
-    monkeypatch.setattr(tuning, "negative_log_likelihood", lambda pb, sol: orig(pb, sol) + 1e5)
+    orig = tuning.likelihood_with_filter
+
+    def large(pb, sol):
+        nll, back = orig(pb, sol)
+        return nll + 1e5, back
+
+    monkeypatch.setattr(tuning, "likelihood_with_filter", large)
     res = tuning.tune_forcing(meas, cfg.with_(forcing=f), heads=["north", "east"], groups=[("north", "east")],
                               max_evaluations=30)
     assert res["nll_start"] > 1e5 and res["converged"] and res["nll"] < res["nll_start"]
@@ -711,3 +716,20 @@ def test_tune_keeps_an_angle_prior_on_the_records_branch():
                                   prior_mean={"psi": float(np.angle(np.exp(1j * psi[0]))) - 2 * np.pi})
     res = tune_forcing(meas, cfg, heads=["phi"], max_evaluations=25)
     assert res["converged"], res["message"]
+
+
+def test_the_likelihood_and_its_filter_from_one_sweep_are_the_two_sweeps():
+    """tune's evaluation sweeps once (smack.likelihood_with_filter) for -log p and the score."""
+    from testbed.estimation.smack import likelihood_with_filter, negative_log_likelihood
+    from testbed.estimation.tuning import forcing_score
+    from testbed.sensors import load_suite, sense
+    from testbed.synthetic import kinematic_truth
+
+    res = estimate(sense(kinematic_truth(), load_suite("example1"), seed=4), example=1)
+    pb, sol = res.problem, res.solution
+    nll, back = likelihood_with_filter(pb, sol)
+    assert nll == pytest.approx(negative_log_likelihood(pb, sol), rel=1e-12)
+    one, two = forcing_score(pb, sol, backward=back), forcing_score(pb, sol)
+    assert one.keys() == two.keys()
+    for h in one:
+        assert one[h]["grad_ln_q"] == pytest.approx(two[h]["grad_ln_q"], rel=1e-9, abs=1e-9)

@@ -1123,6 +1123,31 @@ def negative_log_likelihood(problem, sol: SmackSolution) -> float:
     return float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
 
 
+def likelihood_with_filter(problem, sol: SmackSolution):
+    """``(negative_log_likelihood(problem, sol), (Y, M, S, K))``: the likelihood from one
+    backward sweep that also keeps its filter (the sample information, ``M_k``, ``S_k`` and
+    gains of every step), which :func:`testbed.estimation.tuning.forcing_score` takes instead
+    of sweeping again (``testbed tune`` swept twice per evaluation). Memory O(N n^2): for
+    tuning records (at most ``tuning.MAX_TUNING_SAMPLES``)."""
+    N, n, nd = problem.N, problem.n, problem.nd
+    disc, inv = _intervals(problem)
+    info = _info_blocks(problem, sol.X, 0, N)
+    K = np.zeros((N, nd, n))
+    kappa = np.zeros((N, nd))
+    M_rec = np.empty((N, n, n))
+    S_rec = np.empty((N, nd, nd))
+    M0, _, lds = _sweep_back(problem, sol.X, sol.d, disc, inv, 0, N, None, None, K=K, kappa=kappa, logdet=True,
+                             info=info, record_M=M_rec, record_S=S_rec)
+    A = problem.P0_inv + M0
+    lam, _, D = _scaled_eig(A)
+    lam = np.maximum(lam, 1e-300)
+    ld_A = float(np.sum(np.log(lam)) + 2.0 * np.sum(np.log(D)))
+    counts = np.bincount(inv, minlength=len(disc))
+    ld_Q = sum(c * np.linalg.slogdet(dc[1])[1] for dc, c in zip(disc, counts) if c)
+    nll = float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
+    return nll, (info[0], M_rec, S_rec, K)
+
+
 def bias_score(problem, X, d, channels, lin=None, backward=None):
     """Score test of an unestimated constant bias on each of ``channels`` at a converged solution.
 

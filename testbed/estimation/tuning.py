@@ -21,7 +21,7 @@ from scipy.optimize import minimize
 from .config import EstimationConfig
 from .init import align_angle_priors, initial_guess
 from .problem import build_problem
-from .smack import negative_log_likelihood, solve
+from .smack import likelihood_with_filter, solve
 
 __all__ = ["tune_forcing", "forcing_score", "ISOTROPIC_GROUPS"]
 
@@ -126,8 +126,9 @@ def tune_forcing(meas, config: EstimationConfig, *, heads=None, groups=None, max
                               np.zeros(len(groups)))
                 return cache[key]
             warm[i] = (sol.x0, sol.d)
-            val += negative_log_likelihood(pb, sol)
-            score = forcing_score(pb, sol)
+            nll_k, back = likelihood_with_filter(pb, sol)       # one sweep for both
+            val += nll_k
+            score = forcing_score(pb, sol, backward=back)
             grad += [np.log(10.0) * sum(score[h]["grad_ln_q"] for h in g if h in score) for g in groups]
         cache[key] = (val, grad)
         return cache[key]
@@ -167,7 +168,7 @@ def _head_blocks(problem):
     return out
 
 
-def forcing_score(problem, sol):
+def forcing_score(problem, sol, backward=None):
     """How the marginal likelihood of a converged SMACK solution changes with each forcing weight.
 
     For the linear-Gaussian (linearized) problem the gradient of ``-log p(z | Q)`` of
@@ -191,6 +192,9 @@ def forcing_score(problem, sol):
         An Euler-model problem (:func:`~testbed.estimation.problem.build_problem`).
     sol : SmackSolution
         Its converged solution (with forcing).
+    backward : tuple (Y, M, S, K), optional
+        The backward filter at ``sol.X`` (:func:`~testbed.estimation.smack.likelihood_with_filter`'s),
+        instead of one more sweep.
 
     Returns
     -------
@@ -202,7 +206,7 @@ def forcing_score(problem, sol):
     if N < 2:
         return {}
     m = N - 1
-    disc, inv, C = smoothed_forcing_covariance(problem, sol)
+    disc, inv, C = smoothed_forcing_covariance(problem, sol, backward=backward)
     d = np.asarray(sol.d, float)
     out = {}
     for head, pos in _head_blocks(problem).items():
