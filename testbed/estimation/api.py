@@ -295,22 +295,28 @@ MIN_REDUCED_CHI2 = 0.25
 _CHI2_1_MEDIAN = 0.454936
 
 
+def _residual_scales(problem, resid) -> list:
+    """``[(channel, squared residual scale, samples)]`` of every fitted channel with a sample:
+    the robust ``median(r^2) / 0.455`` (1 for unit-variance residuals) of the whitened
+    residuals ``resid`` (N, m), shared by the verdict's channel checks."""
+    r = np.asarray(resid, float)
+    mask = np.asarray(problem.mask, bool)
+    out = []
+    for j, c in enumerate(problem.channels):
+        n = int(mask[:, j].sum())
+        if n:
+            out.append((c, float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN), n))
+    return out
+
+
 def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
     """``[(squared residual scale, channel, samples)]`` over the whole record, worst first, of
     the channels above :data:`MAX_REDUCED_CHI2` with at least ``min_samples``. The scale is
     robust, ``median(r^2) / 0.455`` (1 for unit-variance residuals), so that it measures the
     channel throughout: a stretch the fit misses is the local misfit's (a 10 s slip of theta
     by 3 deg: mean of r^2 18.2 over the record, this 1.3)."""
-    r = np.asarray(problem.whitened_residuals(sol) if resid is None else resid, float)
-    mask = np.asarray(problem.mask, bool)
-    out = []
-    for j, c in enumerate(problem.channels):
-        n = int(mask[:, j].sum())
-        if n >= min_samples:
-            v = float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN)
-            if v > MAX_REDUCED_CHI2:
-                out.append((v, c, n))
-    return sorted(out, reverse=True)
+    scales = _residual_scales(problem, problem.whitened_residuals(sol) if resid is None else resid)
+    return sorted(((v, c, n) for c, v, n in scales if n >= min_samples and v > MAX_REDUCED_CHI2), reverse=True)
 
 
 #: A channel whose robust squared residual scale (:func:`_channel_misfits`' measure) is below
@@ -327,25 +333,15 @@ def _looks_noiseless(problem, resid) -> bool:
     noiseless check): there a constant rate repeats exactly, which is no frozen sensor."""
     if resid is None:
         return False
-    r = np.asarray(resid, float)
-    mask = np.asarray(problem.mask, bool)
-    scales = [float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN) for j in range(len(problem.channels))
-              if mask[:, j].any()]
+    scales = [v for _, v, _ in _residual_scales(problem, resid)]
     return bool(scales) and float(np.median(scales)) < CHANNEL_OVERFIT_NOTE
 
 
 def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | None:
     """A note naming the fitted channels whose residuals are far smaller than their sigma."""
-    r = np.asarray(resid, float)
-    mask = np.asarray(problem.mask, bool)
-    low = []
-    for j, c in enumerate(problem.channels):
-        if c in WIND_STATES:
-            continue       # a forecast wind's sigma is its forecast's error, often far above the fit's
-        if int(mask[:, j].sum()) >= min_samples:
-            v = float(np.median(r[mask[:, j], j] ** 2) / _CHI2_1_MEDIAN)
-            if v < CHANNEL_OVERFIT_NOTE:
-                low.append(f"{c} ({v:.2g})")
+    # not a wind: a forecast wind's sigma is its forecast's error, often far above the fit's
+    low = [f"{c} ({v:.2g})" for c, v, n in _residual_scales(problem, resid)
+           if c not in WIND_STATES and n >= min_samples and v < CHANNEL_OVERFIT_NOTE]
     if not low:
         return None
     return ("the residuals of " + ", ".join(low) + " are far smaller than their stated sigmas (squared residual "

@@ -1379,8 +1379,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             # a forecast wind may be constant by design, a held (sensor_hold) or quantized channel
             # repeats its values; an instrument's noisy reading does not
             hit = frozen_stretch(t, vals)
-            lattice = recorded_step(vals)
-            if hit is not None and not (lattice > 0.5 * s):
+            if hit is not None and not (recorded_step(vals) > 0.5 * s):
                 # values on steps coarser than half the sigma repeat by rounding (an FDR alpha in
                 # 0.35 deg steps, sigma 0.1 deg): not a frozen sensor
                 count, ta, tb, value = hit

@@ -18,7 +18,7 @@ import xarray as xr
 from testbed.errors import FlightDataError
 from testbed.io import read_flight_data, record_summary, summaries_match
 from testbed.io.atomic import atomic_path
-from testbed.metrics import QUANTITIES, quantity_si, sigma_name, time_origin
+from testbed.metrics import QUANTITIES, sigma_name, time_origin
 from testbed.report import figures as F
 from testbed.report.document import (Banner, Document, FigureBlock, Paragraph, Preformatted, Section, Table,
                                      render_html, render_pdf)
@@ -35,15 +35,12 @@ _MEASURED_AS = {"phi": "phi", "theta": "theta", "psi": "psi", "tas": "tas", "alp
 
 def _display(est: xr.Dataset, q: str):
     """(label, unit, values, sigmas) of quantity ``q`` in report units (angles unwrapped)."""
-    label, unit, factor, wrapped = QUANTITIES[q]
-    y = quantity_si(est, q)
-    if wrapped:
-        y = np.unwrap(y)
+    label, unit, factor, _ = QUANTITIES[q]
     if q == "wind_from":
-        y = y - 2.0 * np.pi * np.floor(y[0] / (2.0 * np.pi))
         label = "wind direction (from)"
+    _, y = F.quantity_display(est, q)
     s = est[sigma_name(q)].values if sigma_name(q) in est else np.full(y.shape, np.nan)
-    return label, unit, y * factor, s * factor
+    return label, unit, y, s * factor
 
 
 def fig_estimate_histories(est: xr.Dataset, quantities, meas: xr.Dataset | None = None):

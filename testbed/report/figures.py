@@ -118,16 +118,17 @@ def fig_wind(truth: xr.Dataset):
     return fig
 
 
-def _truth_display(truth: xr.Dataset, q: str):
-    """(time, truth in report units, on a continuous branch for angles)."""
+def quantity_display(ds: xr.Dataset, q: str):
+    """(time, quantity ``q`` of a truth or estimate in report units, on a continuous branch for
+    angles)."""
     label, unit, factor, wrapped = QUANTITIES[q]
-    y = quantity_si(truth, q)
+    y = quantity_si(ds, q)
     if wrapped:
         y = np.unwrap(y)
     if q == "wind_from":
         # a compass direction from 0 to 360 deg, as the maneuver page draws it (not -102 for 258)
         y = y - 2.0 * np.pi * np.floor(y[0] / (2.0 * np.pi))
-    return truth["time"].values, y * factor
+    return ds["time"].values, y * factor
 
 
 def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title: str, letter0: int = 0):
@@ -146,7 +147,7 @@ def fig_example_histories(truth: xr.Dataset, estimates: dict, quantities, title:
         label, unit, factor, wrapped = QUANTITIES[q]
         if q == "wind_from":
             label = "wind direction (from)"   # the paper's "wind horizontal heading" is where it blows from
-        tt, ytrue = _truth_display(truth, q)
+        tt, ytrue = quantity_display(truth, q)
         axv, axe = axes[i]
         axv.plot(tt, ytrue, **_TRUTH)
         for k, (method, est) in enumerate(estimates.items()):
