@@ -2,10 +2,12 @@
 
     testbed fly [MANEUVER] -o truth.nc              JSBSim flies a maneuver, truth per the contract
     testbed sense truth.nc --sensors S -o meas.nc   measurement records from truth
-    testbed estimate meas.nc --example N -o est.nc  the SMACK smoother (or --method ekf-rts)
+    testbed estimate meas.nc --example N -o est.nc  the SMACK smoother (or --method ekf-rts); -o optional
     testbed run [MANEUVER] [-o reports/NAME]        fly, sense the five examples, estimate, report
     testbed report RUN_DIR                          rebuild a run's (or a sweep's) report from its files
     testbed sweep STUDY.toml -o sweeps/NAME         a sensor-error study on dask.distributed
+    testbed tune meas.nc --example N -o tuned.toml  the forcing weights (Q) by maximum likelihood
+    testbed report est.nc [--measurements meas.nc]  the report of one estimate (real flight data)
 """
 from __future__ import annotations
 

@@ -38,6 +38,25 @@ _TYPE_NAMES = {float: "a number", int: "an integer", str: "a string", bool: "tru
                dict: "a table", list: "an array"}
 
 
+def _plain(value):
+    """A value given from Python (a dict config in a notebook) as TOML would give it: numpy
+    scalars as int / float / bool / str, tuples and 1-D arrays as lists (``np.array(names)``,
+    ``np.float32(1e-6)`` and ``np.int64(50)`` were refused as "expected an array, got array(...)")."""
+    try:
+        import numpy as np
+    except ImportError:                 # pragma: no cover - numpy is a dependency
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray) and value.ndim == 1:
+        return [v.item() if isinstance(v, np.generic) else v for v in value]
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
+
+
 class Table:
     """A view of one TOML table that hands out typed values and refuses unknown keys.
 
@@ -75,7 +94,7 @@ class Table:
                 raise ConfigError(self.source, self.key(name), f"missing; expected {_TYPE_NAMES.get(kind, kind.__name__)}"
                                   f"{self._misspelt(name)}")
             return default
-        value = self.data[name]
+        value = _plain(self.data[name])
         ok = isinstance(value, kind) and not (kind in (int, float) and isinstance(value, bool))
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value, ok = float(value), True

@@ -123,6 +123,11 @@ def dcm_ned_to_body(phi, theta, psi):
     return L
 
 
+def _half_open(angle):
+    """``angle`` (from atan2) with -pi replaced by pi: in (-pi, pi]."""
+    return np.where(angle <= -np.pi, np.pi, angle)[()]
+
+
 def euler_from_dcm(L):
     """3-2-1 Euler angles of a NED-to-body DCM.
 
@@ -148,15 +153,17 @@ def euler_from_dcm(L):
     """
     L = _f(L)
     theta = np.arctan2(-L[..., 0, 2], np.hypot(L[..., 1, 2], L[..., 2, 2]))
-    phi = np.arctan2(L[..., 1, 2], L[..., 2, 2])
-    psi = np.arctan2(L[..., 0, 1], L[..., 0, 0])
+    # atan2 gives -pi for a -0.0 or a -1e-16 sine: (-pi, pi] is promised, so -pi is pi
+    phi = _half_open(np.arctan2(L[..., 1, 2], L[..., 2, 2]))
+    psi = _half_open(np.arctan2(L[..., 0, 1], L[..., 0, 0]))
     lock = np.hypot(L[..., 0, 0], L[..., 0, 1]) < _GIMBAL_EPS
     if np.any(lock):
         # At theta = +-pi/2 rows 2 give L21 = -sin(psi -+ phi), L22 = cos(psi -+ phi):
         # with phi = 0 this is psi = atan2(-L21, L22) for both signs of theta.
-        psi_lock = np.arctan2(-L[..., 1, 0], L[..., 1, 1])
-        phi = np.where(lock, 0.0, phi)
-        psi = np.where(lock, psi_lock, psi)
+        psi_lock = _half_open(np.arctan2(-L[..., 1, 0], L[..., 1, 1]))
+        # np.where gives 0-d arrays for scalar input: back to the scalars the other branch gives
+        phi = np.where(lock, 0.0, phi)[()]
+        psi = np.where(lock, psi_lock, psi)[()]
     return phi, theta, psi
 
 
@@ -177,7 +184,11 @@ def quat_normalize(q):
         ``q / |q|``, negated where ``qw < 0`` (same rotation). [1]
     """
     q = _f(q)
+    if q.shape[-1:] != (4,):
+        raise ValueError(f"quat_normalize: expected shape (..., 4), got {q.shape}")
     n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(n > 0):
+        raise ValueError("quat_normalize: a zero quaternion has no rotation")
     sign = np.where(q[..., :1] < 0.0, -1.0, 1.0)
     return q * (sign / n)
 
@@ -614,7 +625,8 @@ def radar_range_bearing(north, east, h):
         ``atan2(east, north)``, clockwise from north, in (-pi, pi]. [rad]
     """
     north, east, h = _f(north), _f(east), _f(h)
-    return np.sqrt(north * north + east * east + h * h), np.arctan2(east, north)
+    # a -0.0 east (due south) gave -pi: (-pi, pi] is promised
+    return np.sqrt(north * north + east * east + h * h), _half_open(np.arctan2(east, north))
 
 
 def wind_speed_direction(wind_n, wind_e, convention="from"):

@@ -714,7 +714,7 @@ def test_sigma_messages_name_the_source_and_the_file_units(tmp_path, flat_truth)
     ds["theta"].attrs.update(units="deg", sigma=0.0)
     cfg = EstimationConfig(fit=("phi", "theta", "psi", "range", "bearing", "h"), known_inputs=("wind_n", "wind_e", "wind_d"))
     with pytest.raises(FlightDataError, match=r"rec: variable 'theta' has sigma 0\.0 deg \(0 rad\); expected a positive "
-                                              r"number$"):
+                                              r"number \(sigma 0 says the record has no error"):
         build_problem(ds, cfg, "rec")
     ds["theta"].attrs["sigma"] = 0.1
     for w in ("wind_n", "wind_e", "wind_d"):
@@ -1000,3 +1000,107 @@ def test_a_loggers_no_sample_value_is_named():
     bad["tas"] = ("time", v, dict(meas["tas"].attrs))
     res = estimate(bad, example=1)
     assert not res.success and "tas holds -9999 in 3 sample(s): a logger's no-sample value" in res.message
+
+
+# ---------------------------------------------------------------------------- audit of 2026-12-15
+def _example3(seed=1):
+    return sense(kinematic_truth(duration=130.0, rate=20.0, turn_deg=90.0), load_suite("example3"), seed=seed)
+
+
+def test_a_quantized_channel_without_noise_is_weighted_by_its_step():
+    """sigma 0 with a recording step (a noiseless Mode C altitude) was refused; the step's
+    step / sqrt(12) is its weight. Without a step, sigma 0 says how to give one."""
+    meas = _example3()
+    step = 30.48
+    meas["h"] = np.round(meas["h"] / step) * step
+    meas["h"].attrs.update(units="m", sigma=0.0, sensor_quantization=step)
+    pb = build_problem(meas, example_config(3))
+    assert pb.sigma[pb.channels.index("h")] == pytest.approx(step / np.sqrt(12.0))
+    meas["h"].attrs.pop("sensor_quantization")
+    with pytest.raises(FlightDataError, match=r"'h' has sigma 0\.0 m; expected a positive number \(sigma 0 says "
+                                              r"the record has no error.*\[measurement_sigma\] h"):
+        build_problem(meas, example_config(3))
+
+
+def test_a_python_config_takes_numpy_values_and_tuples():
+    """np.array of names, np.float32 weights, np.int64 limits and tuples were refused
+    ("expected an array, got array([...])")."""
+    from testbed.estimation.config import config_from_dict
+
+    cfg = config_from_dict({"channels": {"fit": np.array(["range", "bearing", "h"]),
+                                         "known_inputs": ("wind_n", "wind_e", "wind_d")},
+                            "forcing": {"phi": np.float32(1e-6)},
+                            "geometry": {"air_data_position": np.array([1.0, 0.0, 0.0])},
+                            "stopping": {"max_iterations": np.int64(50)}})
+    assert cfg.fit == ("range", "bearing", "h") and cfg.max_iterations == 50
+    assert cfg.forcing["phi"] == pytest.approx(1e-6) and cfg.air_data_position == (1.0, 0.0, 0.0)
+
+
+def test_a_method_registered_in_methods_is_accepted_by_a_config(monkeypatch):
+    from testbed.estimation.config import EstimationConfigError, config_from_dict
+
+    monkeypatch.setitem(api.METHODS, "mine", api.METHODS["smack"])
+    assert config_from_dict({"method": "mine", "channels": {"fit": ["h"]}}).method == "mine"
+    with pytest.raises(EstimationConfigError, match="method"):
+        config_from_dict({"method": "yours", "channels": {"fit": ["h"]}})
+
+
+def test_parameters_of_unfitted_channels_are_refused_plainly():
+    from testbed.estimation.config import EstimationConfigError, config_from_dict
+
+    with pytest.raises(EstimationConfigError, match=r"parameters\.bias\[0\]: 'alpha' is not in channels\.fit"):
+        config_from_dict({"channels": {"fit": ["h"]}, "parameters": {"bias": ["alpha"]}})
+
+
+def test_the_estimation_file_example_in_the_docs_is_a_valid_file():
+    """docs/estimation.md points to config.py's docstring for the format: it must load."""
+    import re
+    import tomllib
+
+    from testbed.estimation import config as config_module
+    from testbed.estimation.config import config_from_dict
+
+    block = config_module.__doc__.split("::", 1)[1].split("All values SI.")[0]
+    text = "\n".join(line[4:] for line in block.splitlines())
+    text = re.sub(r"#[^\n\"]*$", "", text, flags=re.M)
+    cfg = config_from_dict(tomllib.loads(text), "config.py docstring")
+    assert cfg.bias == ("alpha", "beta") and cfg.scale_factor == ("tas",)
+
+
+def test_a_sentinel_in_the_files_own_units_is_noted(tmp_path):
+    """-9999 ft is -3047.75 m once read: the note looked only at SI values."""
+    from testbed.io import write_flight_data
+
+    meas = _example3()
+    h = meas["h"].values / 0.3048
+    h[[10, 20, 30]] = -9999.0
+    meas["h"] = ("time", h, {"units": "ft", "sigma": float(meas["h"].attrs["sigma"]) / 0.3048})
+    path = write_flight_data(meas, tmp_path / "m.nc")
+    res = estimate(read_flight_data(path), example=3)
+    assert "h holds -9999 in 3 sample(s)" in res.message
+
+
+def test_multi_run_attributes_are_per_run():
+    """Run 0's heading profile sigma (22.4 deg) stood for runs whose own were 15.5 and 15.2."""
+    meas = sense(kinematic_truth(), load_suite("example2"), seed=7, runs=2)
+    res = estimate(meas, example=2)
+    single = [estimate(meas.isel(run=i), example=2).dataset.attrs for i in range(2)]
+    got = res.dataset.attrs["heading_profile_sigma_deg"]
+    assert np.shape(got) == (2,)
+    np.testing.assert_allclose(got, [a["heading_profile_sigma_deg"] for a in single], rtol=1e-9)
+    assert res.dataset.attrs["method"] == "smack"       # the same in every run: kept as it is
+
+
+def test_the_estimate_keeps_the_position_reference_and_standard_names():
+    meas = _example3()
+    meas.attrs.update(origin_lat=37.4, origin_lon=-122.1, origin_alt=10.0)
+    ds = estimate(meas, example=3).dataset
+    assert (ds.attrs["origin_lat"], ds.attrs["origin_lon"], ds.attrs["origin_alt"]) == (37.4, -122.1, 10.0)
+    assert ds["phi"].attrs["standard_name"] == "platform_roll"
+
+
+def test_the_quaternion_result_reports_its_solve_time():
+    res = estimate(_example3(), example=3, attitude="quaternion")
+    assert 0 < res.extra["solve_time_s"] <= res.wall_time_s
+    chk = estimate(_example3(), example=3, check_only=True)
+    assert chk.wall_time_s > 0

@@ -6,7 +6,15 @@ code of commit 53e776b (before those changes) for the five paper examples on the
 rising turn of ``testbed.synthetic`` (180 s at 20 Hz; analytic, so a change of the flight
 simulator does not move it), sensors of the example presets with seed 1 (181 samples at
 1 Hz), and the forcing weights pinned below (a retuning of DEFAULT_FORCING does not move
-them). Example 2 exercises the heading-aware line search (14 iterations).
+them). Example 2 exercised the heading-aware line search (14 iterations).
+
+Example 2 now takes another way to the same optimum: the search along the heading's profile
+(``profile.heading_search``; 2.5x fewer iterations on JSBSim flights, but 19-23 against 14-18
+on this analytic turn, whose guess starts within 4-18 deg). Where only the path changed, the
+stopping point moves within the stopping rule's reach along the flat valley: J' within
+1e-8 relative (and not above the reference by more than its 1e-9), states within 0.01 of
+their sigma (measured: J' 6e-10 lower, psi 0.0033 sigma away), iterations at most
+EXAMPLE_2_SEARCH_ITERATIONS.
 
 Tolerances: a pure reordering of floating-point operations moves J' by ~1e-13 relative and
 the states by far less than 1e-6 of their sigma; a changed iteration path or a different
@@ -31,6 +39,9 @@ FORCING = {"phi": 3.3e-5, "theta": 2.1e-7, "psi": 2.9e-7, "north": 3.3e-2, "east
 
 ANGLES = {"phi", "theta", "psi"}
 
+#: Example 2's iterations under the heading search (23 measured).
+EXAMPLE_2_SEARCH_ITERATIONS = 25
+
 #: example -> (iterations, converged J', {state: ([x at samples 0, 90, -1], [sigma at same])})
 REFERENCE = {
     1: (3, 1278.4494464332142, {'phi': ([0.002917687628448462, 0.5337556793707421, -0.0067395368741673956], [0.0016959520335709064, 0.0012210696338214992, 0.0016939371084506913]), 'psi': ([0.00020527857372298897, 1.602310241450204, 3.1409307127414845], [0.0012570539771545588, 0.0007374783191596571, 0.0012575616972294278]), 'wind_n': ([-5.409570727275784, -4.692075938087986, -4.147032674255939], [0.34884815810731334, 0.20660507878172285, 0.3498913900843893]), 'north': ([-19998.2809765145, -5110.555477484937, -20869.186302902628], [3.0053927270521354, 1.0580431322849841, 2.9134805377644315])}),
@@ -52,8 +63,15 @@ def test_estimate_unchanged_by_speed_work(truth, example):
     meas = sense(truth, load_suite(f"example{example}"), seed=1)
     res = estimate(meas, example_config(example, forcing=FORCING))
     assert res.success, res.message
-    assert res.iterations <= iterations
-    assert res.cost_history[-1] == pytest.approx(cost, rel=1e-9)
+    searched = example == 2
+    assert bool(res.dataset.attrs.get("heading_search")) == searched
+    assert res.iterations <= (EXAMPLE_2_SEARCH_ITERATIONS if searched else iterations)
+    if searched:
+        assert abs(res.cost_history[-1] - cost) <= 1e-8 * cost
+        assert res.cost_history[-1] <= cost * (1 + 1e-9)
+    else:
+        assert res.cost_history[-1] == pytest.approx(cost, rel=1e-9)
+    state_tol = 1e-2 if searched else 1e-6
     ds = res.dataset
     for name, (ref, ref_sigma) in states.items():
         got = ds[name].values[[0, 90, -1]]
@@ -61,7 +79,7 @@ def test_estimate_unchanged_by_speed_work(truth, example):
         diff = got - np.asarray(ref)
         if name in ANGLES:
             diff = wrap_angle(diff)
-        assert np.all(np.abs(diff) <= 1e-6 * np.asarray(ref_sigma)), (name, diff, ref_sigma)
+        assert np.all(np.abs(diff) <= state_tol * np.asarray(ref_sigma)), (name, diff, ref_sigma)
         if res.solution.heading_profile is not None:
             # example 2: the heading's profile likelihood widens the covariance by a rank-one
             # term (estimation/profile.py, added after the reference): sigmas can only grow

@@ -307,3 +307,19 @@ def test_broadcasting_over_leading_dims():
     assert F.quat_from_dcm(L).shape == (2, 5, 4)
     assert F.air_data_from_body_velocity(v)[0].shape == (2, 5)
     assert F.euler_rate_matrix(phi, theta).shape == (2, 5, 3, 3)
+
+
+def test_atan2_angles_stay_in_their_half_open_range():
+    """A -0.0 (or -1e-16) sine made atan2 return -pi where (-pi, pi] is promised."""
+    _, bearing = F.radar_range_bearing(-1000.0, -0.0, 0.0)
+    assert bearing == np.pi
+    phi, theta, psi = F.euler_from_dcm(F.dcm_ned_to_body(-np.pi, 0.0, -np.pi))
+    assert phi == pytest.approx(np.pi) and psi == pytest.approx(np.pi) and phi > 0 and psi > 0
+    # at gimbal lock the outputs are scalars like the other branch's (a 0-d array before)
+    out = F.euler_from_dcm(F.dcm_ned_to_body(0.3, np.pi / 2, 0.2))
+    assert all(np.ndim(v) == 0 and not isinstance(v, np.ndarray) for v in out)
+
+
+def test_a_zero_quaternion_is_refused():
+    with pytest.raises(ValueError, match="zero quaternion"):
+        F.quat_normalize([0.0, 0.0, 0.0, 0.0])

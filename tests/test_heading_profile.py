@@ -146,3 +146,48 @@ def test_a_wider_probe_that_fails_keeps_the_last_pair_and_says_so(ex2, monkeypat
     prof = profile.heading_profile(ex2.problem, sol)
     assert prof is not None and prof.deltas[1] == pytest.approx(abs(calls[0]))
     assert "did not converge" in prof.note and "beyond 2x its probes" in prof.note
+
+
+def test_heading_search_finds_plain_smacks_optimum(ex2):
+    """The search along the profile (the SMACK method's way on such records) ends where plain
+    SMACK does, from the guess and from a start rotated 150 deg along the valley (the
+    JSBSim flight's guesses start 50-170 deg off): J' to the stopping rule's reach (the
+    valley is flat: a 1e-9 relative fall leaves J' ~1e-8 relative from its minimum), psi0
+    within 2 % of its Gauss-Newton sigma."""
+    from testbed.estimation.init import initial_guess
+    from testbed.estimation.profile import heading_search
+
+    pb = ex2.problem
+    ip = pb.names.index("psi")
+    x0, d, _ = initial_guess(pb)
+    plain = smack.solve(pb, x0, d, max_iterations=500, rel_tol=1e-9)
+    assert plain.converged
+    sigma_gn = ex2.solution.heading_profile.sigma_gn
+    X = pb.propagate(x0, d)
+    Xc = X.copy()
+    Xc[:, ip] += np.radians(150.0)
+    far = pb.retract(X, Xc)
+    for start in ((x0, d), (far[0].copy(), pb.forcing_of(far))):
+        sol = heading_search(pb, *start, max_iterations=500, rel_tol=1e-9)
+        assert sol is not None and sol.converged, getattr(sol, "message", None)
+        assert sol.heading_search >= 1
+        assert abs(sol.cost_history[-1] - plain.cost_history[-1]) <= 1e-8 * plain.cost_history[-1]
+        dpsi = np.angle(np.exp(1j * (sol.x0[ip] - plain.x0[ip])))
+        assert abs(dpsi) <= 0.02 * sigma_gn, np.degrees(dpsi)
+        # the history is J' falling: the search records its best point so far
+        assert np.all(np.diff(sol.cost_history) <= 1e-9 * plain.cost_history[-1])
+
+
+def test_heading_search_keeps_to_the_iteration_limit(ex2):
+    """``max_iterations`` bounds the pinned solves too: a record that needs more ends as
+    plain SMACK's would, not converged, with the limit in its message."""
+    from testbed.estimation.init import initial_guess
+    from testbed.estimation.profile import SEARCH_MIN_BUDGET, heading_search
+
+    pb = ex2.problem
+    x0, d, _ = initial_guess(pb)
+    sol = heading_search(pb, x0, d, max_iterations=SEARCH_MIN_BUDGET, rel_tol=1e-15)
+    assert sol is not None and not sol.converged
+    assert sol.iterations <= SEARCH_MIN_BUDGET
+    assert sol.message.startswith(smack.RAN_OUT) and f"after {SEARCH_MIN_BUDGET} iterations" in sol.message
+    assert heading_search(pb, x0, d, max_iterations=SEARCH_MIN_BUDGET - 1, rel_tol=1e-9) is None

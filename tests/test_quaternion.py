@@ -557,6 +557,9 @@ def test_quaternion_fit_gets_the_goodness_of_fit_verdict():
     ok = estimate_quaternion(meas, config(EX4))
     assert ok.success and 0 < ok.dataset.attrs["reduced_chi2"] < 1.0
     meas["psi"] = meas["psi"] + 30.0 * DEG
+    # over the top of the loop the noiseless roll is exactly pi, which a record that does not
+    # fit (so does not look noiseless) would call frozen: a roll gyro's noise
+    meas["phi"] = meas["phi"] + np.random.default_rng(4).normal(0.0, meas["phi"].attrs["sigma"], meas.sizes["time"])
     bad = estimate_quaternion(meas, config(EX4))
     assert not bad.success and "does not describe the data" in bad.message
     assert bad.dataset.attrs["converged"] == 0 and bad.dataset.attrs["reduced_chi2"] > api.MAX_REDUCED_CHI2

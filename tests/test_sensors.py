@@ -314,7 +314,7 @@ def test_seeded_reproducible_and_seed_sensitive(truth):
 def test_adding_a_channel_changes_no_other_channels_noise(truth):
     base = load_suite("example3")
     more = parse_suite(base.text + '\n[channels.p]\nunits = "deg/s"\nsigma = 0.1\nrate = 1.0\n'
-                       '\n[channels.ax]\nsigma = 0.1\nrate = 1.0\ndropout_probability = 0.2\n')
+                       '\n[channels.ax]\nunits = "m s-2"\nsigma = 0.1\nrate = 1.0\ndropout_probability = 0.2\n')
     a, b = sense(truth, base, seed=7, runs=3), sense(truth, more, seed=7, runs=3)
     for name in base.names:
         np.testing.assert_array_equal(a[name].values, b[name].values)
@@ -371,7 +371,7 @@ def test_cli_bad_input_exits_2_with_a_message(truth, tmp_path, capsys):
     out = str(tmp_path / "m.nc")
     assert main([str(truth_path), "--sensors", str(sensors), "-o", out]) == 2
     assert f"{sensors}: channels.q.sigma: expected a value >= 0" in capsys.readouterr().err
-    sensors.write_text("[channels.q]\nsigma = 1\n")
+    sensors.write_text('[channels.q]\nunits = "rad s-1"\nsigma = 1\n')
     assert main([str(truth_path), "--sensors", str(sensors), "-o", out]) == 2
     assert f"{sensors}: channels.q: the truth {truth_path} has no variable 'q'" in capsys.readouterr().err
     assert main([str(tmp_path / "none.nc"), "--sensors", "example1", "-o", out]) == 2
@@ -410,3 +410,51 @@ def test_a_truth_in_degrees_and_knots_makes_the_same_record(truth):
         np.testing.assert_allclose(got[name].values, ref[name].values, rtol=1e-12, atol=1e-9, err_msg=name)
         assert got[name].attrs["units"] == ref[name].attrs["units"]
     np.testing.assert_allclose(got["time"].values, ref["time"].values, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------- audit of 2026-12-15
+def test_units_given_in_code_are_refused_unless_si():
+    """A ChannelSpec takes SI values: units="deg" with sigma=0.1 applied 0.1 rad (5.7 deg)."""
+    from testbed.sensors import SensorConfigError
+
+    with pytest.raises(SensorConfigError, match=r"channels\.alpha\.units: 'deg'.*SI"):
+        ChannelSpec("alpha", sigma=0.1, units="deg")
+    assert ChannelSpec("alpha", sigma=0.1, units="rad").sigma == 0.1
+    # a file's channel, converted, keeps its unit for the record (and dataclasses.replace works)
+    import dataclasses
+
+    ch = load_suite("example2").channel("alpha")
+    assert ch.units == "deg" and dataclasses.replace(ch, sigma=0.0).bias == ch.bias
+
+
+def test_a_sensors_file_without_units_is_refused():
+    """Read as SI, an alpha bias of 0.5 was 28.6 deg and a tas bias of 5 was 9.7 kt."""
+    from testbed.sensors import SensorConfigError
+
+    with pytest.raises(SensorConfigError, match=r"x\.toml: channels\.alpha\.units: missing; the bias of alpha "
+                                                  r"needs a unit.*'rad' \(SI\) or 'deg'"):
+        parse_suite("[channels.alpha]\nbias = 0.5\n", "x.toml")
+    # unit-free keys need none
+    assert parse_suite("[channels.alpha]\nscale_factor = 0.01\nrate = 1.0\n", "x.toml").channel("alpha").rate == 1.0
+    with pytest.raises(SensorConfigError, match="nautical miles.*nmi"):
+        parse_suite('[channels.range]\nunits = "NM"\nsigma = 0.5\n', "x.toml")
+
+
+def test_measured_angles_are_written_within_plus_minus_pi(truth):
+    """A 2-deg heading bias took a heading of 180.4 deg to 182.4 (the truth's branch)."""
+    meas = sense(truth, suite_of(ChannelSpec("psi", bias=3.0 * DEG, sigma=0.5 * DEG)), seed=1)
+    assert np.nanmax(np.abs(meas["psi"].values)) <= math.pi
+    # the truth's heading passes 180 deg in this turn: the wrap is exercised
+    assert np.max(np.abs(truth["psi"].values)) > math.pi - 3.0 * DEG
+    e = frames.wrap_angle(meas["psi"].values - at(truth, meas, "psi"))
+    assert abs(e.mean() - 3.0 * DEG) < Z * 0.5 * DEG / math.sqrt(e.size)
+
+
+def test_a_truth_with_a_nan_is_refused_naming_the_variable(truth):
+    """One NaN, lagged, took 2301 of 2401 samples, and sense exited 0."""
+    from testbed.errors import FlightDataError
+
+    bad = truth.copy(deep=True)
+    bad["alpha"].values[100] = np.nan
+    with pytest.raises(FlightDataError, match=r"the truth of channel 'alpha'.*1 non-finite value.*t = 5 s"):
+        sense(bad, suite_of(ChannelSpec("alpha", time_constant=0.5)))

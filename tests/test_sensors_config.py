@@ -75,7 +75,7 @@ def test_presets_put_the_synthetic_turn_20_to_40_km_from_the_radar():
 
 def test_a_local_file_named_like_a_preset_wins(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    write(tmp_path, '[channels.p]\nsigma = 0.5\n', name="example1")
+    write(tmp_path, '[channels.p]\nunits = "rad s-1"\nsigma = 0.5\n', name="example1")
     assert load_suite("example1").names == ("p",)
 
 

@@ -37,7 +37,7 @@ from testbed.errors import FlightDataError
 from testbed.units import SI_UNITS
 from . import smack
 from .smack import SmackSolution
-from .profile import heading_profile, needs_heading_profile
+from .profile import heading_profile, heading_search, needs_heading_profile
 
 __all__ = ["METHODS", "EstimateResult", "estimate", "resolve_config", "euler_singularity", "goodness_of_fit",
            "add_parser", "run", "main", "EULER_PITCH_LIMIT"]
@@ -80,8 +80,15 @@ def _single_threaded_blas():
 
 
 def _smack_method(problem, x0, d, check=None):
-    return smack.solve(problem, x0, d, max_iterations=problem.config.max_iterations,
-                       rel_tol=problem.config.rel_tol, check=check)
+    """SMACK until J' stops falling; where only the wind's variation determines the heading
+    (and no channel is re-indexed by a delay), by way of the search along the heading's
+    profile (:func:`.profile.heading_search`: the same optimum, 2.5x fewer iterations)."""
+    cfg = problem.config
+    if needs_heading_profile(problem) and not problem.delayed and getattr(problem, "forcing_scale", None) is None:
+        sol = heading_search(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
+        if sol is not None:
+            return sol
+    return smack.solve(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
 
 
 def _ekf_rts_method(problem, x0, d, check=None):
@@ -759,6 +766,10 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
     if no_profile:
         notes.append(no_profile)
         ds.attrs["heading_sigma_note"] = no_profile
+        if "psi_sigma" in ds:
+            # the variable says it too, for a reader of the file who never sees the message
+            ds["psi_sigma"].attrs["long_name"] = (str(ds["psi_sigma"].attrs.get("long_name", "1-sigma of psi")) +
+                                                  " (Gauss-Newton: understated here, see heading_sigma_note)")
     if success and ds.attrs.get("heading_profile_note"):
         notes.append(str(ds.attrs["heading_profile_note"]))
     weak_heading = _heading_sigma_note(rise, ds) if success else None
@@ -817,7 +828,23 @@ def _student_t(pb, sol, cfg, check):
     return sol
 
 
+#: Global attributes of a measurement record that place its positions on the Earth: an
+#: estimate keeps them (its north/east could not be put on a map without them).
+POSITION_REFERENCE_ATTRS = ("origin_lat", "origin_lon", "origin_alt", "truth_origin_lat", "truth_origin_lon",
+                            "truth_origin_alt", "position_reference", "radar_site_north", "radar_site_east",
+                            "radar_site_up")
+
+
 def _estimate_one(meas, cfg, source, check_only=False, lean=False):
+    res = _estimate_one_record(meas, cfg, source, check_only, lean)
+    if res.dataset is not None:
+        for a in POSITION_REFERENCE_ATTRS:
+            if a in meas.attrs and a not in res.dataset.attrs:
+                res.dataset.attrs[a] = meas.attrs[a]
+    return res
+
+
+def _estimate_one_record(meas, cfg, source, check_only=False, lean=False):
     t0 = time.perf_counter()
     if cfg.attitude == "quaternion":
         from .quaternion import estimate_quaternion
@@ -849,7 +876,7 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
         rep = check_observability(pb, X, d)
         check_heading(rep, pb, SmackSolution(x0=x0, d=d, X=X, cost_history=[], converged=False, message="",
                                              iterations=0))
-        return EstimateResult(None, rep.determined, str(rep), 0, [], cfg, pb, rep)
+        return EstimateResult(None, rep.determined, str(rep), 0, [], cfg, pb, rep, time.perf_counter() - t0)
     msg = check(Xg) if check else None
     if msg:
         J = pb.cost(x0, d)
@@ -876,6 +903,14 @@ def _estimate_one(meas, cfg, source, check_only=False, lean=False):
     success, message = verdict(pb, sol, ds, cfg.attitude)
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
                           cfg, pb, sol, time.perf_counter() - t0, {"solve_time_s": t_solve})
+
+
+def _same_attr(a, b) -> bool:
+    """Whether two attribute values (numbers, strings or arrays) are equal."""
+    try:
+        return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+    except (TypeError, ValueError):
+        return a == b
 
 
 def estimate(meas: xr.Dataset, config=None, *, example=None, method=None, attitude=None,
@@ -963,10 +998,27 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             ds.attrs["measurements_summary"] = record_summary(convert_to_si(meas[chans], source), chans)
             for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note",
                         "forcing_model", "forcing_em"):
+                # each run's words, said as its own
                 per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
                 ds.attrs.pop(key, None)
                 if per_run:
                     ds.attrs[key] = " | ".join(per_run)
+            done = {"converged", "iterations", "message", "reduced_chi2", "measurements_summary", "notes",
+                    "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note", "forcing_model",
+                    "forcing_em"}
+            for key in sorted({k for d in dsets for k in d.attrs} - done):
+                # every attribute that differs between runs is per run (run 0's heading profile
+                # sigma, 22.4 deg, stood for runs whose own were 15.5 and 15.2)
+                vals = [d.attrs.get(key) for d in dsets]
+                if all(_same_attr(v, vals[0]) for v in vals[1:]):
+                    continue
+                ds.attrs.pop(key, None)
+                if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in vals):
+                    ds.attrs[key] = np.array(vals, dtype=float)
+                else:
+                    per_run = [f"run {i}: {v}" for i, v in enumerate(vals) if v is not None and str(v) != ""]
+                    if per_run:
+                        ds.attrs[key] = " | ".join(per_run)
         if ok:     # every run has its dataset, and ds's notes are theirs, per run
             msg = "all runs converged" + (f"; notes: {ds.attrs['notes']}" if ds is not None and ds.attrs.get("notes") else "")
         else:

@@ -3,12 +3,12 @@
 An estimation file (TOML) states, for any measurement set::
 
     attitude = "euler"            # or "quaternion"
-    method = "smack"              # or "ekf-rts"
+    method = "smack"              # or "ekf-rts", "iekf-rts" (a key of api.METHODS)
     earth_model = "auto"          # specific force: "auto" (round, rotating Earth when the
                                   # file has origin_lat), "round" (require it), "flat" (paper)
 
     [channels]
-    fit = ["ax", "ay", "az", "phi", "theta", "psi", "range", "bearing", "h"]
+    fit = ["ax", "ay", "az", "p", "q", "r", "tas", "alpha", "beta", "range", "bearing", "h"]
     known_inputs = ["wind_n", "wind_e", "wind_d"]   # measured winds taken as known
 
     [parameters]                  # constant instrument errors appended to the state
@@ -79,6 +79,15 @@ DEFAULT_FORCING_PROVENANCE = {
 }
 KNOWN_INPUTS = frozenset(WIND_STATES)
 METHOD_NAMES = ("smack", "ekf-rts", "iekf-rts")
+
+
+def _method_names() -> tuple:
+    """The methods an estimation file may name: the built-in ones and any registered in
+    :data:`testbed.estimation.api.METHODS` (a function added there was accepted by
+    ``estimate(method=...)`` and refused in a file)."""
+    from .api import METHODS
+
+    return tuple(dict.fromkeys(METHOD_NAMES + tuple(METHODS)))
 ATTITUDE_MODELS = ("euler", "quaternion")
 EARTH_MODELS = ("auto", "round", "flat")
 
@@ -104,7 +113,9 @@ class EstimationConfig:
     forcing : dict
         Spectral density of the forcing of each chain head (``phi`` ... ``wind_d``).
     attitude : {"euler", "quaternion"}
-    method : {"smack", "ekf-rts"}
+    method : str
+        A key of :data:`testbed.estimation.api.METHODS` ("smack", "ekf-rts", "iekf-rts", or one
+        registered there).
     prior_sigma, prior_mean : dict
         A-priori 1-sigma and mean of initial states / parameters (P0); a state not named
         has zero a-priori information (P0^-1 = 0).
@@ -167,9 +178,13 @@ class EstimationConfig:
         return replace(self, **kw)
 
 
-def _names(t: Table, key: str, allowed, default=()):
+def _names(t: Table, key: str, allowed, default=(), fitted=False):
     raw = t.get(key, list, list(default))
     for i, v in enumerate(raw):
+        if fitted and isinstance(v, str) and v in CHANNELS and v not in allowed:
+            raise EstimationConfigError(t.source, f"{t.key(key)}[{i}]", (
+                f"{v!r} is not in channels.fit: an instrument error is estimated only for a fitted channel "
+                f"(fitted: {sorted(allowed)})"))
         if not isinstance(v, str) or v not in allowed:
             raise EstimationConfigError(t.source, f"{t.key(key)}[{i}]",
                                         f"expected one of {sorted(allowed)}, got {v!r}")
@@ -235,7 +250,7 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
     try:
         top = Table(data, source)
         attitude = top.get("attitude", str, "euler", choices=ATTITUDE_MODELS)
-        method = top.get("method", str, "smack", choices=METHOD_NAMES)
+        method = top.get("method", str, "smack", choices=_method_names())
         example = top.get("example", int, -1)
         if example != -1 and not 1 <= example <= 5:
             raise EstimationConfigError(source, "example", f"expected a paper example 1..5 (or -1: none), "
@@ -256,9 +271,9 @@ def config_from_dict(data: dict, source: str = "<config>") -> EstimationConfig:
             raise EstimationConfigError(source, "channels.known_inputs",
                                         f"{sorted(both)} both fitted and known inputs")
         par = top.table("parameters", {})
-        bias = _names(par, "bias", fit)
-        scale = _names(par, "scale_factor", fit)
-        delay = _names(par, "delay", fit)
+        bias = _names(par, "bias", fit, fitted=True)
+        scale = _names(par, "scale_factor", fit, fitted=True)
+        delay = _names(par, "delay", fit, fitted=True)
         par.done()
         forcing = {**DEFAULT_FORCING, **forcing_overrides(top.table("forcing", {}))}
         forcing_dof = _forcing_model(top.table("forcing_model", {}), attitude, method)

@@ -50,9 +50,9 @@ def example_config(n: int, *, attitude: str = "euler", method: str = "smack",
     estimated = tuple(c for g, use in row.items() if use == "estimated" for c in GROUPS[g])
     extra = {}
     if n == 2:
-        # heading is seen only through the wind's variation: the iteration follows a long,
-        # flat valley (curvilinear line search, smack.solve) and needs more iterations:
-        # 55-130 on the default flight, 150-433 on the C172x turn (seeds 0-2; 2.5 s at most)
+        # heading is seen only through the wind's variation: a long, flat valley, which the
+        # SMACK method follows by its search along the heading's profile (profile.py): 16-61
+        # iterations on the default flight (seeds 1-12), 37-45 on the C172x turn (seeds 1-3)
         extra = dict(bias=("alpha", "beta"), scale_factor=("tas",), max_iterations=500)
     return EstimationConfig(fit=fit, known_inputs=known, forcing=dict(forcing or DEFAULT_FORCING),
                             attitude=attitude, method=method, example=n, estimated=estimated,

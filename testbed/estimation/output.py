@@ -150,12 +150,24 @@ def estimate_dataset(problem, sol, *, method="smack", attitude="euler", covarian
             v = frames.wrap_angle(v)
         unit = _SI[CHANNELS[q]]
         known = q.startswith("wind") and not problem.model.has("wind_n")
-        attrs = {"units": unit, "long_name": ("estimated " if not known else "known input: ") + _LONG[q]}
+        attrs = quantity_attrs(q, unit, ("estimated " if not known else "known input: ") + _LONG[q])
         data[q] = (("time",), v, attrs)
         data[f"{q}_sigma"] = sigma_variable(q, sig[q], unit, known)
     data.update(_constants(problem, X, P0.get("P")))
     data.update(residual_variables(problem, problem.predict(X)[0]))
     return _with_cost(data, coords, problem, sol, method, attitude, extra_attrs)
+
+
+def quantity_attrs(q: str, unit: str, long_name: str) -> dict:
+    """Attributes of an estimated quantity: its units, long name and, where the contract's
+    variable has one, its CF ``standard_name`` (as the measurement files carry)."""
+    from testbed.io import VARIABLES
+
+    attrs = {"units": unit, "long_name": long_name}
+    spec = VARIABLES.get(q)
+    if spec is not None and spec.standard_name:
+        attrs["standard_name"] = spec.standard_name
+    return attrs
 
 
 def sigma_variable(q: str, sigma, unit: str, known: bool) -> tuple:
@@ -211,8 +223,8 @@ def _lean_dataset(problem, sol, quantities, covariance, method, attitude, extra_
     data = {}
     for q, v in _values(problem, sol.X, quantities).items():
         known = q.startswith("wind") and not problem.model.has("wind_n")
-        data[q] = (("time",), v, {"units": _SI[CHANNELS[q]],
-                                  "long_name": ("estimated " if not known else "known input: ") + _LONG[q]})
+        data[q] = (("time",), v, quantity_attrs(q, _SI[CHANNELS[q]],
+                                                ("estimated " if not known else "known input: ") + _LONG[q]))
     P0 = None
     if len(problem.model.const):
         P0 = covariance[0] if covariance is not None else _first_covariance(problem, sol)
@@ -262,6 +274,15 @@ def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
             attrs["heading_profile_note"] = prof.note
         attrs["heading_gauss_newton_sigma_deg"] = float(np.degrees(prof.sigma_gn))
         attrs["heading_profile_rise"] = " ".join(f"{r:.4g}" for r in prof.rise)
+        for name, var in data.items():
+            # psi's sigma is the profile's, not the smoothed covariance's (3.1 against 14 deg)
+            va = var[2] if isinstance(var, tuple) and len(var) > 2 else None
+            if name.endswith("_sigma") and va and va.get("long_name", "").endswith("from the smoothed covariance"):
+                va["long_name"] += (", widened along the heading's profile likelihood (rank one: psi's variance is "
+                                    "heading_profile_sigma_deg squared)")
+    if getattr(sol, "heading_search", None):
+        attrs["heading_search"] = (f"{sol.heading_search} pinned solves along the heading's profile "
+                                   "(profile.heading_search), then SMACK from the best of them")
     robust = getattr(sol, "forcing_model", None)
     if robust is not None:
         # the heavy-tailed forcing (robust.py): its degrees of freedom and each interval's scale

@@ -37,7 +37,7 @@ import xarray as xr
 from testbed import frames
 from testbed.errors import FlightDataError
 from testbed.io.flightdata import convert_to_si, global_number, mask_outside_valid_range, record_summary
-from testbed.units import SI_UNITS, to_si
+from testbed.units import SI_UNITS, parse_unit, to_si
 
 from .config import EstimationConfig, EstimationConfigError
 from .measurement import (ANGLE_CHANNELS, CHANNELS, EarthModel, EulerKinematics, Geometry, channel_states,
@@ -1102,8 +1102,12 @@ def _sentinel_note(meas, fit) -> str | None:
         if c not in meas.data_vars:
             continue
         v = np.asarray(meas[c].values, float)
+        written = meas[c].attrs.get("units_in_file")
+        unit = parse_unit(written) if isinstance(written, str) else None
+        if unit is not None and unit.factor:
+            v = (v - unit.offset) / unit.factor          # as the file wrote them (read_flight_data made them SI)
         for s in SENTINELS:
-            n = int(np.count_nonzero(v == s))
+            n = int(np.count_nonzero(np.abs(v - s) <= 1e-9 * abs(s)))     # (to rounding, after the unit's round trip)
             if n:
                 hits.append(f"{c} holds {s:g} in {n} sample(s)")
     if not hits:
@@ -1351,7 +1355,12 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             raise FlightDataError(f"{source}: variable {c!r} has no 'sigma' attribute and the estimation "
                                   f"config ({cfg.source}) gives no [measurement_sigma] {c}; the fit needs "
                                   f"a 1-sigma weight for every fitted channel: {how}")
-        if not (np.isfinite(s) and s > 0):
+        step = _one_number(attrs.get("sensor_quantization"))
+        if c not in cfg.measurement_sigma and s == 0 and step is not None and step > 0:
+            # no white noise, but rounding to the recorded step: step^2/12 of variance is its
+            # weight (a Mode C altitude written by a noiseless sensor model was refused)
+            s = 0.0
+        elif not (np.isfinite(s) and s > 0):
             if c in cfg.measurement_sigma:
                 raise EstimationConfigError(cfg.source, f"measurement_sigma.{c}",
                                             f"{float(s):.6g} {SI_UNITS[CHANNELS[c]]}; expected a positive number")
@@ -1362,9 +1371,12 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
             si = f" ({float(s):.6g} {SI_UNITS[CHANNELS[c]]})" if unit != SI_UNITS[CHANNELS[c]] else ""
             raw_sigma = given.get("sigma")
             shown = repr(float(raw_sigma)) if isinstance(raw_sigma, (int, float, np.number)) else repr(raw_sigma)
+            zero = ("" if exact or s != 0 else
+                    " (sigma 0 says the record has no error, which the fit cannot weight: state the channel's "
+                    f"1-sigma, its accuracy or resolution, as [measurement_sigma] {c} in an estimation file, or its "
+                    "recording step as the variable's sensor_quantization)")
             raise FlightDataError(f"{source}: variable {c!r} has sigma {shown} {unit}{si}; "
-                                  f"expected a positive number{exact}")
-        step = _one_number(attrs.get("sensor_quantization"))
+                                  f"expected a positive number{exact}{zero}")
         if c not in cfg.measurement_sigma and step is not None and step > 0:
             # the file's sigma is the white noise the sensor models applied; rounding to the
             # recorded step adds step^2/12 of variance (a Mode C altitude in 100-ft steps:

@@ -25,6 +25,13 @@ change per unit heading ``U_k = (X_k(+h) - X_k(-h)) / 2h``, so that psi0's varia
 
 (a rank-one change; heading and the states that turn with it widen, the rest keep their
 Gauss-Newton sigmas).
+
+The same pinned solves find the optimum (:func:`heading_search`, the SMACK method's iteration
+on such problems): Gauss-Newton creeps along the valley, the profile does not. Its slope
+comes free with each pinned solve (the pin's force, ``dJ'_p/dpsi0 = -w (psi0 - target)``), and
+a safeguarded secant on that slope reaches the profile's minimum in 2-11 pinned solves, from
+which plain SMACK polishes. The optimum is the same (it is plain SMACK's stopping rule that
+ends it); only the way there is shorter.
 """
 from __future__ import annotations
 
@@ -32,9 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .smack import solution_information, solve, solve_initial_step
+from .smack import RAN_OUT, ran_out_message, solution_information, solve, solve_initial_step
 
-__all__ = ["HeadingProfile", "heading_profile", "needs_heading_profile"]
+__all__ = ["HeadingProfile", "heading_profile", "heading_search", "needs_heading_profile"]
 
 #: Stiffness of the pin on psi0 relative to its Gauss-Newton information: the pinned psi0
 #: then sits within ~1e-8 of its Gauss-Newton sigma of the target (the Jacobi-scaled
@@ -106,20 +113,132 @@ def _gn_sigma_psi0(problem, sol) -> float:
     return float(np.sqrt(var)) if var > 0 else float("inf")
 
 
-def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
+def _pinned_solve(problem, X, target, weight, rel_tol, max_iterations, check=None):
+    """``(J'_p, slope, solution)``: every state and the forcing re-optimized with the initial
+    heading pinned at ``target`` (a stiff a-priori term of information ``weight``), warm from
+    the history ``X`` rotated there along the valley (:meth:`Problem.retract`). ``J'_p`` is
+    the original J' (no pin term) at the pinned optimum; ``slope`` is ``dJ'_p / dpsi0`` there,
+    the pin's force (at the optimum of J' + w (psi0 - target)^2 / 2 the two balance)."""
     ip = problem.names.index("psi")
-    Xc = sol.X.copy()
-    Xc[:, ip] += delta
-    Xr = problem.retract(sol.X, Xc)
+    Xc = X.copy()
+    Xc[:, ip] += target - X[0, ip]
+    Xr = problem.retract(X, Xc)
     P0 = problem.P0_inv.copy()
-    P0[ip, ip] += _PIN / sigma_gn ** 2
+    P0[ip, ip] += weight
     prior = problem.x0_prior.copy()
-    prior[ip] = sol.x0[ip] + delta
+    prior[ip] = target
     pinned = problem.with_prior(P0, prior)
     pinned.freeze_delay_shifts = True     # J' is compared under the solution's indexing
-    res = solve(pinned, Xr[0].copy(), problem.forcing_of(Xr), max_iterations=max_iterations, rel_tol=rel_tol)
-    # the profile value is the original J' (no pin term) at the pinned optimum
-    return problem.cost(res.x0, res.d), res
+    res = solve(pinned, Xr[0].copy(), problem.forcing_of(Xr), max_iterations=max_iterations, rel_tol=rel_tol,
+                check=check)
+    return problem.cost(res.x0, res.d), float(-weight * (res.x0[ip] - target)), res
+
+
+def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
+    ip = problem.names.index("psi")
+    Jp, _, res = _pinned_solve(problem, sol.X, sol.x0[ip] + delta, _PIN / sigma_gn ** 2, rel_tol, max_iterations)
+    return Jp, res
+
+
+#: The heading search (:func:`heading_search`): plain SMACK iterations before it (the fast
+#: modes settle, and the Gauss-Newton sigma that scales it is read there) ...
+SEARCH_WARM_ITERATIONS = 3
+#: ... its first curvature, in Gauss-Newton units (J' along the valley curves 4-20x less than
+#: Gauss-Newton's model of it: 87 against 342 /rad^2 at example 2's optimum) ...
+SEARCH_FIRST_CURVATURE = 0.25
+#: ... its first step limit, in Gauss-Newton sigmas, doubled while steps at the limit keep
+#: falling (starts 150 deg from the optimum are common: the guess cannot see the heading) ...
+SEARCH_FIRST_STEP = 15.0
+#: ... its pinned solves' stopping rule (the slope needs a J' to ~1e-4), the most pinned
+#: solves, and the predicted fall (relative) below which plain SMACK takes over.
+SEARCH_REL_TOL = 1e-7
+SEARCH_MAX_POINTS = 20
+SEARCH_PINNED_ITERATIONS = 40
+#: Fewer iterations allowed than this (``max_iterations``), and plain SMACK is iterated: the
+#: search alone takes 12-60.
+SEARCH_MIN_BUDGET = 20
+SEARCH_STOP_FALL = 1e-8
+
+
+def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
+    """SMACK from ``(x0, d)`` where only the wind's variation determines the heading: a
+    secant search along the heading's profile, then plain SMACK (:func:`.smack.solve`) from
+    its best point. Returns the :class:`~.smack.SmackSolution` (``iterations``: every SMACK
+    iteration, pinned ones included; ``cost_history``: plain SMACK's before the search, the
+    best J'_p so far after each pinned solve, then plain SMACK's), or None where the search
+    cannot be made (a pinned solve that does not converge, no heading information, or fewer
+    than :data:`SEARCH_MIN_BUDGET` iterations allowed): the caller then iterates plain SMACK
+    from ``(x0, d)``. ``max_iterations`` bounds every iteration, pinned ones included.
+
+    Measured on example 2 (21 records: the default flight's seeds 1-12, the C172 and MD-11
+    turns and the tuning turn, seeds 1-3): 748 SMACK iterations in all against 1856 for
+    plain SMACK (the C172's 150-426 became 37-45), every J' equal to 1e-4.
+    """
+    ip = problem.names.index("psi")
+    if max_iterations < SEARCH_MIN_BUDGET:
+        return None
+    warm = solve(problem, x0, d, max_iterations=SEARCH_WARM_ITERATIONS, rel_tol=rel_tol, check=check)
+    if warm.converged or not np.isfinite(warm.cost_history[-1]) or warm.iterations < SEARCH_WARM_ITERATIONS:
+        return warm if warm.converged else None
+    sigma_gn = _gn_sigma_psi0(problem, warm)
+    if not np.isfinite(sigma_gn):
+        return None
+    weight = _PIN / sigma_gn ** 2
+    used = warm.iterations
+    psi = float(warm.x0[ip])
+    J, g, res = _pinned_solve(problem, warm.X, psi, weight, SEARCH_REL_TOL,
+                              min(SEARCH_PINNED_ITERATIONS, max_iterations - used), check)
+    used += res.iterations
+    if not res.converged or not np.isfinite(J):
+        return None
+    hist = list(warm.cost_history) + [min(J, warm.cost_history[-1])]
+    c = SEARCH_FIRST_CURVATURE / sigma_gn ** 2
+    limit = SEARCH_FIRST_STEP * sigma_gn
+    best = (J, res)
+    bracket = None                  # ((psi, slope), (psi, slope)): slopes of opposite signs
+    for _ in range(SEARCH_MAX_POINTS):
+        budget = min(SEARCH_PINNED_ITERATIONS, max_iterations - used)
+        if g * g / (2.0 * c) <= SEARCH_STOP_FALL * max(abs(J), 1.0) or budget < 1:
+            break
+        step = -g / c
+        at_limit = abs(step) > limit
+        target = psi + float(np.clip(step, -limit, limit))
+        if bracket is not None:
+            (pa, ga), (pb, gb) = bracket
+            if not min(pa, pb) < target < max(pa, pb):
+                target = pa - ga * (pb - pa) / (gb - ga)     # the secant through the bracket's ends
+        Jn, gn, resn = _pinned_solve(problem, res.X, target, weight, SEARCH_REL_TOL, budget, check)
+        used += resn.iterations
+        if not np.isfinite(Jn) or not (resn.converged or used >= max_iterations):
+            return None
+        if not resn.converged:
+            break              # out of iterations: the polish below says so
+        if bracket is None:
+            if np.sign(gn) != np.sign(g):
+                bracket = ((psi, g), (target, gn))
+        else:
+            (pa, ga), (pb, gb) = bracket
+            bracket = ((target, gn), (pb, gb)) if np.sign(gn) == np.sign(ga) else ((pa, ga), (target, gn))
+        cn = (gn - g) / (target - psi)
+        # a concave stretch (J'_p falls faster than any parabola through here): longer steps
+        c = cn if cn > 0 else c / 4.0
+        if at_limit and np.sign(gn) == np.sign(g) and Jn < J:
+            limit = min(2.0 * limit, np.pi / 2)
+        psi, J, g, res = target, Jn, gn, resn
+        if J < best[0]:
+            best = (J, res)
+        hist.append(min(best[0], hist[-1]))
+    res = best[1]          # out of points too: plain SMACK goes on from the best of them
+    # no iterations left: solve() makes none and says it ran out, with the cost history
+    final = solve(problem, res.x0, res.d, max_iterations=max(max_iterations - used, 0), rel_tol=rel_tol,
+                  check=check)
+    final.iterations += used
+    final.heading_search = len(hist) - len(warm.cost_history)
+    final.cost_history = hist + list(final.cost_history)[1:]
+    final.unresolved = warm.unresolved
+    if final.message.startswith(RAN_OUT):
+        final.message = ran_out_message(max_iterations, final.cost_history, 0)
+    return final
 
 
 def heading_profile(problem, sol, *, width=3.0, rel_tol=1e-8, max_iterations=40):

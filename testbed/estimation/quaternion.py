@@ -1063,7 +1063,8 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
         Q, X, _ = qp.propagate(q0, x0, d)
         check_heading(rep, qp, QuaternionSolution(x0=x0, d=d, X=X, cost_history=[], converged=False, message="",
                                                   iterations=0, q0=q0, Q=Q))
-        return EstimateResult(None, rep.determined, str(rep), 0, [], cfg, qp, rep)
+        return EstimateResult(None, rep.determined, str(rep), 0, [], cfg, qp, rep, time.perf_counter() - t0)
+    t_solve = time.perf_counter()
     if cfg.method == "ekf-rts":
         from .quaternion_ekf import solve_single_pass
 
@@ -1080,13 +1081,14 @@ def estimate_quaternion(meas: xr.Dataset, cfg: EstimationConfig, source: str | N
                 qp, s.q0, x0_, s.d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol),
                 delay_sigma=lambda s: delay_sigmas(qp, initial_information(qp, s.q0, s.x0, s.d)))
     check_unindexed_delays(qp, sol)                # every method: a long delay off any grid
+    solve_time = time.perf_counter() - t_solve
     sol.wall_time_s = time.perf_counter() - t0
     ds = estimate_dataset(qp, sol)
     sol.wall_time_s = time.perf_counter() - t0           # the covariance is computed for the dataset
     ds.attrs["wall_time_s"] = time.perf_counter() - t0
     success, message = verdict(qp, sol, ds, "quaternion")    # the Euler path's goodness of fit too
     return EstimateResult(ds, success, message, sol.iterations, list(sol.cost_history),
-                          cfg, qp, sol, time.perf_counter() - t0)
+                          cfg, qp, sol, time.perf_counter() - t0, {"solve_time_s": solve_time})
 
 
 # -- error measures ---------------------------------------------------------------------------------

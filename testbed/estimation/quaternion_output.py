@@ -98,8 +98,8 @@ def estimate_dataset(problem: QuaternionProblem, sol: QuaternionSolution) -> xr.
             v = frames.wrap_angle(v)
         unit = _SI[CHANNELS[q]]
         known = q.startswith("wind") and not winds_state
-        data[q] = (("time",), v, {"units": unit, "long_name": ("estimated " if not known else "known input: ")
-                                  + long.get(q, q)})
+        data[q] = (("time",), v, _euler_output.quantity_attrs(
+            q, unit, ("estimated " if not known else "known input: ") + long.get(q, q)))
         data[f"{q}_sigma"] = _euler_output.sigma_variable(q, sig[q], unit, known)
     for i, nm in enumerate(("qw", "qx", "qy", "qz")):
         data[nm] = (("time",), Qc[:, i], {"units": "1", "long_name": f"estimated attitude quaternion "

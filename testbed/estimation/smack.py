@@ -96,6 +96,9 @@ class SmackSolution:
         The profile likelihood of the heading (:mod:`.profile`), where only the wind's
         variation determines it; set by :func:`testbed.estimation.estimate`. It widens the
         covariance.
+    heading_search : int
+        The pinned solves of the search along the heading's profile that found this solution
+        (:func:`.profile.heading_search`; 0: plain SMACK).
     """
 
     x0: np.ndarray
@@ -109,6 +112,7 @@ class SmackSolution:
     wall_time_s: float = 0.0
     backward_info: tuple | None = None
     heading_profile: object = None
+    heading_search: int = 0
 
 
 def _intervals(problem):

@@ -91,7 +91,7 @@ def output_problem(path, *, directory: bool = False) -> str | None:
         target = path
     else:
         if path.is_dir():
-            return f"{path} is a directory; expected a file name"
+            return f"{path} is a directory"
         target = path.parent
     existing = target
     while not existing.exists() and existing != existing.parent:

@@ -26,7 +26,7 @@ import xarray as xr
 
 from testbed.errors import FlightDataError
 from testbed.io.atomic import atomic_path
-from testbed.units import SI_UNITS, to_si
+from testbed.units import SI_UNITS, normalize_unit, to_si
 
 __all__ = [
     "FlightDataError",
@@ -378,6 +378,10 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> dict:
                 # for the estimate's note: the samples a valid range took out (a sentinel, or a
                 # range too tight for the flight: both worth knowing)
                 attrs["samples_outside_valid_range"] = dropped
+            if normalize_unit(str(unit)) != normalize_unit(spec.units):
+                # the unit the file wrote it in, for checks of values as written (a logger's -9999 ft
+                # is -3047.75 m: the estimate's sentinel note did not see it in SI)
+                attrs["units_in_file"] = str(unit)
             attrs["units"] = spec.units
             out[name] = xr.Variable(var.dims, values, attrs)   # fresh: no stale on-disk encoding
     return out

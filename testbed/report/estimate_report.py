@@ -265,7 +265,13 @@ def build_estimate_report(est_path, measurements=None, output_dir=None) -> tuple
     if "run" in est.dims:
         raise FlightDataError(f"{est_path}: an estimate of {est.sizes['run']} runs (dimension 'run'); expected one "
                               "record's (a sweep's report is `testbed report SWEEP_DIR`)")
-    meas = read_flight_data(measurements, kind="measurements") if measurements is not None else None
+    meas = None
+    if measurements is not None:
+        # a record estimate took (a hand-written one may have no kind) is a record here too
+        meas = read_flight_data(measurements)
+        if meas.attrs.get("kind", "measurements") != "measurements":
+            raise FlightDataError(f"{measurements}: global attribute 'kind' is {meas.attrs['kind']!r}; expected "
+                                  "'measurements' (or none: a hand-written record)")
     out = Path(output_dir) if output_dir is not None else est_path.parent
     out.mkdir(parents=True, exist_ok=True)
     doc = estimate_document(est, est_path, meas, Path(measurements) if measurements is not None else None)

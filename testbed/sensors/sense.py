@@ -202,10 +202,22 @@ def _channel_attrs(ch: ChannelSpec, sigma: float, truth_rate: float) -> dict:
     return attrs
 
 
+def suite_key(ch: ChannelSpec) -> str:
+    """The sensors file's table of channel ``ch``, for messages."""
+    return f"{ch.source}: channels.{ch.name}"
+
+
 def _measure_channel(truth: _Truth, ch: ChannelSpec, seed: int, runs: int):
     """(sample indices (m,), values (runs, m), resolved sigma) of one channel."""
     t = truth.time
     x = truth.reading(ch)
+    bad = ~np.isfinite(x)
+    if bad.any():
+        # a lag or delay spreads one NaN over the rest of the record (2301 of 2401 samples lost,
+        # exit 0): a truth is complete, or it is not a truth
+        raise FlightDataError(f"{truth.source}: the truth of channel {ch.name!r} ({suite_key(ch)}) has {int(bad.sum())} "
+                              f"non-finite value(s), the first at t = {t[np.argmax(bad)]:.6g} s; expected a complete "
+                              "truth record (cut the record, or fill the gap, before sensing it)")
     circular = ch.name in CIRCULAR_CHANNELS
     x_proc = np.unwrap(x) if circular else x
     sigma = (models.sigma_from_percent_of_range(x_proc, ch.sigma_percent)
@@ -224,7 +236,9 @@ def _measure_channel(truth: _Truth, ch: ChannelSpec, seed: int, runs: int):
         values = values + models.white_noise(models.channel_stream(seed, ch.name, "noise"), (runs, m), sigma)
     values = np.array(values, dtype=float)  # own, writable copy
     if circular:
-        values = x[idx] + frames.wrap_angle(values - x_proc[idx])
+        # the error about the truth's own value, and the reading in (-pi, pi] (docs/nomenclature.md):
+        # a 2-deg bias took a heading of 180.4 deg to 182.4
+        values = frames.wrap_angle(x[idx] + frames.wrap_angle(values - x_proc[idx]))
     values = models.quantize(values, ch.quantization)
     if ch.dropout_probability > 0:
         lost = models.dropout_mask(models.channel_stream(seed, ch.name, "dropout_start"),

@@ -87,6 +87,9 @@ _NO_LOCATION = frozenset({"wind_n", "wind_e", "wind_d"})
 
 # Keys of a channel table that are in the channel's units (converted by `units`).
 _UNIT_KEYS = ("sigma", "bias", "drift", "quantization")
+
+#: A non-SI unit a user might mean, per dimension (for the missing-units message).
+_UNIT_EXAMPLE = {"angle": "deg", "velocity": "kt", "length": "ft", "acceleration": "g", "angular_rate": "deg/s"}
 # Keys that [defaults] may set: those that mean the same for every channel.
 _DEFAULT_KEYS = ("sigma_percent", "scale_factor", "time_constant", "delay", "rate", "phase",
                  "hold", "dropout_probability", "dropout_mean_gap")
@@ -200,6 +203,15 @@ class ChannelSpec:
                 self._fail("sigma_percent", "give either sigma or sigma_percent, not both")
         if not self.scale_factor > -1:
             self._fail("scale_factor", f"expected a value > -1 (a gain 1 + s > 0), got {self.scale_factor!r}")
+        if self.units is not None and not self.keys:
+            # built in code: the values are SI, and units only records a file's unit (an alpha
+            # "sigma=0.1, units='deg'" applied 0.1 rad, 5.7 deg, without a word)
+            unit = parse_unit(self.units)
+            if unit is None or unit.dimension != VARIABLES[self.name].dimension or unit.factor != 1.0 or unit.offset:
+                self._fail("units", f"{self.units!r}: a ChannelSpec built in code takes sigma, bias, drift and "
+                                    f"quantization in SI ({VARIABLES[self.name].units} for {self.name}); convert "
+                                    "them with testbed.units.to_si, or write a sensors file, where 'units' "
+                                    "converts them")
         if self.rate is not None:
             if not self.rate > 0:
                 self._fail("rate", f"expected a positive rate in Hz, got {self.rate!r}")
@@ -349,12 +361,15 @@ def _parse_channel(name: str, tab: Table, defaults: dict, source: str) -> Channe
     if "sigma" in values and keys.get("sigma_percent", "").startswith("defaults."):
         del values["sigma_percent"], keys["sigma_percent"]
     units = values.get("units")
+    stated = [k for k in _UNIT_KEYS if k in values and keys.get(k, "").startswith("channels.")]
     if units is not None:
         dimension = VARIABLES[name].dimension
         article = "an" if dimension[0] in "aeiou" else "a"
         unit = parse_unit(units)
         if unit is None or unit.dimension != dimension:
-            found = ("not a known unit" if unit is None else
+            nm = " (it reads as nanometres in SI and as nautical miles in aviation: write 'nmi')" if \
+                str(units).strip().lower() == "nm" else ""
+            found = (f"not a known unit{nm}" if unit is None else
                      f"{'an' if unit.dimension[0] in 'aeiou' else 'a'} {unit.dimension.replace('_', ' ')} unit")
             raise SensorConfigError(source, tab.key("units"), f"{units!r} is {found}; expected {article} "
                                                               f"{dimension} unit for {name}, such as "
@@ -368,7 +383,15 @@ def _parse_channel(name: str, tab: Table, defaults: dict, source: str) -> Channe
             if key in values:
                 values[key] = float(to_si(values[key], units, dimension=dimension,
                                           name=tab.key(key), source=source))
-    return ChannelSpec(name=name, source=source, keys=keys, **values)
+    spec = ChannelSpec(name=name, source=source, keys=keys, **values)   # its values' own checks first
+    if units is None and stated:
+        # SI taken silently made an alpha bias of 0.5 a 28.6-deg bias, a tas bias of 5 a 9.7-kt one
+        raise SensorConfigError(source, tab.key("units"), (
+            f"missing; the {' and '.join(stated)} of {name} {'need' if len(stated) > 1 else 'needs'} a unit: expected "
+            f"{'an' if VARIABLES[name].dimension[0] in 'aeiou' else 'a'} {VARIABLES[name].dimension.replace('_', ' ')} "
+            f"unit such as {VARIABLES[name].units!r} (SI) or "
+            f"{_UNIT_EXAMPLE.get(VARIABLES[name].dimension, VARIABLES[name].units)!r}"))
+    return spec
 
 
 def parse_suite(text: str, source: str = "<string>") -> SensorSuite:

@@ -293,7 +293,9 @@ def parse_maneuver(data: dict, *, text: str = "", source: str = "<maneuver>") ->
                           f"({limits.alpha_min / DEG:g}), got {limits.alpha_max / DEG:g}")
     phases = tuple(_phase(p, i) for i, p in enumerate(t.tables("phase")))
     if not phases:
-        raise ConfigError(source, "phase", "missing; expected at least one [[phase]] table")
+        near = [k for k in t.data if k != "phase" and k.rstrip("s").lower() == "phase"]
+        hint = f" (the file has [[{near[0]}]]: the table is called [[phase]])" if near else ""
+        raise ConfigError(source, "phase", f"missing; expected at least one [[phase]] table{hint}")
     est_attitude, est_forcing = _estimation(t.table("estimation", {}))
     t.done()
     name = Path(source).stem if source and not source.startswith("<") else "maneuver"
