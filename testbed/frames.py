@@ -187,7 +187,7 @@ def quat_normalize(q):
     if q.shape[-1:] != (4,):
         raise ValueError(f"quat_normalize: expected shape (..., 4), got {q.shape}")
     n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if not np.all(n > 0):
+    if np.any(n == 0):
         raise ValueError("quat_normalize: a zero quaternion has no rotation")
     sign = np.where(q[..., :1] < 0.0, -1.0, 1.0)
     return q * (sign / n)

@@ -146,6 +146,28 @@ def test_round_earth_specific_force_reproduces_jsbsim_truth():
                                                                      -np.sin(np.radians(37))]))
 
 
+def test_round_earth_gyros_read_jsbsims_inertial_rates():
+    """A gyro reads the rate relative to inertial space. On the rotating Earth the model adds
+    the Earth's rotation in body axes (L Omega_ned) to the site-frame rates; the sensor models
+    read JSBSim's p_inertial ... (up to 7.3e-5 rad/s from p). The model's term equals the
+    truth's p_inertial - p to rounding, on the flat model it is absent."""
+    from testbed.estimation.measurement import EarthModel, EulerKinematics, Geometry, channel_value
+    from testbed.sensors import ChannelSpec, SensorSuite, sense
+    from testbed.sim.fly import fly_cached
+    tr = fly_cached()
+    X, names = _truth_states(tr)
+    em = EarthModel.at_site(np.radians(tr.attrs["origin_lat"]), tr.attrs["origin_alt"])
+    for c in ("p", "q", "r"):
+        rates = [channel_value(c, EulerKinematics(X, names, wind_input=np.zeros((len(X), 3))), geo).val
+                 for geo in (Geometry(earth=em), Geometry())]
+        earth_term = tr[f"{c}_inertial"].values - tr[c].values
+        assert np.max(np.abs(earth_term)) > 4e-5                      # the Earth rate is there
+        np.testing.assert_allclose(rates[0] - rates[1], earth_term, rtol=0, atol=1e-12)
+    meas = sense(tr, SensorSuite(channels=tuple(ChannelSpec(c) for c in ("p", "q", "r"))))
+    for c in ("p", "q", "r"):
+        np.testing.assert_array_equal(meas[c].values, tr[f"{c}_inertial"].sel(time=meas.time).values)
+
+
 def test_earth_model_choice_and_its_errors(truth):
     ds = _noiseless(truth, ["phi", "theta", "psi", "ax", "ay", "az", "range", "bearing", "h", "wind_n",
                             "wind_e", "wind_d"])

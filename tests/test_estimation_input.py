@@ -336,8 +336,8 @@ def test_a_multi_run_file_reports_each_runs_fit_and_notes():
     assert len(chi) == 2 and chi[0] != chi[1] and chi.dtype == float
     assert list(res.dataset["run"].values) == [101, 202]                  # the record's labels
     assert list(res.dataset.attrs["iterations"]) == res.iterations
-    assert res.success and "notes: run 0:" in res.message and "run 1:" in res.message
-    assert res.dataset.attrs["notes"].startswith("run 0: ")
+    assert res.success and "notes: run 101:" in res.message and "run 202:" in res.message
+    assert res.dataset.attrs["notes"].startswith("run 101: ")
 
 
 def test_the_local_misfit_windows_fit_each_channels_rate():
@@ -1078,6 +1078,10 @@ def test_a_sentinel_in_the_files_own_units_is_noted(tmp_path):
     path = write_flight_data(meas, tmp_path / "m.nc")
     res = estimate(read_flight_data(path), example=3)
     assert "h holds -9999 in 3 sample(s)" in res.message
+    # the unit it was read from is not the unit of a file written from it (its values are SI):
+    # a -9999 m there would have been read back as -9999 ft's worth
+    again = read_flight_data(write_flight_data(read_flight_data(path), tmp_path / "si.nc"))
+    assert "units_in_file" not in again["h"].attrs and "units_in_file" in read_flight_data(path)["h"].attrs
 
 
 def test_multi_run_attributes_are_per_run():

@@ -174,8 +174,10 @@ def test_heading_search_finds_plain_smacks_optimum(ex2):
         assert abs(sol.cost_history[-1] - plain.cost_history[-1]) <= 1e-8 * plain.cost_history[-1]
         dpsi = np.angle(np.exp(1j * (sol.x0[ip] - plain.x0[ip])))
         assert abs(dpsi) <= 0.02 * sigma_gn, np.degrees(dpsi)
-        # the history is J' falling: the search records its best point so far
+        # the history is J' falling, one value per iteration as plain SMACK's: the search
+        # records its best point so far
         assert np.all(np.diff(sol.cost_history) <= 1e-9 * plain.cost_history[-1])
+        assert len(sol.cost_history) == sol.iterations + 1
 
 
 def test_heading_search_keeps_to_the_iteration_limit(ex2):

@@ -450,6 +450,15 @@ def test_measured_angles_are_written_within_plus_minus_pi(truth):
     assert abs(e.mean() - 3.0 * DEG) < Z * 0.5 * DEG / math.sqrt(e.size)
 
 
+def test_quantized_angles_are_written_within_minus_pi_pi_too(truth):
+    """The quantizer came after the wrap: a 7-deg step took 179 deg to 182, a 1-deg one to +180."""
+    for step in (7.0, 1.0):
+        meas = sense(truth, suite_of(ChannelSpec("psi", bias=2.0 * DEG, sigma=0.5 * DEG, quantization=step * DEG)),
+                     seed=2)
+        v = meas["psi"].values
+        assert np.all((v >= -math.pi) & (v < math.pi)), step
+
+
 def test_a_truth_with_a_nan_is_refused_naming_the_variable(truth):
     """One NaN, lagged, took 2301 of 2401 samples, and sense exited 0."""
     from testbed.errors import FlightDataError

@@ -970,7 +970,9 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             first.message = (f"run 0 of {meas.sizes['run']} (the runs share the record's channels and instants; "
                              f"only their noise differs):\n{first.message}")
             return first
-        results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {i}]", check_only, lean)
+        # the record's own run labels name the runs (positions are not labels: isel(run=[1, 0]))
+        labels = meas["run"].values if "run" in meas.coords else np.arange(meas.sizes["run"])
+        results = [_estimate_one(meas.isel(run=i), cfg, f"{source} [run {labels[i]}]", check_only, lean)
                    for i in range(meas.sizes["run"])]
         ok = all(r.success for r in results)
         dsets = [r.dataset for r in results]
@@ -981,7 +983,6 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             ds = xr.concat(dsets, dim="run", data_vars="all", coords="minimal", compat="override",
                            combine_attrs="override")
             # the record's own run labels (they were renumbered 0, 1, ...)
-            labels = meas["run"].values if "run" in meas.coords else np.arange(len(dsets))
             ds = ds.assign_coords(run=("run", labels, dict(meas["run"].attrs) if "run" in meas.coords else
                                        {"long_name": "realization of the measurement errors"}))
             ds.attrs["converged"] = int(ok)
@@ -999,11 +1000,13 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note",
                         "forcing_model", "forcing_em"):
                 # each run's words, said as its own
-                per_run = [f"run {i}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
+                per_run = [f"run {labels[i]}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
                 ds.attrs.pop(key, None)
                 if per_run:
                     ds.attrs[key] = " | ".join(per_run)
-            done = {"converged", "iterations", "message", "reduced_chi2", "measurements_summary", "notes",
+            # the record's title, not run 0's ("... [run 0]")
+            ds.attrs["title"] = f"estimate ({cfg.method}, {cfg.attitude}) of: {source}"
+            done = {"converged", "iterations", "message", "reduced_chi2", "measurements_summary", "title", "notes",
                     "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note", "forcing_model",
                     "forcing_em"}
             for key in sorted({k for d in dsets for k in d.attrs} - done):
@@ -1016,13 +1019,13 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
                 if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in vals):
                     ds.attrs[key] = np.array(vals, dtype=float)
                 else:
-                    per_run = [f"run {i}: {v}" for i, v in enumerate(vals) if v is not None and str(v) != ""]
+                    per_run = [f"run {labels[i]}: {v}" for i, v in enumerate(vals) if v is not None and str(v) != ""]
                     if per_run:
                         ds.attrs[key] = " | ".join(per_run)
         if ok:     # every run has its dataset, and ds's notes are theirs, per run
             msg = "all runs converged" + (f"; notes: {ds.attrs['notes']}" if ds is not None and ds.attrs.get("notes") else "")
         else:
-            msg = "; ".join(f"run {i}: {r.message}" for i, r in enumerate(results) if not r.success)
+            msg = "; ".join(f"run {labels[i]}: {r.message}" for i, r in enumerate(results) if not r.success)
         return EstimateResult(ds, ok, msg, [r.iterations for r in results],
                               [r.cost_history for r in results], cfg, None, None,
                               sum(r.wall_time_s for r in results), {"results": results})

@@ -423,6 +423,22 @@ def _specific_force(k, geometry: Geometry) -> Quantity:
     return f
 
 
+def _gyro_rates(k, geometry: Geometry) -> Quantity:
+    """What rate gyros read: the body rates relative to the site frame and, on the rotating
+    Earth (``geometry.earth``), the Earth's rotation in body axes, ``omega + L Omega_ned``
+    (7.3e-5 rad/s at most: unmodelled, a 0.004-deg/s bias that integrates to 0.7 deg of
+    attitude over 180 s)."""
+    if "gyro" in k._memo:
+        return k._memo["gyro"]
+    w = k.omega()
+    if geometry.earth is not None:
+        L, dL = k.dcm()
+        earth = _rotate(L, dL, Quantity(np.broadcast_to(geometry.earth.omega_ned, (k.N, 3)), {}))
+        w = Quantity(w.val + earth.val, _add_jac(w.jac, earth.jac))
+    k._memo["gyro"] = w
+    return w
+
+
 def _one(k, name):
     z = np.zeros(k.N)
     return Quantity(k.s(name), {name: z + 1.0} if k.has(name) and getattr(k, "partials", True) else {})
@@ -451,7 +467,7 @@ def channel_value(name: str, k, geometry: Geometry | None = None) -> Quantity:
             return k.euler(name)
         return _one(k, name)
     if name in ("p", "q", "r"):
-        return k.omega().comp("pqr".index(name))
+        return _gyro_rates(k, geometry).comp("pqr".index(name))
     if name in ("ax", "ay", "az"):
         return _specific_force(k, geometry).comp(("ax", "ay", "az").index(name))
     if name in ("tas", "alpha", "beta"):

@@ -200,10 +200,13 @@ def residual_variables(problem, y) -> dict:
 
 def cost_variable(sol) -> tuple:
     """The ``cost`` variable: J' per iteration of a solution."""
+    searched = (" (where the heading was found by the search along its profile, heading_search: during the "
+                "search, the best profile value J'_p found so far after each pinned iteration)"
+                if getattr(sol, "heading_search", 0) else "")
     return (("iteration",), np.asarray(sol.cost_history, float), {
         "units": "1", "long_name": "J' of the nominal solution: before the first iteration, after each accepted one "
         "and after each re-indexing of a delayed channel (after a whole-sample delay search: the first solve's, "
-        "then each kept re-solve's)"})
+        "then each kept re-solve's)" + searched})
 
 
 def _values(problem, X, quantities):

@@ -29,7 +29,7 @@ Gauss-Newton sigmas).
 The same pinned solves find the optimum (:func:`heading_search`, the SMACK method's iteration
 on such problems): Gauss-Newton creeps along the valley, the profile does not. Its slope
 comes free with each pinned solve (the pin's force, ``dJ'_p/dpsi0 = -w (psi0 - target)``), and
-a safeguarded secant on that slope reaches the profile's minimum in 2-11 pinned solves, from
+a safeguarded secant on that slope reaches the profile's minimum in 6-21 pinned solves, from
 which plain SMACK polishes. The optimum is the same (it is plain SMACK's stopping rule that
 ends it); only the way there is shorter.
 """
@@ -149,9 +149,15 @@ SEARCH_FIRST_CURVATURE = 0.25
 #: ... its first step limit, in Gauss-Newton sigmas, doubled while steps at the limit keep
 #: falling (starts 150 deg from the optimum are common: the guess cannot see the heading) ...
 SEARCH_FIRST_STEP = 15.0
+#: ... at most this far in one step [rad], halved up to SEARCH_BACKTRACKS times where the pinned
+#: solve there fails (a 90-deg step's pinned solve hit the Euler-singularity check) ...
+SEARCH_MAX_STEP = np.pi / 4
+SEARCH_BACKTRACKS = 3
 #: ... its pinned solves' stopping rule (the slope needs a J' to ~1e-4), the most pinned
 #: solves, and the predicted fall (relative) below which plain SMACK takes over.
 SEARCH_REL_TOL = 1e-7
+#: ... the stopping rule of the pinned solve that confirms the end (and of those after it) ...
+SEARCH_FINAL_REL_TOL = 1e-11
 SEARCH_MAX_POINTS = 20
 SEARCH_PINNED_ITERATIONS = 40
 #: Fewer iterations allowed than this (``max_iterations``), and plain SMACK is iterated: the
@@ -160,19 +166,29 @@ SEARCH_MIN_BUDGET = 20
 SEARCH_STOP_FALL = 1e-8
 
 
+def _extend(hist, iterations, value):
+    """Append one J' per pinned iteration to ``hist``: the best so far, ``value`` at the end."""
+    best = min(float(value), hist[-1])
+    if iterations <= 0:
+        hist[-1] = best
+        return
+    hist.extend([hist[-1]] * (iterations - 1) + [best])
+
+
 def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
     """SMACK from ``(x0, d)`` where only the wind's variation determines the heading: a
     secant search along the heading's profile, then plain SMACK (:func:`.smack.solve`) from
     its best point. Returns the :class:`~.smack.SmackSolution` (``iterations``: every SMACK
-    iteration, pinned ones included; ``cost_history``: plain SMACK's before the search, the
-    best J'_p so far after each pinned solve, then plain SMACK's), or None where the search
+    iteration, pinned ones included; ``cost_history``: one J' per iteration as for plain
+    SMACK -- plain SMACK's before the search, during it the best J'_p found so far after each
+    pinned iteration (a pinned solve's own J' includes its pin), then plain SMACK's), or None where the search
     cannot be made (a pinned solve that does not converge, no heading information, or fewer
     than :data:`SEARCH_MIN_BUDGET` iterations allowed): the caller then iterates plain SMACK
     from ``(x0, d)``. ``max_iterations`` bounds every iteration, pinned ones included.
 
-    Measured on example 2 (21 records: the default flight's seeds 1-12, the C172 and MD-11
-    turns and the tuning turn, seeds 1-3): 748 SMACK iterations in all against 1856 for
-    plain SMACK (the C172's 150-426 became 37-45), every J' equal to 1e-4.
+    Measured on example 2 (24 records: the default flight's seeds 1-12, the C172 and MD-11
+    turns and the tuning turn, seeds 1-4): 1043 SMACK iterations in all against 2582 for
+    plain SMACK (the C172's 146-461 became 39-54), every J' equal to 1e-8 or lower.
     """
     ip = problem.names.index("psi")
     if max_iterations < SEARCH_MIN_BUDGET:
@@ -191,15 +207,35 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
     used += res.iterations
     if not res.converged or not np.isfinite(J):
         return None
-    hist = list(warm.cost_history) + [min(J, warm.cost_history[-1])]
+    hist = list(warm.cost_history)
+    _extend(hist, res.iterations, J)
+    points = 1
     c = SEARCH_FIRST_CURVATURE / sigma_gn ** 2
     limit = SEARCH_FIRST_STEP * sigma_gn
     best = (J, res)
     bracket = None                  # ((psi, slope), (psi, slope)): slopes of opposite signs
+    tol = SEARCH_REL_TOL
     for _ in range(SEARCH_MAX_POINTS):
         budget = min(SEARCH_PINNED_ITERATIONS, max_iterations - used)
-        if g * g / (2.0 * c) <= SEARCH_STOP_FALL * max(abs(J), 1.0) or budget < 1:
+        if budget < 1:
             break
+        if g * g / (2.0 * c) <= SEARCH_STOP_FALL * max(abs(J), 1.0):
+            if tol == SEARCH_FINAL_REL_TOL:
+                break
+            # the loose solves' slope is good to ~0.05 (a C172 search stopped 17 deg short, its
+            # slope +0.013 where the exact one was -0.052): confirm it with a tight solve here
+            tol = SEARCH_FINAL_REL_TOL
+            Jn, gn, resn = _pinned_solve(problem, res.X, psi, weight, tol, budget, check)
+            used += resn.iterations
+            _extend(hist, resn.iterations, best[0])
+            points += 1
+            if not np.isfinite(Jn) or not resn.converged:
+                break
+            J, g, res = Jn, gn, resn
+            if J < best[0]:
+                best = (J, res)
+                hist[-1] = min(hist[-1], J)
+            continue
         step = -g / c
         at_limit = abs(step) > limit
         target = psi + float(np.clip(step, -limit, limit))
@@ -207,11 +243,20 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
             (pa, ga), (pb, gb) = bracket
             if not min(pa, pb) < target < max(pa, pb):
                 target = pa - ga * (pb - pa) / (gb - ga)     # the secant through the bracket's ends
-        Jn, gn, resn = _pinned_solve(problem, res.X, target, weight, SEARCH_REL_TOL, budget, check)
-        used += resn.iterations
+        for _retry in range(SEARCH_BACKTRACKS + 1):
+            Jn, gn, resn = _pinned_solve(problem, res.X, target, weight, tol, budget, check)
+            used += resn.iterations
+            _extend(hist, resn.iterations, best[0])
+            budget = min(SEARCH_PINNED_ITERATIONS, max_iterations - used)
+            if (np.isfinite(Jn) and resn.converged) or budget < 1:
+                break
+            # a long rotation along the valley can start a pinned solve where the Gauss-Newton
+            # step fails (seen at 90 deg: the Euler-singularity check fired); half the step
+            target = 0.5 * (psi + target)
         if not np.isfinite(Jn) or not (resn.converged or used >= max_iterations):
             return None
         if not resn.converged:
+            points += 1
             break              # out of iterations: the polish below says so
         if bracket is None:
             if np.sign(gn) != np.sign(g):
@@ -223,21 +268,24 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
         # a concave stretch (J'_p falls faster than any parabola through here): longer steps
         c = cn if cn > 0 else c / 4.0
         if at_limit and np.sign(gn) == np.sign(g) and Jn < J:
-            limit = min(2.0 * limit, np.pi / 2)
+            limit = min(2.0 * limit, SEARCH_MAX_STEP)
         psi, J, g, res = target, Jn, gn, resn
         if J < best[0]:
             best = (J, res)
-        hist.append(min(best[0], hist[-1]))
+            hist[-1] = min(hist[-1], J)
+        points += 1
     res = best[1]          # out of points too: plain SMACK goes on from the best of them
     # no iterations left: solve() makes none and says it ran out, with the cost history
     final = solve(problem, res.x0, res.d, max_iterations=max(max_iterations - used, 0), rel_tol=rel_tol,
                   check=check)
     final.iterations += used
-    final.heading_search = len(hist) - len(warm.cost_history)
+    final.heading_search = points
     final.cost_history = hist + list(final.cost_history)[1:]
     final.unresolved = warm.unresolved
     if final.message.startswith(RAN_OUT):
-        final.message = ran_out_message(max_iterations, final.cost_history, 0)
+        # the last fall of J' itself (the search's history repeats its best value)
+        changes = [v for i, v in enumerate(final.cost_history) if i == 0 or v != final.cost_history[i - 1]]
+        final.message = ran_out_message(max_iterations, changes, 0)
     return final
 
 

@@ -345,6 +345,7 @@ def _convert(ds: xr.Dataset, source: str, convert: bool) -> dict:
         unit = var.attrs.get("units")
         values = to_si(var.values, unit, dimension=spec.dimension, name=str(name), source=source)
         attrs = _unpacked_valid_bounds(dict(var.attrs), var.encoding)
+        attrs.pop("units_in_file", None)     # set below from this file's own unit, never carried over
         for a in CONVERTED_ATTRS:
             if a in attrs:
                 if isinstance(attrs[a], (str, bytes)):
@@ -574,6 +575,8 @@ def write_flight_data(ds: xr.Dataset, path) -> Path:
     for name in out.variables:
         var = out[name]
         a = dict(var.attrs)
+        # the unit a file that was read had: not this file's (its values are written as they are)
+        a.pop("units_in_file", None)
         spec = VARIABLES.get(str(name))
         if spec is not None:
             a.setdefault("long_name", spec.long_name)

@@ -158,6 +158,10 @@ class _Truth:
             w_cross_r = np.cross(self.omega(key), np.broadcast_to(loc, v.shape))
             v = v + models.point_offset_ned(L, w_cross_r)
             return v[:, ("vn", "ve", "vd").index(name)]
+        if name in ("p", "q", "r") and self.has(f"{name}_inertial"):
+            # a gyro reads the rate relative to inertial space: the Earth-relative rate plus the
+            # Earth's rotation in body axes (JSBSim's truth carries both; up to 0.004 deg/s apart)
+            return self.get(f"{name}_inertial", key)
         return self.get(name, key)  # rates, attitude, winds: the same anywhere on the airframe
 
 
@@ -236,10 +240,15 @@ def _measure_channel(truth: _Truth, ch: ChannelSpec, seed: int, runs: int):
         values = values + models.white_noise(models.channel_stream(seed, ch.name, "noise"), (runs, m), sigma)
     values = np.array(values, dtype=float)  # own, writable copy
     if circular:
-        # the error about the truth's own value, and the reading in (-pi, pi] (docs/nomenclature.md):
-        # a 2-deg bias took a heading of 180.4 deg to 182.4
-        values = frames.wrap_angle(x[idx] + frames.wrap_angle(values - x_proc[idx]))
+        # the error about the truth's own value
+        values = x[idx] + frames.wrap_angle(values - x_proc[idx])
     values = models.quantize(values, ch.quantization)
+    if circular:
+        # the reading in [-pi, pi) (frames.wrap_angle), after the quantizer too (a 2-deg bias took
+        # a heading of 180.4 deg to 182.4; a 7-deg step, 179 to 182); readings already inside are
+        # left as they are (wrapping them again moved 1 ulp)
+        outside = ~((values >= -np.pi) & (values < np.pi)) & np.isfinite(values)
+        values[outside] = frames.wrap_angle(values[outside])
     if ch.dropout_probability > 0:
         lost = models.dropout_mask(models.channel_stream(seed, ch.name, "dropout_start"),
                                    models.channel_stream(seed, ch.name, "dropout_length"),

@@ -203,7 +203,7 @@ class ChannelSpec:
                 self._fail("sigma_percent", "give either sigma or sigma_percent, not both")
         if not self.scale_factor > -1:
             self._fail("scale_factor", f"expected a value > -1 (a gain 1 + s > 0), got {self.scale_factor!r}")
-        if self.units is not None and not self.keys:
+        if self.units is not None and not self.keys and any(getattr(self, k) for k in _UNIT_KEYS):
             # built in code: the values are SI, and units only records a file's unit (an alpha
             # "sigma=0.1, units='deg'" applied 0.1 rad, 5.7 deg, without a word)
             unit = parse_unit(self.units)
@@ -361,7 +361,8 @@ def _parse_channel(name: str, tab: Table, defaults: dict, source: str) -> Channe
     if "sigma" in values and keys.get("sigma_percent", "").startswith("defaults."):
         del values["sigma_percent"], keys["sigma_percent"]
     units = values.get("units")
-    stated = [k for k in _UNIT_KEYS if k in values and keys.get(k, "").startswith("channels.")]
+    # (a zero needs no unit: sigma = 0 is no noise in any unit)
+    stated = [k for k in _UNIT_KEYS if k in values and keys.get(k, "").startswith("channels.") and values[k] != 0]
     if units is not None:
         dimension = VARIABLES[name].dimension
         article = "an" if dimension[0] in "aeiou" else "a"
