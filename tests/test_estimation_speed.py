@@ -9,11 +9,11 @@ simulator does not move it), sensors of the example presets with seed 1 (181 sam
 them). Example 2 exercised the heading-aware line search (14 iterations).
 
 Example 2 now takes another way to the same optimum: the search along the heading's profile
-(``profile.heading_search``; 2.5x fewer iterations on JSBSim flights, but 20-25 against 14-18
+(``profile.heading_search``; 3x fewer iterations on JSBSim flights, but 17-23 against 14-18
 on this analytic turn, whose guess starts within 4-18 deg). Where only the path changed, the
 stopping point moves within the stopping rule's reach along the flat valley: J' within
 1e-8 relative (and not above the reference by more than its 1e-9), states within 0.01 of
-their sigma (measured: J' 6e-10 lower, psi 0.0032 sigma away, 25 iterations), iterations at most
+their sigma (measured: J' 9e-11 higher, psi 0.006 sigma away, 23 iterations), iterations at most
 EXAMPLE_2_SEARCH_ITERATIONS.
 
 Tolerances: a pure reordering of floating-point operations moves J' by ~1e-13 relative and
@@ -39,7 +39,7 @@ FORCING = {"phi": 3.3e-5, "theta": 2.1e-7, "psi": 2.9e-7, "north": 3.3e-2, "east
 
 ANGLES = {"phi", "theta", "psi"}
 
-#: Example 2's iterations under the heading search (25 measured).
+#: Example 2's iterations under the heading search (23 measured).
 EXAMPLE_2_SEARCH_ITERATIONS = 27
 
 #: example -> (iterations, converged J', {state: ([x at samples 0, 90, -1], [sigma at same])})

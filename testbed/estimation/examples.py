@@ -51,8 +51,8 @@ def example_config(n: int, *, attitude: str = "euler", method: str = "smack",
     extra = {}
     if n == 2:
         # heading is seen only through the wind's variation: a long, flat valley, which the
-        # SMACK method follows by its search along the heading's profile (profile.py): 30-82
-        # iterations on the default flight (seeds 1-12), 39-64 on the C172x turn (seeds 1-4)
+        # SMACK method follows by its search along the heading's profile (profile.py): 26-49
+        # iterations on the default flight (seeds 1-20), 34-53 on the C172x turn (seeds 1-6)
         extra = dict(bias=("alpha", "beta"), scale_factor=("tas",), max_iterations=500)
     return EstimationConfig(fit=fit, known_inputs=known, forcing=dict(forcing or DEFAULT_FORCING),
                             attitude=attitude, method=method, example=n, estimated=estimated,

@@ -29,7 +29,7 @@ Gauss-Newton sigmas).
 The same pinned solves find the optimum (:func:`heading_search`, the SMACK method's iteration
 on such problems): Gauss-Newton creeps along the valley, the profile does not. Its slope
 comes free with each pinned solve (the pin's force, ``dJ'_p/dpsi0 = -w (psi0 - target)``), and
-a safeguarded secant on that slope reaches the profile's minimum in 6-21 pinned solves, from
+a safeguarded secant on that slope reaches the profile's minimum in 3-12 pinned solves, from
 which plain SMACK polishes. The optimum is the same (it is plain SMACK's stopping rule that
 ends it); only the way there is shorter.
 """
@@ -144,11 +144,12 @@ def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
 #: modes settle, and the Gauss-Newton sigma that scales it is read there) ...
 SEARCH_WARM_ITERATIONS = 3
 #: ... its first curvature, in Gauss-Newton units (J' along the valley curves 4-20x less than
-#: Gauss-Newton's model of it: 87 against 342 /rad^2 at example 2's optimum) ...
-SEARCH_FIRST_CURVATURE = 0.25
+#: Gauss-Newton's model of it: 87 against 342 /rad^2 at example 2's optimum; these three constants
+#: chosen on 24 records, checked on 14 others: docs/estimation.md) ...
+SEARCH_FIRST_CURVATURE = 0.1
 #: ... its first step limit, in Gauss-Newton sigmas, doubled while steps at the limit keep
 #: falling (starts 150 deg from the optimum are common: the guess cannot see the heading) ...
-SEARCH_FIRST_STEP = 15.0
+SEARCH_FIRST_STEP = 30.0
 #: ... at most this far in one step [rad], halved up to SEARCH_BACKTRACKS times where the pinned
 #: solve there fails (a 90-deg step's pinned solve hit the Euler-singularity check) ...
 SEARCH_MAX_STEP = np.pi / 4
@@ -163,7 +164,7 @@ SEARCH_PINNED_ITERATIONS = 40
 #: Fewer iterations allowed than this (``max_iterations``), and plain SMACK is iterated: the
 #: search alone takes 12-60.
 SEARCH_MIN_BUDGET = 20
-SEARCH_STOP_FALL = 1e-8
+SEARCH_STOP_FALL = 1e-7
 
 
 def _extend(hist, iterations, value):
@@ -187,8 +188,9 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
     from ``(x0, d)``. ``max_iterations`` bounds every iteration, pinned ones included.
 
     Measured on example 2 (24 records: the default flight's seeds 1-12, the C172 and MD-11
-    turns and the tuning turn, seeds 1-4): 1043 SMACK iterations in all against 2582 for
-    plain SMACK (the C172's 146-461 became 39-54), every J' equal to 1e-8 or lower.
+    turns and the tuning turn, seeds 1-4): 870 SMACK iterations in all against 2582 for
+    plain SMACK (the C172's 146-461 became 36-51), every J' within 3e-9 relative or lower;
+    on 14 others, 440 against 1413 (docs/estimation.md).
     """
     ip = problem.names.index("psi")
     if max_iterations < SEARCH_MIN_BUDGET:
