@@ -193,3 +193,23 @@ def test_heading_search_keeps_to_the_iteration_limit(ex2):
     assert sol.iterations <= SEARCH_MIN_BUDGET
     assert sol.message.startswith(smack.RAN_OUT) and f"after {SEARCH_MIN_BUDGET} iterations" in sol.message
     assert heading_search(pb, x0, d, max_iterations=SEARCH_MIN_BUDGET - 1, rel_tol=1e-9) is None
+
+
+def test_a_search_that_gives_up_is_said_in_the_file(monkeypatch):
+    """Where a pinned solve fails past its backtracks, plain SMACK from the guess takes over,
+    and the estimate says so with the iterations the search had spent."""
+    import dataclasses
+
+    from testbed.estimation import profile
+
+    real = profile._pinned_solve
+
+    def failing(*args, **kwargs):
+        J, g, res = real(*args, **kwargs)
+        return J, g, dataclasses.replace(res, converged=False, message="made to fail")
+
+    monkeypatch.setattr(profile, "_pinned_solve", failing)
+    res = estimate(sense(kinematic_truth(), load_suite("example2"), seed=3), example=2)
+    assert res.success and res.solution.heading_search == 0
+    assert res.dataset.attrs["heading_search"].startswith("the search along the heading's profile gave up after")
+    assert "made to fail" in res.dataset.attrs["heading_search"]

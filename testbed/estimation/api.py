@@ -82,12 +82,21 @@ def _single_threaded_blas():
 def _smack_method(problem, x0, d, check=None):
     """SMACK until J' stops falling; where only the wind's variation determines the heading
     (and no channel is re-indexed by a delay), by way of the search along the heading's
-    profile (:func:`.profile.heading_search`: the same optimum, 2.5x fewer iterations)."""
+    profile (:func:`.profile.heading_search`: the same optimum, 3x fewer iterations on JSBSim
+    flights)."""
     cfg = problem.config
     if needs_heading_profile(problem) and not problem.delayed and getattr(problem, "forcing_scale", None) is None:
-        sol = heading_search(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
+        report = {}
+        sol = heading_search(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check,
+                             report=report)
         if sol is not None:
             return sol
+        plain = smack.solve(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
+        if report.get("spent"):
+            # said, with the work it cost (not counted in the plain iteration's iterations)
+            plain.heading_search_note = (f"the search along the heading's profile gave up after {report['spent']} "
+                                         f"iterations ({report['why']}); plain SMACK from the guess")
+        return plain
     return smack.solve(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
 
 

@@ -286,6 +286,8 @@ def _with_cost(data, coords, problem, sol, method, attitude, extra_attrs):
     if getattr(sol, "heading_search", None):
         attrs["heading_search"] = (f"{sol.heading_search} pinned solves along the heading's profile "
                                    "(profile.heading_search), then SMACK from the best of them")
+    elif getattr(sol, "heading_search_note", ""):
+        attrs["heading_search"] = sol.heading_search_note
     robust = getattr(sol, "forcing_model", None)
     if robust is not None:
         # the heavy-tailed forcing (robust.py): its degrees of freedom and each interval's scale

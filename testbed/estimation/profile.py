@@ -176,7 +176,7 @@ def _extend(hist, iterations, value):
     hist.extend([hist[-1]] * (iterations - 1) + [best])
 
 
-def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
+def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, report=None):
     """SMACK from ``(x0, d)`` where only the wind's variation determines the heading: a
     secant search along the heading's profile, then plain SMACK (:func:`.smack.solve`) from
     its best point. Returns the :class:`~.smack.SmackSolution` (``iterations``: every SMACK
@@ -185,7 +185,8 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
     pinned iteration (a pinned solve's own J' includes its pin), then plain SMACK's), or None where the search
     cannot be made (a pinned solve that does not converge, no heading information, or fewer
     than :data:`SEARCH_MIN_BUDGET` iterations allowed): the caller then iterates plain SMACK
-    from ``(x0, d)``. ``max_iterations`` bounds every iteration, pinned ones included.
+    from ``(x0, d)``. ``max_iterations`` bounds every iteration, pinned ones included. A dict
+    ``report`` receives, where None is returned, ``why`` and the iterations ``spent`` before.
 
     Measured on example 2 (24 records: the default flight's seeds 1-12, the C172 and MD-11
     turns and the tuning turn, seeds 1-4): 870 SMACK iterations in all against 2582 for
@@ -193,14 +194,21 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
     on 14 others, 440 against 1413 (docs/estimation.md).
     """
     ip = problem.names.index("psi")
-    if max_iterations < SEARCH_MIN_BUDGET:
+
+    def give_up(why, spent):
+        if report is not None:
+            report.update(why=why, spent=int(spent))
         return None
+
+    if max_iterations < SEARCH_MIN_BUDGET:
+        return give_up(f"fewer than {SEARCH_MIN_BUDGET} iterations allowed", 0)
     warm = solve(problem, x0, d, max_iterations=SEARCH_WARM_ITERATIONS, rel_tol=rel_tol, check=check)
     if warm.converged or not np.isfinite(warm.cost_history[-1]) or warm.iterations < SEARCH_WARM_ITERATIONS:
-        return warm if warm.converged else None
+        return warm if warm.converged else give_up("its first plain iterations did not end normally",
+                                                   warm.iterations)
     sigma_gn = _gn_sigma_psi0(problem, warm)
     if not np.isfinite(sigma_gn):
-        return None
+        return give_up("the heading has no Gauss-Newton information", warm.iterations)
     weight = _PIN / sigma_gn ** 2
     used = warm.iterations
     psi = float(warm.x0[ip])
@@ -208,7 +216,7 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
                               min(SEARCH_PINNED_ITERATIONS, max_iterations - used), check)
     used += res.iterations
     if not res.converged or not np.isfinite(J):
-        return None
+        return give_up(f"its first pinned solve did not converge ({res.message})", used)
     hist = list(warm.cost_history)
     _extend(hist, res.iterations, J)
     points = 1
@@ -256,7 +264,8 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None):
             # step fails (seen at 90 deg: the Euler-singularity check fired); half the step
             target = 0.5 * (psi + target)
         if not np.isfinite(Jn) or not (resn.converged or used >= max_iterations):
-            return None
+            return give_up(f"a pinned solve did not converge, its step halved {SEARCH_BACKTRACKS} times "
+                           f"({resn.message})", used)
         if not resn.converged:
             points += 1
             break              # out of iterations: the polish below says so

@@ -99,6 +99,9 @@ class SmackSolution:
     heading_search : int
         The pinned solves of the search along the heading's profile that found this solution
         (:func:`.profile.heading_search`; 0: plain SMACK).
+    heading_search_note : str
+        Where that search gave up and plain SMACK was iterated instead: why, and the
+        iterations it had spent (which ``iterations`` does not count).
     """
 
     x0: np.ndarray
@@ -113,6 +116,7 @@ class SmackSolution:
     backward_info: tuple | None = None
     heading_profile: object = None
     heading_search: int = 0
+    heading_search_note: str = ""
 
 
 def _intervals(problem):
