@@ -69,6 +69,7 @@ def check_output(path, option: str = "-o", *, directory: bool = False, expected:
     for src in inputs:
         if src is not None and os.path.exists(src) and os.path.exists(path) and os.path.samefile(src, path):
             problem = f"{path} is the input file {src}; writing there would replace it"
+            expected = expected or "another file name than the input's"
     if problem:
         expected = expected or (f"{'a directory' if directory else 'a file'} this process can write "
                                 "(missing parent directories are created)")

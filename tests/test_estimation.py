@@ -168,6 +168,29 @@ def test_round_earth_gyros_read_jsbsims_inertial_rates():
         np.testing.assert_array_equal(meas[c].values, tr[f"{c}_inertial"].sel(time=meas.time).values)
 
 
+def test_a_moved_radar_site_keeps_the_vertical_of_the_tangent_point():
+    """A sensors file's moved site makes the record's positions relative to it; the vertical's
+    tilt is the aircraft's from the frame's tangent point (radar_site_* attributes). Without
+    that, noiseless example 5 with the site moved 50 km had roll / pitch mean errors of -0.145 /
+    -0.051 deg (sigmas 0.21 / 0.31); with it 0.010 / -0.030, as at the origin (0.008 / 0.002)."""
+    import dataclasses
+
+    from testbed.sensors import RadarSite, load_suite, sense
+    from testbed.sim.fly import fly_cached
+    tr = fly_cached()
+    suite = load_suite("example5")
+    quiet = tuple(dataclasses.replace(c, sigma=0.0, bias=0.0, scale_factor=0.0) for c in suite.channels)
+    meas = sense(tr, dataclasses.replace(suite, channels=quiet, site=RadarSite(north=-40e3, east=-30e3)))
+    for c in suite.channels:
+        meas[c.name].attrs["sigma"] = c.sigma
+    assert meas.attrs["radar_site_north"] == -40e3
+    ds = estimate(meas, example=5).dataset
+    for q in ("phi", "theta"):
+        mean = np.degrees(np.mean(ds[q].values - np.interp(ds.time, tr.time, tr[q].values)))
+        # a sixth of the smallest sigma (roll's 0.21 deg): the noiseless record's floor
+        assert abs(mean) < 0.035, (q, mean)
+
+
 def test_earth_model_choice_and_its_errors(truth):
     ds = _noiseless(truth, ["phi", "theta", "psi", "ax", "ay", "az", "range", "bearing", "h", "wind_n",
                             "wind_e", "wind_d"])

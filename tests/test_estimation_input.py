@@ -925,7 +925,14 @@ def test_a_frozen_channel_fails_the_estimate_by_name(channel, attitude):
     assert estimate(meas, example=1, attitude=attitude).success     # the record before it froze
     declared = stuck.copy(deep=True)
     declared[channel].attrs["sensor_quantization"] = 1e-6
-    assert "frozen" not in estimate(declared, example=1, attitude=attitude).message
+    msg = estimate(declared, example=1, attitude=attitude).message
+    if channel == "psi":
+        # a step of 1e-6 rad does not explain a heading held through the turn: the fit of the
+        # other channels leaves it by degrees (the quantized channels' check, api._stuck_quantized)
+        assert "frozen data: psi repeats one value" in msg and "stuck sensor on a quantized record" in msg
+    else:
+        # declared a recorder's resolution, the repeats are data where the fit stays near them
+        assert "frozen" not in msg
     if channel == "alpha" and attitude == "euler":
         # an FDR's alpha in 0.35 deg steps (sigma 0.1 deg) repeats by rounding: not frozen
         fdr = meas.copy(deep=True)
@@ -1108,3 +1115,38 @@ def test_the_quaternion_result_reports_its_solve_time():
     assert 0 < res.extra["solve_time_s"] <= res.wall_time_s
     chk = estimate(_example3(), example=3, check_only=True)
     assert chk.wall_time_s > 0
+
+
+def test_a_stuck_quantized_channel_fails_where_a_steady_one_does_not():
+    """Quantized channels repeat by rounding, so their repeats are judged against the fit: a
+    stuck FDR alpha or altimeter "converged" with the alpha bias and the winds 3 sigmas off, or
+    h 25 sigmas off. Here (the default flight, example 4's channels with the air data) alpha on
+    0.1-deg steps with 0.1 deg of noise, stuck over the climb onset, fails; the same record
+    unstuck passes."""
+    from testbed.sim.fly import fly_cached
+
+    truth = fly_cached()
+    meas = sense(truth, load_suite("example4"), seed=2)
+    air = sense(truth, load_suite("example1"), seed=2)
+    step = np.radians(0.1)
+    for c in ("tas", "beta"):
+        meas[c] = air[c]
+    alpha = np.round(air["alpha"].values / step) * step
+    meas["alpha"] = ("time", alpha, {"units": "rad", "sigma": float(np.radians(0.1)), "sensor_quantization": step})
+    cfg = example_config(4)
+    cfg = cfg.with_(fit=cfg.fit + ("tas", "alpha", "beta"))      # example 4's channels and the air data
+    ok = estimate(meas, cfg)
+    assert ok.success, ok.message
+    stuck = alpha.copy()
+    t = meas.time.values
+    w = (t >= 10.0) & (t <= 30.0)
+    stuck[w] = stuck[np.argmax(w)]
+    meas["alpha"] = ("time", stuck, meas["alpha"].attrs)
+    bad = estimate(meas, cfg)
+    assert not bad.success and "alpha repeats one value" in bad.message and "stuck sensor on a quantized" in bad.message
+    # held over steady flight (60-80 s: alpha moves 0.03 deg) it is within a step of the fit: passes
+    steady = alpha.copy()
+    w = (t >= 60.0) & (t <= 80.0)
+    steady[w] = steady[np.argmax(w)]
+    meas["alpha"] = ("time", steady, meas["alpha"].attrs)
+    assert estimate(meas, cfg).success

@@ -353,6 +353,47 @@ def _looks_noiseless(problem, resid) -> bool:
     return bool(scales) and float(np.median(scales)) < CHANNEL_OVERFIT_NOTE
 
 
+#: A quantized channel's repeated value is "stuck" where the fit of the other channels leaves it
+#: by more than this many recording steps and STUCK_SIGMAS of its sigma within the stretch.
+#: Measured on FDR-like records (0.1-0.35 deg, 25 ft steps, noise below the step): a steady
+#: channel's repeats at most 0.4 step off the fit; alpha stuck for 20 s 8 steps (7.7 sigma), an
+#: altimeter 6.4 (13 sigma). On the default flight (alpha in 0.1-deg steps with 0.1 deg of noise)
+#: alpha stuck over the climb onset 3.5 steps (3.3 sigma), held over steady flight 0.8. (Runs
+#: of equal values need noise below the step, so the sigma, mostly the quantization's, is about
+#: 0.3 step, and the steps decide.)
+STUCK_STEPS = 2.0
+STUCK_SIGMAS = 3.0
+
+
+def _stuck_quantized(problem, ds) -> list:
+    """Sentences for quantized channels' repeated values that the fit says are stuck
+    (:attr:`RecordProblem.repeated`): the model, made from every other channel too, moves by
+    more than STUCK_STEPS steps and STUCK_SIGMAS sigmas away from the repeated value within
+    the stretch. A steady channel repeats by rounding and stays within a step of its fit; a
+    stuck FDR alpha, theta or altimeter "converged" before, with its channel's bias 3 sigmas
+    off and the winds 3 sigmas off, or h 25 sigmas off."""
+    out = []
+    t = problem.t
+    for c, ta, tb, value, grid in getattr(problem, "repeated", None) or []:
+        name = f"residual_{c}"
+        if name not in ds or c not in problem.channels:
+            continue
+        w = (t >= ta) & (t <= tb)
+        r = np.asarray(ds[name].values, float)[w]
+        r = r[np.isfinite(r)]
+        if r.size == 0:
+            continue
+        sigma = float(problem.sigma[problem.channels.index(c)])
+        dev = float(np.max(np.abs(r)))
+        if dev > STUCK_STEPS * grid and dev > STUCK_SIGMAS * sigma:
+            unit = SI_UNITS[CHANNELS[c]]
+            out.append(f"{c} repeats one value ({value + 0.0:.6g} {unit}) over {r.size} samples, "
+                       f"{ta - t[0]:.6g}-{tb - t[0]:.6g} s into the record, while the fit of the other channels "
+                       f"leaves it by up to {dev:.3g} {unit} ({dev / grid:.1f} of its {grid:.3g}-{unit} steps, "
+                       f"{dev / sigma:.1f} sigmas): a stuck sensor on a quantized record (set those samples to NaN)")
+    return out
+
+
 def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | None:
     """A note naming the fitted channels whose residuals are far smaller than their sigma."""
     # not a wind: a forecast wind's sigma is its forecast's error, often far above the fit's
@@ -362,8 +403,14 @@ def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | 
         return None
     return ("the residuals of " + ", ".join(low) + " are far smaller than their stated sigmas (squared residual "
             f"in sigmas, median / 0.455, below {CHANNEL_OVERFIT_NOTE:g}; on the shipped maneuvers at least 0.05): the sigma "
-            "looks overstated (a [measurement_sigma] in degrees, which the estimation file reads as SI, rad?), the "
-            "channel is underweighted and the estimates' sigmas too wide")
+            "looks overstated (a sigma in degrees read as rad: a [measurement_sigma] is SI), the channel is "
+            "underweighted and the estimates' sigmas too wide; or the forcing weights (Q) are loose enough for the fit "
+            "to follow this channel's noise sample by sample (a dense record: tune them, testbed tune)")
+
+
+def _tenths(seconds: float) -> str:
+    """Seconds to 0.1 s, without a trailing ".0" (1700000000, 3725.3)."""
+    return f"{float(seconds):.1f}".rstrip("0").rstrip(".")
 
 
 def _channel_misfit_verdict(bad) -> tuple[str | None, str | None]:
@@ -650,7 +697,7 @@ def _local_misfit_note(problem, sol, top: int = 3, resid=None) -> tuple[str | No
     t0, unit = 0.0, "s"
     origin = getattr(problem, "raw", {}).get("time", {}).get("time_origin")
     if origin:      # times from an epoch ("seconds since 1970-01-01"): say where in the record
-        t0, unit = float(problem.t[0]), f"s into the record (its first sample {problem.t[0]:.0f} s since {origin})"
+        t0, unit = float(problem.t[0]), f"s into the record (its first sample {_tenths(problem.t[0])} s since {origin})"
     where = ", ".join(f"{c} at {_seconds(a - t0, b - t0)} {unit if i == 0 else 's'} ({v:.1f} over {n} samples)"
                       for i, (v, c, a, b, n) in enumerate(bad[:top]))
     more = f" and {len(bad) - top} more channel(s)" if len(bad) > top else ""
@@ -742,7 +789,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                          f"{MAX_REDUCED_CHI2:g}) and the Student-t's bursts carry it: a maneuver the weights are too "
                          "stiff for (tune them: testbed tune, and compare), or a misfit the bursts absorb (mis-stated "
                          "sigmas, an unmodelled instrument error); the sigmas where it bursts are the least sure")
-    stuck = getattr(problem, "frozen", None)
+    stuck = list(getattr(problem, "frozen", None) or []) + _stuck_quantized(problem, ds)
     frozen = frozen_note = None
     if stuck and not _looks_noiseless(problem, resid):
         frozen = ("frozen data: " + "; ".join(stuck) + " -- the estimate follows the held value and trades it with "

@@ -87,7 +87,13 @@ class EarthModel:
     free_air : tuple of 2 float
         ``g(H) = gamma0 (1 - c1 H + c2 H^2)``, H the height above the ellipsoid. [m-1, m-2]
     origin_alt : float
-        Site height above the ellipsoid; ``H = origin_alt + h``. [m]
+        Height of the tangent point (the frame's origin) above the ellipsoid. [m]
+    site_offset : tuple of 3 float
+        Where the record's positions are measured from (its radar site), as north, east, up
+        of the tangent point's frame (a sensors file's moved site: ``radar_site_north``,
+        ``_east``, ``_up``); the vertical's tilt and the height are the aircraft's from the
+        tangent point: ``north + site_offset[0]`` ..., ``H = origin_alt + h + site_offset[2]``
+        (a site moved 50 km biased roll and pitch by -0.145 / -0.051 deg without it). [m]
     """
 
     omega_ned: np.ndarray
@@ -96,10 +102,12 @@ class EarthModel:
     gamma0: float
     free_air: tuple
     origin_alt: float
+    site_offset: tuple = (0.0, 0.0, 0.0)
 
     @classmethod
-    def at_site(cls, lat0: float, origin_alt: float = 0.0) -> "EarthModel":
-        """The Earth model of a site at geodetic latitude ``lat0`` [rad], height ``origin_alt`` [m]."""
+    def at_site(cls, lat0: float, origin_alt: float = 0.0, site_offset=(0.0, 0.0, 0.0)) -> "EarthModel":
+        """The Earth model of a tangent frame at geodetic latitude ``lat0`` [rad], height
+        ``origin_alt`` [m], for positions measured from ``site_offset`` in it [m]."""
         sl2 = np.sin(lat0) ** 2
         w = 1.0 - frames.WGS84_E2 * sl2
         N = frames.WGS84_A / np.sqrt(w)
@@ -110,11 +118,12 @@ class EarthModel:
         c2 = 3.0 / frames.WGS84_A ** 2
         return cls(omega_ned=OMEGA_EARTH * np.array([np.cos(lat0), 0.0, -np.sin(lat0)]),
                    radius_north=float(M + origin_alt), radius_east=float(N + origin_alt),
-                   gamma0=float(gamma0), free_air=(float(c1), float(c2)), origin_alt=float(origin_alt))
+                   gamma0=float(gamma0), free_air=(float(c1), float(c2)), origin_alt=float(origin_alt),
+                   site_offset=tuple(float(x) for x in site_offset))
 
     def gravity(self, h):
         """Normal gravity ``g`` and ``dg/dh`` at height ``h`` above the site. [m s-2], [s-2]"""
-        H = self.origin_alt + np.asarray(h, float)
+        H = self.origin_alt + self.site_offset[2] + np.asarray(h, float)
         c1, c2 = self.free_air
         return self.gamma0 * (1.0 - c1 * H + c2 * H * H), self.gamma0 * (-c1 + 2.0 * c2 * H)
 
@@ -130,6 +139,7 @@ class EarthModel:
             Partials of ``g_ned``. [s-2]
         """
         north, east, h = (np.asarray(x, float) for x in (north, east, h))
+        north, east = north + self.site_offset[0], east + self.site_offset[1]     # from the tangent point
         s = np.stack([-north / self.radius_north, -east / self.radius_east, np.ones_like(north)], 1)
         rho = np.sqrt(np.einsum("ni,ni->n", s, s))
         u = s / rho[:, None]
@@ -426,8 +436,8 @@ def _specific_force(k, geometry: Geometry) -> Quantity:
 def _gyro_rates(k, geometry: Geometry) -> Quantity:
     """What rate gyros read: the body rates relative to the site frame and, on the rotating
     Earth (``geometry.earth``), the Earth's rotation in body axes, ``omega + L Omega_ned``
-    (7.3e-5 rad/s at most: unmodelled, a 0.004-deg/s bias that integrates to 0.7 deg of
-    attitude over 180 s)."""
+    (7.3e-5 rad/s at most; left out of the model it would be a 0.004-deg/s bias, which
+    integrates to 0.7 deg of attitude over 180 s)."""
     if "gyro" in k._memo:
         return k._memo["gyro"]
     w = k.omega()

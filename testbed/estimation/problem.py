@@ -79,7 +79,11 @@ def earth_model_of(meas: xr.Dataset, choice: str, source: str) -> EarthModel | N
     if not -90.0 <= lat <= 90.0:
         raise FlightDataError(f"{source}: attribute origin_lat = {lat!r}; expected degrees in [-90, 90]")
     alt = global_number("origin_alt", meas.attrs.get("origin_alt", meas.attrs.get("truth_origin_alt", 0.0)), source)
-    return EarthModel.at_site(np.radians(lat), alt)
+    # positions measured from a moved radar site (testbed sense's [site]): the tilt and the
+    # height are the aircraft's from the tangent point, where origin_lat / origin_alt are
+    offset = tuple(global_number(a, meas.attrs.get(a, 0.0), source)
+                   for a in ("radar_site_north", "radar_site_east", "radar_site_up"))
+    return EarthModel.at_site(np.radians(lat), alt, offset)
 
 
 def earth_model_note(meas: xr.Dataset, choice: str, fit, calibration=()) -> str | None:
@@ -518,6 +522,12 @@ class RecordProblem:
     #: Fitted channels that look frozen (:func:`frozen_stretch`), one sentence each: the
     #: verdict fails such an estimate.
     frozen: list = field(default_factory=list)
+    #: Repeated-value stretches of quantized channels (``sensor_quantization``, or values on a
+    #: recording step coarser than half the sigma), which repeat by rounding and so are not
+    #: judged before the fit: ``(channel, t_first, t_last, value, step)`` each
+    #: (:func:`repeated_stretches`). The verdict judges them against the fit
+    #: (``api._stuck_quantized``).
+    repeated: list = field(default_factory=list)
 
     def __post_init__(self):
         """What both attitude models derive from the data: intervals, sample mask, angle
@@ -1070,6 +1080,24 @@ FROZEN_MIN_SAMPLES = 10
 FROZEN_MIN_SECONDS = 10.0
 
 
+def repeated_stretches(t, values):
+    """Every run of equal consecutive finite samples of at least :data:`FROZEN_MIN_SAMPLES`
+    samples over at least :data:`FROZEN_MIN_SECONDS`, as ``(count, t_first, t_last, value)``
+    (NaN between them does not break a run)."""
+    idx = np.flatnonzero(np.isfinite(values))
+    if idx.size < FROZEN_MIN_SAMPLES:
+        return []
+    v = values[idx]
+    change = np.flatnonzero(v[1:] != v[:-1]) + 1
+    starts, ends = np.r_[0, change], np.r_[change, v.size]
+    out = []
+    for a, b in zip(starts, ends):
+        ta, tb = float(t[idx[a]]), float(t[idx[b - 1]])
+        if b - a >= FROZEN_MIN_SAMPLES and tb - ta >= FROZEN_MIN_SECONDS:
+            out.append((int(b - a), ta, tb, float(v[a])))
+    return out
+
+
 def frozen_stretch(t, values):
     """The longest run of equal consecutive finite samples of a channel, as ``(count, t_first,
     t_last, value)`` if it holds at least :data:`FROZEN_MIN_SAMPLES` samples over at least
@@ -1339,6 +1367,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
     raw = {"time": dict(meas["time"].attrs)}
     quantized = {}
     frozen = []
+    repeated = []
     for j, c in enumerate(fit):
         vals, attrs = channel_si(meas, c, source)
         if np.any(np.isinf(vals)):
@@ -1387,7 +1416,13 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         sigma[j] = s
         raw[c] = attrs
         held = _one_number(attrs.get("sensor_hold"))
-        if not (step is not None and step > 0) and not held and not c.startswith("wind"):
+        rounded = step is not None and step > 0
+        if not held and not c.startswith("wind") and (rounded or frozen_stretch(t, vals) is not None):
+            grid = step if rounded else recorded_step(vals)
+            if rounded or grid > 0.5 * s:
+                # repeats by rounding: judged after the fit, against what the other channels say
+                repeated.extend((c, ta, tb, value, float(grid)) for _, ta, tb, value in repeated_stretches(t, vals))
+        if not rounded and not held and not c.startswith("wind"):
             # a forecast wind may be constant by design, a held (sensor_hold) or quantized channel
             # repeats its values; an instrument's noisy reading does not
             hit = frozen_stretch(t, vals)
@@ -1459,7 +1494,7 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
                         r_acc=np.array(cfg.accelerometer_position, float), gravity=gravity, earth=earth)
     return Problem(t=t, model=model, channels=list(fit), z=z, sigma=sigma, wind_input=wind_input,
                    geometry=geometry, P0_inv=P0_inv, x0_prior=x0_prior, config=cfg, dropped=dropped,
-                   source=source, raw=raw, record_summary=summary, frozen=frozen,
+                   source=source, raw=raw, record_summary=summary, frozen=frozen, repeated=repeated,
                    notes=_notes(meas, cfg, fit, earth, model) + geometry_notes
                    + ([gap_note] if gap_note else [])
                    + ([gravity_note] if gravity_note and not model.has("h") and {"ax", "ay", "az"} & set(fit) else []))

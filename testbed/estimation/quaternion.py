@@ -997,7 +997,8 @@ def build_quaternion_problem(meas: xr.Dataset, config: EstimationConfig,
                              # the Euler problem's config: the sensor positions resolved from the file
                              config=cfg.with_(air_data_position=pb.config.air_data_position,
                                               accelerometer_position=pb.config.accelerometer_position),
-                             notes=list(pb.notes), record_summary=pb.record_summary, frozen=list(pb.frozen))
+                             notes=list(pb.notes), record_summary=pb.record_summary, frozen=list(pb.frozen),
+                             repeated=list(pb.repeated))
 
 
 def check_quaternion_observability(problem: QuaternionProblem, q0, x0, d, **kw):

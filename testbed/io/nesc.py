@@ -130,6 +130,13 @@ def nesc_truth(path, *, site_north: float = -20000.0, site_east: float = -15000.
         "p": var(rates[:, 0], "rad s-1", "body roll rate relative to the Earth", "NESC inertial rate minus Earth rate"),
         "q": var(rates[:, 1], "rad s-1", "body pitch rate relative to the Earth", "NESC inertial rate minus Earth rate"),
         "r": var(rates[:, 2], "rad s-1", "body yaw rate relative to the Earth", "NESC inertial rate minus Earth rate"),
+        # what a gyro reads (as JSBSim truth files carry it): the sensor models read these
+        "p_inertial": var(rates_inertial[:, 0], "rad s-1", "body roll rate relative to inertial space",
+                          "NESC bodyAngularRateWrtEi"),
+        "q_inertial": var(rates_inertial[:, 1], "rad s-1", "body pitch rate relative to inertial space",
+                          "NESC bodyAngularRateWrtEi"),
+        "r_inertial": var(rates_inertial[:, 2], "rad s-1", "body yaw rate relative to inertial space",
+                          "NESC bodyAngularRateWrtEi"),
         "ax": var(f_body[:, 0], "m s-2", "specific force, body x", "derived: flat relation, 5-point dv/dt"),
         "ay": var(f_body[:, 1], "m s-2", "specific force, body y", "derived: flat relation, 5-point dv/dt"),
         "az": var(f_body[:, 2], "m s-2", "specific force, body z", "derived: flat relation, 5-point dv/dt"),

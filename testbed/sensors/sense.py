@@ -61,6 +61,9 @@ __all__ = ["sense", "add_parser", "run", "main", "CIRCULAR_CHANNELS", "truth_rat
 #: true is always in [-pi, pi)).
 CIRCULAR_CHANNELS = frozenset({"phi", "psi", "bearing"})
 
+#: The Earth's rotation rate (WGS-84). [rad s-1]
+OMEGA_EARTH = 7.292115e-5
+
 # A rate may exceed the truth rate by this relative amount (rounding of 1 / median step).
 _RATE_RTOL = 1e-9
 
@@ -109,6 +112,15 @@ class _Truth:
                 self.get("phi", key, "(or qw, qx, qy, qz) for the attitude of the lever arm")
             self._cache["L"] = L
         return self._cache["L"]
+
+    def round_earth_lat(self) -> float | None:
+        """The truth's site latitude [deg] where it states a round, rotating Earth
+        (``origin_lat``, and no ``earth_model = "flat"``: the estimator's rule), else None."""
+        attrs = self.ds.attrs
+        lat = attrs.get("origin_lat")
+        if lat is None or str(attrs.get("earth_model", "")).strip().lower() == "flat":
+            return None
+        return float(lat)
 
     def site_ned(self) -> tuple[float, float, float]:
         """Radar site (north, east, up) in the truth's frame."""
@@ -162,6 +174,13 @@ class _Truth:
             # a gyro reads the rate relative to inertial space: the Earth-relative rate plus the
             # Earth's rotation in body axes (JSBSim's truth carries both; up to 0.004 deg/s apart)
             return self.get(f"{name}_inertial", key)
+        if name in ("p", "q", "r") and self.round_earth_lat() is not None:
+            # a round-Earth truth with only the Earth-relative rates: add the Earth's rotation
+            # (site NED axes, rotated to body), as the estimator's round-Earth model expects
+            lat = np.radians(self.round_earth_lat())
+            omega = OMEGA_EARTH * np.array([np.cos(lat), 0.0, -np.sin(lat)])
+            earth = np.einsum("nij,j->ni", self.dcm(key), omega)
+            return self.get(name, key) + earth[:, "pqr".index(name)]
         return self.get(name, key)  # rates, attitude, winds: the same anywhere on the airframe
 
 
