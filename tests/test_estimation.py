@@ -778,3 +778,12 @@ def test_the_likelihood_and_its_filter_from_one_sweep_are_the_two_sweeps():
     assert one.keys() == two.keys()
     for h in one:
         assert one[h]["grad_ln_q"] == pytest.approx(two[h]["grad_ln_q"], rel=1e-9, abs=1e-9)
+
+
+def test_check_report_units_of_states_and_parameters():
+    from testbed.estimation.observability import state_unit
+
+    expect = {"phi": "rad", "psi_ddot": "rad s-2", "north_dot": "m s-1", "h_ddot": "m s-2", "wind_d": "m s-1",
+              "p": "rad s-1", "q_dot": "rad s-2", "rot_x": "rad", "alpha_bias": "rad", "ax_bias": "m s-2",
+              "tas_scale_factor": "1", "beta_delay": "s"}
+    assert {k: state_unit(k) for k in expect} == expect
