@@ -65,6 +65,8 @@ __all__ = [
     "ned_from_geodetic",
     "geodetic_from_ned",
     "local_to_site_rotation",
+    "OMEGA_EARTH",
+    "earth_rate_ned",
 ]
 
 #: WGS-84 semi-major axis. [m]
@@ -73,6 +75,8 @@ WGS84_A = 6378137.0
 WGS84_F = 1.0 / 298.257223563
 #: WGS-84 first eccentricity squared. [1]
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+#: The Earth's rotation rate (WGS-84). [rad s-1]
+OMEGA_EARTH = 7.292115e-5
 
 # Below this |cos(theta)| the 3-2-1 Euler angles are at gimbal lock: roll and yaw are no
 # longer separable, so euler_from_dcm / euler_from_quat put all of the rotation about the
@@ -770,6 +774,23 @@ def geodetic_from_ned(north: float, east: float, up: float, lat0: float, lon0: f
         lon += (east - e) / (R * np.cos(lat))
         alt += (up + d)
     return float(lat), float(lon), float(alt)
+
+
+def earth_rate_ned(lat):
+    """The Earth's rotation in the NED axes at geodetic latitude ``lat``.
+
+    Parameters
+    ----------
+    lat : array_like, shape (...)
+        Geodetic latitude. [rad]
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        ``OMEGA_EARTH [cos lat, 0, -sin lat]``. [rad s-1]
+    """
+    lat = _f(lat)
+    return OMEGA_EARTH * np.stack([np.cos(lat), np.zeros_like(lat), -np.sin(lat)], -1)
 
 
 def local_to_site_rotation(lat, lon, lat0, lon0):

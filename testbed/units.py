@@ -176,6 +176,13 @@ def _article(word: str) -> str:
     return "an" if word[:1].lower() in "aeiou" else "a"
 
 
+def unknown_unit_hint(unit) -> str:
+    """What to say of a unit string that is not read (" (... write 'nmi')" for "NM", else "")."""
+    if normalize_unit(unit) == "nm":
+        return f" ({str(unit).strip()!r} reads as nanometres in SI and as nautical miles in aviation: write 'nmi')"
+    return ""
+
+
 def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = "<dataset>"):
     """Convert values to SI (angles to radians).
 
@@ -211,8 +218,7 @@ def to_si(values, unit, *, dimension: str, name: str = "<value>", source: str = 
         raise FlightDataError(f"{source}: variable {name!r} has no 'units' attribute; expected {expect}")
     u = parse_unit(unit)
     if u is None:
-        hint = (f" ({str(unit).strip()!r} reads as nanometres in SI and as nautical miles in aviation: write 'nmi')"
-                if normalize_unit(unit) == "nm" else "")
+        hint = unknown_unit_hint(unit)
         raise FlightDataError(f"{source}: variable {name!r} has units {unit!r}, which is not a known unit{hint}; "
                               f"expected {expect}")
     if u.dimension != dimension:

@@ -85,19 +85,19 @@ def _smack_method(problem, x0, d, check=None):
     profile (:func:`.profile.heading_search`: the same optimum, 3x fewer iterations on JSBSim
     flights)."""
     cfg = problem.config
-    if needs_heading_profile(problem) and not problem.delayed and getattr(problem, "forcing_scale", None) is None:
-        report = {}
+    report = {}
+    # (the Student-t forcing, whose scales the search would not see, is refused on such records)
+    if needs_heading_profile(problem) and not problem.delayed:
         sol = heading_search(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check,
                              report=report)
         if sol is not None:
             return sol
-        plain = smack.solve(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
-        if report.get("spent"):
-            # said, with the work it cost (not counted in the plain iteration's iterations)
-            plain.heading_search_note = (f"the search along the heading's profile gave up after {report['spent']} "
-                                         f"iterations ({report['why']}); plain SMACK from the guess")
-        return plain
-    return smack.solve(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
+    plain = smack.solve(problem, x0, d, max_iterations=cfg.max_iterations, rel_tol=cfg.rel_tol, check=check)
+    if report.get("spent"):
+        # said, with the work it cost (not counted in the plain iteration's iterations)
+        plain.heading_search_note = (f"the search along the heading's profile gave up after {report['spent']} "
+                                     f"iterations ({report['why']}); plain SMACK from the guess")
+    return plain
 
 
 def _ekf_rts_method(problem, x0, d, check=None):
@@ -325,13 +325,12 @@ def _residual_scales(problem, resid) -> list:
     return out
 
 
-def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
+def _channel_misfits(scales, min_samples: int = 10) -> list:
     """``[(squared residual scale, channel, samples)]`` over the whole record, worst first, of
     the channels above :data:`MAX_REDUCED_CHI2` with at least ``min_samples``. The scale is
     robust, ``median(r^2) / 0.455`` (1 for unit-variance residuals), so that it measures the
     channel throughout: a stretch the fit misses is the local misfit's (a 10 s slip of theta
-    by 3 deg: mean of r^2 18.2 over the record, this 1.3)."""
-    scales = _residual_scales(problem, problem.whitened_residuals(sol) if resid is None else resid)
+    by 3 deg: mean of r^2 18.2 over the record, this 1.3). ``scales``: :func:`_residual_scales`'."""
     return sorted(((v, c, n) for c, v, n in scales if n >= min_samples and v > MAX_REDUCED_CHI2), reverse=True)
 
 
@@ -344,13 +343,12 @@ def _channel_misfits(problem, sol, min_samples: int = 10, resid=None) -> list:
 CHANNEL_OVERFIT_NOTE = 0.02
 
 
-def _looks_noiseless(problem, resid) -> bool:
+def _looks_noiseless(scales) -> bool:
     """Whether most fitted channels' residuals are far below their sigmas (a simulation's
-    noiseless check): there a constant rate repeats exactly, which is no frozen sensor."""
-    if resid is None:
-        return False
-    scales = [v for _, v, _ in _residual_scales(problem, resid)]
-    return bool(scales) and float(np.median(scales)) < CHANNEL_OVERFIT_NOTE
+    noiseless check): there a constant rate repeats exactly, which is no frozen sensor.
+    ``scales``: :func:`_residual_scales`' (None: no residuals)."""
+    values = [v for _, v, _ in scales or []]
+    return bool(values) and float(np.median(values)) < CHANNEL_OVERFIT_NOTE
 
 
 #: A quantized channel's repeated value is "stuck" where the fit of the other channels leaves it
@@ -394,10 +392,11 @@ def _stuck_quantized(problem, ds) -> list:
     return out
 
 
-def _overstated_sigma_note(problem, sol, resid, min_samples: int = 10) -> str | None:
-    """A note naming the fitted channels whose residuals are far smaller than their sigma."""
+def _overstated_sigma_note(scales, min_samples: int = 10) -> str | None:
+    """A note naming the fitted channels whose residuals are far smaller than their sigma
+    (``scales``: :func:`_residual_scales`')."""
     # not a wind: a forecast wind's sigma is its forecast's error, often far above the fit's
-    low = [f"{c} ({v:.2g})" for c, v, n in _residual_scales(problem, resid)
+    low = [f"{c} ({v:.2g})" for c, v, n in scales
            if c not in WIND_STATES and n >= min_samples and v < CHANNEL_OVERFIT_NOTE]
     if not low:
         return None
@@ -764,10 +763,12 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
         resid = lin.r
     else:
         resid = problem.whitened_residuals(sol)
-    channel_fail, channel_note = (_channel_misfit_verdict(_channel_misfits(problem, sol, resid=resid))
-                                  if resid is not None else (None, None))
+    # the robust scale of every channel's residuals, once for the three checks that read it
+    scales = _residual_scales(problem, resid) if resid is not None else None
+    channel_fail, channel_note = (_channel_misfit_verdict(_channel_misfits(scales))
+                                  if scales is not None else (None, None))
     misfit = misfit or channel_fail
-    overstated = _overstated_sigma_note(problem, sol, resid) if resid is not None else None
+    overstated = _overstated_sigma_note(scales) if scales is not None else None
     local, gross = _local_misfit_note(problem, sol, resid=resid)       # 0.5 ms of a ~30 ms estimate
     # a stretch the model does not describe at all explains what a bias score would see there
     if success and not misfit and not gross and not undetermined:
@@ -791,7 +792,7 @@ def verdict(problem, sol, ds, attitude: str) -> tuple[bool, str]:
                          "sigmas, an unmodelled instrument error); the sigmas where it bursts are the least sure")
     stuck = list(getattr(problem, "frozen", None) or []) + _stuck_quantized(problem, ds)
     frozen = frozen_note = None
-    if stuck and not _looks_noiseless(problem, resid):
+    if stuck and not _looks_noiseless(scales):
         frozen = ("frozen data: " + "; ".join(stuck) + " -- the estimate follows the held value and trades it with "
                   "the states and winds (not to be trusted)")
     elif stuck:
@@ -961,6 +962,21 @@ def _estimate_one_record(meas, cfg, source, check_only=False, lean=False):
                           cfg, pb, sol, time.perf_counter() - t0, {"solve_time_s": t_solve})
 
 
+#: A multi-run estimate's attributes that are each run's words ("run 101: ... | run 202: ..."),
+#: even where the runs say the same.
+PER_RUN_TEXT = ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note",
+                "forcing_model", "forcing_em")
+
+
+def _put_per_run_text(ds, key, values, labels) -> None:
+    """``ds.attrs[key]`` as the runs' values labelled by run (``"run 101: ... | run 202: ..."``),
+    runs without one left out; no attribute where none has one."""
+    ds.attrs.pop(key, None)
+    per_run = [f"run {labels[i]}: {v}" for i, v in enumerate(values) if v is not None and str(v) != ""]
+    if per_run:
+        ds.attrs[key] = " | ".join(per_run)
+
+
 def _same_attr(a, b) -> bool:
     """Whether two attribute values (numbers, strings or arrays) are equal."""
     try:
@@ -1053,31 +1069,23 @@ def _estimate(meas, config, example, method, attitude, check_only, source, lean=
             from testbed.io import convert_to_si, record_summary
 
             ds.attrs["measurements_summary"] = record_summary(convert_to_si(meas[chans], source), chans)
-            for key in ("notes", "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note",
-                        "forcing_model", "forcing_em"):
+            for key in PER_RUN_TEXT:
                 # each run's words, said as its own
-                per_run = [f"run {labels[i]}: {d.attrs[key]}" for i, d in enumerate(dsets) if d.attrs.get(key)]
-                ds.attrs.pop(key, None)
-                if per_run:
-                    ds.attrs[key] = " | ".join(per_run)
+                _put_per_run_text(ds, key, [d.attrs.get(key) for d in dsets], labels)
             # the record's title, not run 0's ("... [run 0]")
             ds.attrs["title"] = f"estimate ({cfg.method}, {cfg.attitude}) of: {source}"
-            done = {"converged", "iterations", "message", "reduced_chi2", "measurements_summary", "title", "notes",
-                    "local_misfit", "heading_sigma_note", "weakly_determined", "heading_profile_note", "forcing_model",
-                    "forcing_em"}
+            done = {"converged", "iterations", "message", "reduced_chi2", "measurements_summary", "title",
+                    *PER_RUN_TEXT}
             for key in sorted({k for d in dsets for k in d.attrs} - done):
                 # every attribute that differs between runs is per run (run 0's heading profile
                 # sigma, 22.4 deg, stood for runs whose own were 15.5 and 15.2)
                 vals = [d.attrs.get(key) for d in dsets]
                 if all(_same_attr(v, vals[0]) for v in vals[1:]):
                     continue
-                ds.attrs.pop(key, None)
                 if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in vals):
                     ds.attrs[key] = np.array(vals, dtype=float)
                 else:
-                    per_run = [f"run {labels[i]}: {v}" for i, v in enumerate(vals) if v is not None and str(v) != ""]
-                    if per_run:
-                        ds.attrs[key] = " | ".join(per_run)
+                    _put_per_run_text(ds, key, vals, labels)
         if ok:     # every run has its dataset, and ds's notes are theirs, per run
             msg = "all runs converged" + (f"; notes: {ds.attrs['notes']}" if ds is not None and ds.attrs.get("notes") else "")
         else:

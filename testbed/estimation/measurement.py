@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from testbed import frames
+from testbed.units import SI_UNITS
 
 __all__ = [
     "CHANNELS",
@@ -45,13 +46,14 @@ __all__ = [
     "Quantity",
     "EulerKinematics",
     "channel_value",
+    "state_unit",
     "channel_states",
     "EarthModel",
     "OMEGA_EARTH",
 ]
 
 #: Earth rotation rate (WGS-84). [rad s-1]
-OMEGA_EARTH = 7.292115e-5
+OMEGA_EARTH = frames.OMEGA_EARTH
 #: WGS-84 normal gravity at the equator and Somigliana's constant, and m = w^2 a^2 b / GM.
 _GAMMA_E, _SOMIGLIANA_K, _M_WGS84 = 9.7803253359, 0.00193185265241, 0.00344978600308
 
@@ -116,7 +118,7 @@ class EarthModel:
         f = frames.WGS84_F
         c1 = 2.0 / frames.WGS84_A * (1.0 + f + _M_WGS84 - 2.0 * f * sl2)
         c2 = 3.0 / frames.WGS84_A ** 2
-        return cls(omega_ned=OMEGA_EARTH * np.array([np.cos(lat0), 0.0, -np.sin(lat0)]),
+        return cls(omega_ned=frames.earth_rate_ned(lat0),
                    radius_north=float(M + origin_alt), radius_east=float(N + origin_alt),
                    gamma0=float(gamma0), free_air=(float(c1), float(c2)), origin_alt=float(origin_alt),
                    site_offset=tuple(float(x) for x in site_offset))
@@ -527,6 +529,28 @@ def channel_value(name: str, k, geometry: Geometry | None = None) -> Quantity:
             val = frm
         return Quantity(val, {s: np.einsum("ni,ni->n", g, d) for s, d in wq.jac.items()})
     raise KeyError(f"no measurement model for channel {name!r}; known: {sorted(CHANNELS)}")
+
+
+def state_unit(name: str) -> str:
+    """The SI unit of a state or parameter of the estimator (``phi`` rad, ``north_dot`` m s-1,
+    ``wind_n`` m s-1, ``alpha_bias`` rad, ``tas_scale_factor`` 1, ``beta_delay`` s)."""
+    if name.endswith("_scale_factor"):
+        return "1"
+    if name.endswith("_delay"):
+        return "s"
+    if name.endswith("_bias"):
+        base = name[:-len("_bias")]
+        return SI_UNITS[CHANNELS[base]] if base in CHANNELS else ""
+    order = 2 if name.endswith("_ddot") else 1 if name.endswith("_dot") else 0
+    base = name[:-5] if order == 2 else name[:-4] if order == 1 else name
+    if base.startswith("wind"):
+        return ("m s-1", "m s-2", "m s-3")[order]
+    if base in ("phi", "theta", "psi", "p", "q", "r") or base.startswith("rot_"):
+        order += 1 if base in ("p", "q", "r") else 0          # a rate chain starts at the rate
+        return ("rad", "rad s-1", "rad s-2", "rad s-3")[order]
+    if base in ("north", "east", "h"):
+        return ("m", "m s-1", "m s-2")[order]
+    return ""
 
 
 def channel_states(name: str, names) -> set:

@@ -14,35 +14,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .measurement import state_unit
 from .smack import _scaled_eig, backward_pass, implausible_sigmas
 
 __all__ = ["ObservabilityReport", "check_observability", "observability_report"]
-
-
-def state_unit(name: str) -> str:
-    """The SI unit of a state or parameter of the estimator (``phi`` rad, ``north_dot`` m s-1,
-    ``wind_n`` m s-1, ``alpha_bias`` rad, ``tas_scale_factor`` 1, ``beta_delay`` s)."""
-    from testbed.units import SI_UNITS
-
-    from .measurement import CHANNELS
-
-    if name.endswith("_scale_factor"):
-        return "1"
-    if name.endswith("_delay"):
-        return "s"
-    if name.endswith("_bias"):
-        base = name[:-len("_bias")]
-        return SI_UNITS[CHANNELS[base]] if base in CHANNELS else ""
-    order = 2 if name.endswith("_ddot") else 1 if name.endswith("_dot") else 0
-    base = name[:-5] if order == 2 else name[:-4] if order == 1 else name
-    if base.startswith("wind"):
-        return ("m s-1", "m s-2", "m s-3")[order]
-    if base in ("phi", "theta", "psi", "p", "q", "r") or base.startswith("rot_"):
-        order += 1 if base in ("p", "q", "r") else 0          # a rate chain starts at the rate
-        return ("rad", "rad s-1", "rad s-2", "rad s-3")[order]
-    if base in ("north", "east", "h"):
-        return ("m", "m s-1", "m s-2")[order]
-    return ""
 
 
 @dataclass

@@ -20,9 +20,10 @@ import numpy as np
 import xarray as xr
 
 from testbed import __version__, frames
+from testbed.units import SI_UNITS
 
 from .config import config_to_toml
-from .measurement import CHANNELS, channel_states, channel_value
+from .measurement import CHANNELS, channel_states, channel_value, state_unit
 from .smack import _robust_inv, smoothed_covariance, solution_information
 
 __all__ = ["OUTPUT_QUANTITIES", "estimate_dataset"]
@@ -41,8 +42,7 @@ _LONG = {"phi": "roll angle", "theta": "pitch angle", "psi": "yaw angle (heading
          "p": "roll rate", "q": "pitch rate", "r": "yaw rate",
          "ax": "specific force, body x", "ay": "specific force, body y", "az": "specific force, body z",
          "range": "radar slant range", "bearing": "radar bearing"}
-_SI = {"angle": "rad", "angular_rate": "rad s-1", "acceleration": "m s-2", "velocity": "m s-1",
-       "length": "m"}
+_SI = SI_UNITS           # the SI unit of each channel kind (testbed.units)
 
 
 def _determined(problem, name):
@@ -241,8 +241,7 @@ def _constants(problem, X, P0):
     data = {}
     for i in problem.model.const:
         nm = problem.names[i]
-        ch = nm.rsplit("_", 2)[0] if nm.endswith("_scale_factor") else nm.rsplit("_", 1)[0]
-        unit = "1" if nm.endswith("_scale_factor") else "s" if nm.endswith("_delay") else _SI[CHANNELS[ch]]
+        unit = state_unit(nm)
         data[nm] = ((), float(X[0, i]), {"units": unit, "long_name": f"estimated {nm.replace('_', ' ')}"})
         data[f"{nm}_sigma"] = ((), float(np.sqrt(max(P0[i, i], 0.0))),
                                {"units": unit, "long_name": f"1-sigma of the estimated {nm.replace('_', ' ')}"})

@@ -1080,16 +1080,23 @@ FROZEN_MIN_SAMPLES = 10
 FROZEN_MIN_SECONDS = 10.0
 
 
+def _runs(values):
+    """Runs of equal consecutive finite samples: ``(idx, v, starts, ends)``, ``v`` the finite
+    samples (at indices ``idx``), run k ``v[starts[k]:ends[k]]`` (NaN between samples does not
+    break a run)."""
+    idx = np.flatnonzero(np.isfinite(values))
+    v = values[idx]
+    change = np.flatnonzero(v[1:] != v[:-1]) + 1
+    return idx, v, np.r_[0, change], np.r_[change, v.size]          # ends exclusive
+
+
 def repeated_stretches(t, values):
     """Every run of equal consecutive finite samples of at least :data:`FROZEN_MIN_SAMPLES`
     samples over at least :data:`FROZEN_MIN_SECONDS`, as ``(count, t_first, t_last, value)``
     (NaN between them does not break a run)."""
-    idx = np.flatnonzero(np.isfinite(values))
-    if idx.size < FROZEN_MIN_SAMPLES:
+    if np.count_nonzero(np.isfinite(values)) < FROZEN_MIN_SAMPLES:
         return []
-    v = values[idx]
-    change = np.flatnonzero(v[1:] != v[:-1]) + 1
-    starts, ends = np.r_[0, change], np.r_[change, v.size]
+    idx, v, starts, ends = _runs(values)
     out = []
     for a, b in zip(starts, ends):
         ta, tb = float(t[idx[a]]), float(t[idx[b - 1]])
@@ -1102,13 +1109,9 @@ def frozen_stretch(t, values):
     """The longest run of equal consecutive finite samples of a channel, as ``(count, t_first,
     t_last, value)`` if it holds at least :data:`FROZEN_MIN_SAMPLES` samples over at least
     :data:`FROZEN_MIN_SECONDS`, else None. NaN (no sample) between them does not break a run."""
-    idx = np.flatnonzero(np.isfinite(values))
-    if idx.size < FROZEN_MIN_SAMPLES:
+    if np.count_nonzero(np.isfinite(values)) < FROZEN_MIN_SAMPLES:
         return None
-    v = values[idx]
-    change = np.flatnonzero(v[1:] != v[:-1]) + 1
-    starts = np.r_[0, change]
-    ends = np.r_[change, v.size]                      # exclusive
+    idx, v, starts, ends = _runs(values)
     k = int(np.argmax(ends - starts))
     count = int(ends[k] - starts[k])
     ta, tb = float(t[idx[starts[k]]]), float(t[idx[ends[k] - 1]])
@@ -1119,6 +1122,8 @@ def frozen_stretch(t, values):
 
 #: Values loggers write for "no sample" (as written in the file, any unit).
 SENTINELS = (-9999.0, -999.0, -99999.0, 9999.0, 99999.0, -32768.0, 32767.0, 65535.0)
+#: Below the smallest sentinel's magnitude (999) less its rounding tolerance: no sentinel.
+_SENTINEL_FLOOR = 998.0
 
 
 def _sentinel_note(meas, fit) -> str | None:
@@ -1134,6 +1139,7 @@ def _sentinel_note(meas, fit) -> str | None:
         unit = parse_unit(written) if isinstance(written, str) else None
         if unit is not None and unit.factor:
             v = (v - unit.offset) / unit.factor          # as the file wrote them (read_flight_data made them SI)
+        v = v[np.abs(v) > _SENTINEL_FLOOR]               # the candidates (usually none) for the eight tests
         for s in SENTINELS:
             n = int(np.count_nonzero(np.abs(v - s) <= 1e-9 * abs(s)))     # (to rounding, after the unit's round trip)
             if n:
@@ -1417,18 +1423,17 @@ def build_problem(meas: xr.Dataset, config: EstimationConfig, source: str | None
         raw[c] = attrs
         held = _one_number(attrs.get("sensor_hold"))
         rounded = step is not None and step > 0
-        if not held and not c.startswith("wind") and (rounded or frozen_stretch(t, vals) is not None):
-            grid = step if rounded else recorded_step(vals)
-            if rounded or grid > 0.5 * s:
-                # repeats by rounding: judged after the fit, against what the other channels say
+        if not held and not c.startswith("wind"):
+            # a forecast wind may be constant by design, a held (sensor_hold) channel repeats its
+            # values; an instrument's noisy reading does not, and a quantized one by rounding
+            hit = None if rounded else frozen_stretch(t, vals)
+            grid = step if rounded else (recorded_step(vals) if hit is not None else 0.0)
+            if rounded or (hit is not None and grid > 0.5 * s):
+                # repeats by rounding (declared, or values on steps coarser than half the sigma: an
+                # FDR alpha in 0.35 deg steps, sigma 0.1 deg): judged after the fit, against what
+                # the other channels say
                 repeated.extend((c, ta, tb, value, float(grid)) for _, ta, tb, value in repeated_stretches(t, vals))
-        if not rounded and not held and not c.startswith("wind"):
-            # a forecast wind may be constant by design, a held (sensor_hold) or quantized channel
-            # repeats its values; an instrument's noisy reading does not
-            hit = frozen_stretch(t, vals)
-            if hit is not None and not (recorded_step(vals) > 0.5 * s):
-                # values on steps coarser than half the sigma repeat by rounding (an FDR alpha in
-                # 0.35 deg steps, sigma 0.1 deg): not a frozen sensor
+            elif hit is not None:
                 count, ta, tb, value = hit
                 unit = SI_UNITS[CHANNELS[c]]
                 frozen.append(f"{c} repeats one value ({value + 0.0:.6g} {unit}) exactly over {count} "

@@ -27,7 +27,6 @@ from testbed.errors import FlightDataError
 from testbed.units import FOOT, KNOT
 
 DEG = np.pi / 180.0
-OMEGA_EARTH = 7.292115e-5  # rad s-1, WGS-84
 
 _REQUIRED = ("time", "feVelocity_ft_s_X", "feVelocity_ft_s_Y", "feVelocity_ft_s_Z", "altitudeMsl_ft",
              "longitude_deg", "latitude_deg", "localGravity_ft_s2", "eulerAngle_deg_Yaw",
@@ -96,7 +95,7 @@ def nesc_truth(path, *, site_north: float = -20000.0, site_east: float = -15000.
     phi, theta, psi = frames.euler_from_dcm(L)
     quat = frames.quat_from_euler(phi, theta, psi)
     # Earth rate in local NED is Omega [cos lat, 0, -sin lat]; in body axes through L_local
-    w_ie = OMEGA_EARTH * np.stack([np.cos(lat), np.zeros_like(lat), -np.sin(lat)], -1)
+    w_ie = frames.earth_rate_ned(lat)
     rates_inertial = np.stack([c["bodyAngularRateWrtEi_deg_s_Roll"], c["bodyAngularRateWrtEi_deg_s_Pitch"],
                                c["bodyAngularRateWrtEi_deg_s_Yaw"]], -1) * DEG
     rates = rates_inertial - np.einsum("nij,nj->ni", L_local, w_ie)

@@ -61,9 +61,6 @@ __all__ = ["sense", "add_parser", "run", "main", "CIRCULAR_CHANNELS", "truth_rat
 #: true is always in [-pi, pi)).
 CIRCULAR_CHANNELS = frozenset({"phi", "psi", "bearing"})
 
-#: The Earth's rotation rate (WGS-84). [rad s-1]
-OMEGA_EARTH = 7.292115e-5
-
 # A rate may exceed the truth rate by this relative amount (rounding of 1 / median step).
 _RATE_RTOL = 1e-9
 
@@ -177,8 +174,7 @@ class _Truth:
         if name in ("p", "q", "r") and self.round_earth_lat() is not None:
             # a round-Earth truth with only the Earth-relative rates: add the Earth's rotation
             # (site NED axes, rotated to body), as the estimator's round-Earth model expects
-            lat = np.radians(self.round_earth_lat())
-            omega = OMEGA_EARTH * np.array([np.cos(lat), 0.0, -np.sin(lat)])
+            omega = frames.earth_rate_ned(np.radians(self.round_earth_lat()))
             earth = np.einsum("nij,j->ni", self.dcm(key), omega)
             return self.get(name, key) + earth[:, "pqr".index(name)]
         return self.get(name, key)  # rates, attitude, winds: the same anywhere on the airframe

@@ -53,7 +53,7 @@ from pathlib import Path
 
 from testbed.config import ConfigError, Table
 from testbed.io import VARIABLES
-from testbed.units import parse_unit, to_si
+from testbed.units import parse_unit, to_si, unknown_unit_hint
 
 __all__ = [
     "SensorConfigError",
@@ -368,9 +368,7 @@ def _parse_channel(name: str, tab: Table, defaults: dict, source: str) -> Channe
         article = "an" if dimension[0] in "aeiou" else "a"
         unit = parse_unit(units)
         if unit is None or unit.dimension != dimension:
-            nm = " (it reads as nanometres in SI and as nautical miles in aviation: write 'nmi')" if \
-                str(units).strip().lower() == "nm" else ""
-            found = (f"not a known unit{nm}" if unit is None else
+            found = (f"not a known unit{unknown_unit_hint(units)}" if unit is None else
                      f"{'an' if unit.dimension[0] in 'aeiou' else 'a'} {unit.dimension.replace('_', ' ')} unit")
             raise SensorConfigError(source, tab.key("units"), f"{units!r} is {found}; expected {article} "
                                                               f"{dimension} unit for {name}, such as "
