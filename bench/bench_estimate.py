@@ -7,7 +7,8 @@
 2. Time and peak memory per sample for example-1 channels at 180, 1800, 18000, 180000
    samples (the analytic 180 s turn sampled at 1, 10, 100, 1000 Hz): linear scaling (time
    per sample within 1.5x across sizes), under 2 GB. Each size runs in a child process of
-   its own: the time is the CPU time of one ``estimate()`` without any tracing (tracemalloc
+   its own: the time is the CPU time of an ``estimate()`` (the median of 9 at 180 samples, of
+   3 at 1,800, one at the larger sizes) without any tracing (tracemalloc
    slows the many small allocations of the per-sample steps 2-5x, unevenly across sizes,
    which once made the scaling look non-linear), and the memory is the child's peak
    resident set during it (VmHWM, reset before the call) less its resident set before it.
@@ -94,7 +95,17 @@ def _child(n_samples: int, attitude: str) -> int:
     res = estimate(meas, cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = _status_bytes("VmHWM")
-    print(json.dumps(dict(N=meas.sizes["time"], iterations=int(res.iterations), wall=wall, cpu=cpu,
+    # a small record's one estimate (50-500 ms) jitters by 20-40 % on a shared machine: the
+    # median of several (about 2 s of estimates in all, at most 9)
+    repeats = int(np.clip(3600 // n_samples, 0, 8))
+    walls, cpus = [wall], [cpu]
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        estimate(meas, cfg)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    wall, cpu = float(np.median(walls)), float(np.median(cpus))
+    print(json.dumps(dict(N=meas.sizes["time"], iterations=int(res.iterations), wall=wall, cpu=cpu, runs=len(cpus),
                           peak_added=max(peak - before, 0), success=bool(res.success), message=res.message)))
     return 0
 

@@ -290,12 +290,19 @@ def test_chunked_passes_equal_the_single_block(meas1, monkeypatch):
     one = smack.solve(pb, x0, d)
     P1 = smack.smoothed_covariance(pb, one.X)
     monkeypatch.setattr(smack, "CHUNK", 16)   # 181 samples: 12 chunks, a short last one
-    many = smack.solve(pb, x0, d)
+    many = smack.solve(pb, x0, d)               # every chunk's gains kept (GAIN_MEMORY)
     Pm = smack.smoothed_covariance(pb, one.X)
-    assert one.iterations == many.iterations
-    np.testing.assert_allclose(many.cost_history, one.cost_history, rtol=1e-10)
-    scale = np.abs(one.X).max(axis=0) + 1e-12
-    np.testing.assert_allclose(many.X / scale, one.X / scale, rtol=0, atol=1e-8)
+    # gains kept for the first 5 chunks only (21 + 4 x 16 steps): the later ones are recomputed
+    # from their checkpoints, crossing from kept to recomputed gains mid-record
+    monkeypatch.setattr(smack, "GAIN_MEMORY", 85 * pb.nd * (pb.n + 1) * 8)
+    _, _, _, first = smack._backward_checkpoints(pb, one.X, one.d, *smack._intervals(pb))
+    assert first[0] == 85
+    part = smack.solve(pb, x0, d)
+    for other in (many, part):
+        assert one.iterations == other.iterations
+        np.testing.assert_allclose(other.cost_history, one.cost_history, rtol=1e-10)
+        scale = np.abs(one.X).max(axis=0) + 1e-12
+        np.testing.assert_allclose(other.X / scale, one.X / scale, rtol=0, atol=1e-8)
     sd1, sdm = np.sqrt(np.einsum("kii->ki", P1)), np.sqrt(np.einsum("kii->ki", Pm))
     np.testing.assert_allclose(sdm, sd1, rtol=1e-8)
 

@@ -188,6 +188,10 @@ def test_heading_search_keeps_to_the_iteration_limit(ex2):
 
     pb = ex2.problem
     x0, d, _ = initial_guess(pb)
+    # a guess 150 deg off (the wind-aligned guess starts this record near its optimum, where
+    # the search ends within the budget): the search then needs more than the budget
+    x0 = x0.copy()
+    x0[pb.names.index("psi")] += np.radians(150.0)
     sol = heading_search(pb, x0, d, max_iterations=SEARCH_MIN_BUDGET, rel_tol=1e-15)
     assert sol is not None and not sol.converged
     assert sol.iterations <= SEARCH_MIN_BUDGET

@@ -297,6 +297,49 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
     return ang
 
 
+WIND_ALIGNED_HEADING = True
+
+
+def wind_aligned_heading(t, ang, f_body, uvw, wind, gravity=frames.G0) -> float:
+    """The turn about the vertical that puts a heading-free attitude guess on the heading the
+    wind's variation asks for. [rad]
+
+    Where no channel sees the heading (paper example 2: accelerometers, rates, air data and
+    known winds), the inertial acceleration is both the rotated specific force and the rate
+    of the rotated air velocity plus the wind's rate. With the attitude ``L`` right but for a
+    turn ``delta`` about the vertical::
+
+        R(delta) (L' f + g - d/dt (L' v_air)) = d/dt wind       (horizontal components)
+
+    so ``delta`` is the angle that best turns the left side's bracket ``e`` onto the wind's
+    rate, in closed form (the 2-D Procrustes rotation): ``atan2(sum e x w', sum e . w')``,
+    the series smoothed and differentiated by :func:`smooth_series`. Measured on the default
+    flight (seeds 1-8): 5-42 deg from the optimum, where the integrated fit of
+    :func:`_attitude_from_rates` lands 50-180 deg off (the integration's drift over the
+    record swamps the wind's few m/s).
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+    ang : ndarray, shape (N, 3)
+        Euler angles of the guess. [rad]
+    f_body : ndarray, shape (N, 3)
+        Specific force, body axes. [m s-2]
+    uvw : ndarray, shape (N, 3)
+        Air velocity, body axes. [m s-1]
+    wind : ndarray, shape (N, 3)
+        Wind, NED. [m s-1]
+    """
+    L = frames.dcm_ned_to_body(ang[:, 0], ang[:, 1], ang[:, 2])
+    va = np.einsum("nji,nj->ni", L, uvw)
+    e = np.einsum("nji,nj->ni", L, f_body)[:, :2] - np.stack([smooth_series(t, va[:, i], derivatives=1)[1]
+                                                                for i in range(2)], 1)
+    wd = np.stack([smooth_series(t, wind[:, i], derivatives=1)[1] for i in range(2)], 1)
+    cross = float(np.sum(e[:, 0] * wd[:, 1] - e[:, 1] * wd[:, 0]))
+    dot = float(np.sum(e[:, 0] * wd[:, 0] + e[:, 1] * wd[:, 1]))
+    return float(np.arctan2(cross, dot)) if (cross or dot) else 0.0
+
+
 def align_angle_priors(problem, x0) -> None:
     """Put the a-priori means of the angles (phi, psi) on the branch of ``x0`` (in place on
     ``problem.x0_prior``): a heading prior of -1 deg on a record logged 0..360 cost J' its 2 pi
@@ -363,10 +406,12 @@ def initial_guess(problem):
     v_ned = None
     if all(a in vel for a in ("north", "east", "h")):
         v_ned = np.stack([vel["north"], vel["east"], -vel["h"]], 1)
+    from_rates = False
     if ang is None and all(_series(problem, c) is not None for c in ("p", "q", "r")):
         rates = [smooth_series(t, _series(problem, c), derivatives=0)[0] for c in ("p", "q", "r")]
         if f_body is not None and (v_ned is not None or (uvw is not None and wind is not None)):
             ang = _attitude_from_rates(t, rates, f_body, v_ned=v_ned, uvw=uvw, wind=wind, gravity=g)
+            from_rates = True
         else:
             ang = _integrate_euler(t, *rates, np.zeros(3))
     if ang is None:
@@ -381,6 +426,9 @@ def initial_guess(problem):
             ang = np.stack([np.arctan(V * psid / g), gam + al, psi], 1)
         else:
             ang = np.zeros((N, 3))
+    if from_rates and v_ned is None and problem.heading_seen_by_wind_only and WIND_ALIGNED_HEADING:
+        # integrated from the rates with nothing but the wind's variation to see the heading
+        ang[:, 2] += wind_aligned_heading(t, ang, f_body, uvw, wind, g)
     for i, a in enumerate(("phi", "theta", "psi")):
         s = smooth_series(t, ang[:, i])
         for nm, v in zip((a, f"{a}_dot", f"{a}_ddot"), s):

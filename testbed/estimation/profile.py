@@ -113,15 +113,23 @@ def _gn_sigma_psi0(problem, sol) -> float:
     return float(np.sqrt(var)) if var > 0 else float("inf")
 
 
-def _pinned_solve(problem, X, target, weight, rel_tol, max_iterations, check=None):
+def _pinned_solve(problem, X, target, weight, rel_tol, max_iterations, check=None, U=None):
     """``(J'_p, slope, solution)``: every state and the forcing re-optimized with the initial
     heading pinned at ``target`` (a stiff a-priori term of information ``weight``), warm from
     the history ``X`` rotated there along the valley (:meth:`Problem.retract`). ``J'_p`` is
     the original J' (no pin term) at the pinned optimum; ``slope`` is ``dJ'_p / dpsi0`` there,
-    the pin's force (at the optimum of J' + w (psi0 - target)^2 / 2 the two balance)."""
+    the pin's force (at the optimum of J' + w (psi0 - target)^2 / 2 the two balance).
+
+    ``U`` (N, n), when given, is the states' change per unit initial heading along the profile
+    (the secant through two pinned solutions): the start is ``X`` moved along it, bent by the
+    same retraction, instead of ``X`` with only its heading turned -- the other states then
+    start near where the pin puts them (a pinned solve from 5 iterations to 2-3)."""
     ip = problem.names.index("psi")
-    Xc = X.copy()
-    Xc[:, ip] += target - X[0, ip]
+    if U is not None:
+        Xc = X + (target - X[0, ip]) * U
+    else:
+        Xc = X.copy()
+        Xc[:, ip] += target - X[0, ip]
     Xr = problem.retract(X, Xc)
     P0 = problem.P0_inv.copy()
     P0[ip, ip] += weight
@@ -136,7 +144,8 @@ def _pinned_solve(problem, X, target, weight, rel_tol, max_iterations, check=Non
 
 def _pinned(problem, sol, delta, rel_tol, max_iterations, sigma_gn):
     ip = problem.names.index("psi")
-    Jp, _, res = _pinned_solve(problem, sol.X, sol.x0[ip] + delta, _PIN / sigma_gn ** 2, rel_tol, max_iterations)
+    Jp, _, res = _pinned_solve(problem, sol.X, sol.x0[ip] + delta, _PIN / sigma_gn ** 2, rel_tol, max_iterations,
+                               U=getattr(sol, "profile_direction", None))
     return Jp, res
 
 
@@ -224,14 +233,24 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, repor
     limit = SEARCH_FIRST_STEP * sigma_gn
     best = (J, res)
     bracket = None                  # ((psi, slope), (psi, slope)): slopes of opposite signs
+    prev = None                     # (psi, solution) of the pinned solve before the current one
+
+    def secant():
+        """The states' change per unit heading between the last two pinned solutions."""
+        if prev is None or prev[0] == psi:
+            return None
+        return (res.X - prev[1].X) / (psi - prev[0])
     tol = SEARCH_REL_TOL
     for _ in range(SEARCH_MAX_POINTS):
         budget = min(SEARCH_PINNED_ITERATIONS, max_iterations - used)
         if budget < 1:
             break
-        if g * g / (2.0 * c) <= SEARCH_STOP_FALL * max(abs(J), 1.0):
-            if tol == SEARCH_FINAL_REL_TOL:
-                break
+        fall = g * g / (2.0 * c)
+        if tol == SEARCH_FINAL_REL_TOL and fall <= min(rel_tol, SEARCH_STOP_FALL) * max(abs(J), 1.0):
+            # within what plain SMACK's own stopping rule resolves: its polish is then an
+            # iteration or two (stopped at SEARCH_STOP_FALL it crept 9 iterations for 0.1 deg)
+            break
+        if fall <= SEARCH_STOP_FALL * max(abs(J), 1.0) and tol != SEARCH_FINAL_REL_TOL:
             # the loose solves' slope is good to ~0.05 (a C172 search stopped 17 deg short, its
             # slope +0.013 where the exact one was -0.052): confirm it with a tight solve here
             tol = SEARCH_FINAL_REL_TOL
@@ -254,7 +273,7 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, repor
             if not min(pa, pb) < target < max(pa, pb):
                 target = pa - ga * (pb - pa) / (gb - ga)     # the secant through the bracket's ends
         for _retry in range(SEARCH_BACKTRACKS + 1):
-            Jn, gn, resn = _pinned_solve(problem, res.X, target, weight, tol, budget, check)
+            Jn, gn, resn = _pinned_solve(problem, res.X, target, weight, tol, budget, check, secant())
             used += resn.iterations
             _extend(hist, resn.iterations, best[0])
             budget = min(SEARCH_PINNED_ITERATIONS, max_iterations - used)
@@ -280,17 +299,20 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, repor
         c = cn if cn > 0 else c / 4.0
         if at_limit and np.sign(gn) == np.sign(g) and Jn < J:
             limit = min(2.0 * limit, SEARCH_MAX_STEP)
+        prev = (psi, res)
         psi, J, g, res = target, Jn, gn, resn
         if J < best[0]:
             best = (J, res)
             hist[-1] = min(hist[-1], J)
         points += 1
+    direction = secant()   # along the profile near its end: the profile's probes start along it
     res = best[1]          # out of points too: plain SMACK goes on from the best of them
     # no iterations left: solve() makes none and says it ran out, with the cost history
     final = solve(problem, res.x0, res.d, max_iterations=max(max_iterations - used, 0), rel_tol=rel_tol,
                   check=check)
     final.iterations += used
     final.heading_search = points
+    final.profile_direction = direction
     final.cost_history = hist + list(final.cost_history)[1:]
     final.unresolved = warm.unresolved
     if final.message.startswith(RAN_OUT):

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import lapack
 
+from .kernels import backward_sweep, forward_affine, propagate_covariance, sparse_columns
+
 __all__ = ["SmackSolution", "backward_pass", "forward_pass", "solve_initial_step", "solve",
            "smoothed_covariance", "weak_directions", "refine_delay_shifts", "CHUNK", "RAN_OUT",
            "ran_out_message", "delay_sigmas", "initial_information", "check_unindexed_delays"]
@@ -102,6 +104,9 @@ class SmackSolution:
     heading_search_note : str
         Where that search gave up and plain SMACK was iterated instead: why, and the
         iterations it had spent (which ``iterations`` does not count).
+    profile_direction : ndarray, shape (N, n) or None
+        The states' change per unit initial heading between the search's last two pinned
+        solutions, where it made them: the heading profile's probes start along it.
     """
 
     x0: np.ndarray
@@ -117,6 +122,7 @@ class SmackSolution:
     heading_profile: object = None
     heading_search: int = 0
     heading_search_note: str = ""
+    profile_direction: np.ndarray | None = None
 
 
 def _intervals(problem):
@@ -197,73 +203,36 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
     given, receives ``M_k`` of every sample of the block (the smoothed covariance reuses it);
     ``record_S`` (k1-k0, nd, nd), the forcing information ``S_k`` of every interval.
 
-    The pair ``(M, a)`` is carried as one bordered matrix ``[[M, a], [a', .]]`` (n+1, n+1):
-    one Cholesky solve then gives gain and offset together, one product ``M E S^-1 [E'M, E'a]``
-    updates both, and the forcing offset enters through the bordered transition
-    ``[[Phi, -E d_k], [0, 1]]`` (built for all steps at once), which gives
-    ``Phi' (a~ - M~ E d_k)``. The same algebra as the module docstring with about half the
-    (small-matrix, call-overhead bound) numpy operations per step.
+    The steps are :func:`.kernels.backward_sweep` (the module docstring's algebra, compiled:
+    in numpy the per-step calls' overhead on these small matrices was 3x their arithmetic).
     """
     n, nd = problem.n, problem.nd
     Y, yv = info if info is not None else _info_blocks(problem, X, k0, k1)
-    lds = 0.0
     k = k1 - 1
-    B = np.empty((n + 1, n + 1))
     if M is None:
-        B[:n, :n], B[:n, n] = Y[k - k0], -yv[k - k0]
+        M, a = Y[k - k0].copy(), -yv[k - k0]
         if record_M is not None:
-            record_M[k - k0] = B[:n, :n]
+            record_M[k - k0] = M
         k -= 1
     else:
-        B[:n, :n], B[:n, n] = M, a
-    B[n, :n] = B[:n, n]
-    B[n, n] = 0.0
+        M, a = np.array(M, float), np.array(a, float)
     if k < k0:
-        return B[:n, :n].copy(), B[:n, n].copy(), lds
-    # bordered information of the samples and bordered transitions of all steps at once
+        return M, a, 0.0
     m = k - k0 + 1
-    Yb = np.zeros((m, n + 1, n + 1))
-    Yb[:, :n, :n] = Y[:m]
-    Yb[:, :n, n] = -yv[:m]
-    Yb[:, n, :n] = -yv[:m]
-    Pb = np.zeros((m, n + 1, n + 1))
-    Pb[:, :n, :n] = _transitions(disc, inv, k0, k0 + m)
-    Pb[:, n, n] = 1.0
-    if forcing:
-        Pb[:, :nd, n] = -d[k0:k0 + m]      # x_{k+1} = Phi x_k - E d_k + E (d_k + dd_k)
-        Qd_invs = {i: disc[i][2] for i in np.unique(inv[k0:k0 + m])}
-        G_all = np.empty((m, nd, n + 1)) if K is not None else None
-    Pbt = np.ascontiguousarray(np.swapaxes(Pb, 1, 2))
-    spd = _spd_solve
-    matmul, add, sub = np.matmul, np.add, np.subtract
-    T = np.empty((n + 1, n + 1))                       # work arrays: the same arithmetic in place
-    U = np.empty((n + 1, n + 1))
-    V = np.empty((n + 1, n + 1))
-    for k in range(k, k0 - 1, -1):
-        j = k - k0
-        if forcing:
-            S = Qd_invs[inv[k]] + B[:nd, :nd]
-            if record_S is not None:
-                record_S[j] = S
-            G = spd(S, B[:nd, :])                      # S^-1 [E'M, E'a]
-            if G_all is not None:
-                G_all[j] = G
-            sub(B, matmul(B[:, :nd], G, out=T), out=U)  # [[M~, a~], [a~', .]] before d_k
-            if logdet:
-                lds += np.linalg.slogdet(S)[1]
-        else:
-            U[...] = B
-        matmul(matmul(Pbt[j], U, out=T), Pb[j], out=U)
-        # symmetrize every step: re-symmetrizing only every 32 steps broke convergence of
-        # delay and noiseless records (the information spans ~1e12; asymmetry feeds back)
-        add(U, U.T, out=T)
-        T *= 0.5
-        B = add(T, Yb[j], out=V)
-        if record_M is not None:
-            record_M[j] = B[:n, :n]
-    if forcing and K is not None:
-        K[:m], kappa[:m] = G_all[:, :, :n], G_all[:, :, n]
-    return B[:n, :n].copy(), B[:n, n].copy(), lds
+    rows, vals, counts = sparse_columns(np.stack([dc[0] for dc in disc]))
+    qd_invs = np.ascontiguousarray(np.stack([dc[2] for dc in disc]))
+    idx = np.ascontiguousarray(inv[k0:k0 + m], dtype=np.int64)
+    dk = np.ascontiguousarray(d[k0:k0 + m]) if forcing else np.zeros((m, nd))
+    empty3 = np.empty((0, 1, 1))
+    want_gains = forcing and K is not None
+    lds = backward_sweep(M, a, np.ascontiguousarray(Y[:m]), np.ascontiguousarray(yv[:m]), rows, vals, counts, idx,
+                         qd_invs,
+                         bool(forcing), dk,
+                         K if want_gains else empty3, kappa if want_gains else np.empty((0, 1)),
+                         record_M if record_M is not None else empty3,
+                         record_S if (forcing and record_S is not None) else empty3,
+                         want_gains, record_M is not None, forcing and record_S is not None, bool(logdet and forcing))
+    return M, a, float(lds)
 
 
 def backward_pass(problem, X, d, *, forcing=True, logdet=False):
@@ -291,56 +260,69 @@ def backward_pass(problem, X, d, *, forcing=True, logdet=False):
     return M, a, K[:N - 1], kappa[:N - 1], lds
 
 
-def _backward_checkpoints(problem, X, d, disc, inv):
-    """Backward filter storing only the information at chunk starts, and the gains of the
-    first chunk (the forward pass needs them first). Memory O(CHUNK n^2 + N/CHUNK n^2).
+#: The forward pass's gains of every step are kept (not recomputed chunk by chunk from the
+#: backward filter's checkpoints) while they take at most this much memory: recomputing them
+#: made a record of several chunks sweep twice per iteration (per-sample time 1.4-1.6x that of
+#: a one-chunk record). Beyond it, the chunks past the budget are swept again. [bytes]
+GAIN_MEMORY = 1 << 30
 
-    A record of one chunk also keeps its sample information ``Y_k``, the filter's ``M_k``, the
-    forcing information ``S_k`` and the gains ``K_k`` (``ck["info"] = (Y, M, S, K)``): the
-    smoothed covariance is made from them at the solution."""
-    N = problem.N
+
+def _backward_checkpoints(problem, X, d, disc, inv):
+    """Backward filter storing the information at chunk starts, and the gains of the first
+    chunk (the forward pass needs them first) -- of every chunk where they fit in
+    :data:`GAIN_MEMORY`. Memory O(CHUNK n^2 + N/CHUNK n^2), plus the kept gains O(N nd n).
+
+    ``first = (k1, K, kappa)``: the gains of the steps ``0 ... k1-1``, kept. A record of one
+    chunk also keeps its sample information ``Y_k``, the filter's ``M_k``, the forcing
+    information ``S_k`` and the gains ``K_k`` (``ck["info"] = (Y, M, S, K)``): the smoothed
+    covariance is made from them at the solution."""
+    N, n, nd = problem.N, problem.n, problem.nd
     ck = {}
     M = a = None
-    first = None
+    # the steps whose gains are kept: the chunks from the start that fit (at least the first;
+    # the forward pass recomputes the rest from their checkpoints)
+    ends = [k1 for _, k1 in _chunks_backward(N)]
+    keep = max([k1 for k1 in ends if k1 * nd * (n + 1) * 8 <= GAIN_MEMORY] or [min(ends)])
+    K = np.zeros((keep, nd, n))
+    kap = np.zeros((keep, nd))
     for k0, k1 in _chunks_backward(N):
         ck[k1] = (M, a)
-        if k0 == 0:
-            K = np.zeros((k1, problem.nd, problem.n))
-            kap = np.zeros((k1, problem.nd))
+        if k1 <= keep:
             rec = rec_S = info = None
-            if k1 == N:
+            if k0 == 0 and k1 == N:
                 info = _info_blocks(problem, X, k0, k1)
-                rec = np.empty((N, problem.n, problem.n))
-                rec_S = np.empty((N, problem.nd, problem.nd))
-            M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap, info=info,
+                rec = np.empty((N, n, n))
+                rec_S = np.empty((N, nd, nd))
+            M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K[k0:k1], kappa=kap[k0:k1], info=info,
                                   record_M=rec, record_S=rec_S)
-            first = (k1, K, kap)
             if rec is not None:
                 ck["info"] = (info[0], rec, rec_S, K)
         else:
             M, a, _ = _sweep_back(problem, X, d, disc, inv, k0, k1, M, a)
+    first = (keep, K, kap)
     return M, a, ck, first
 
 
 def _forward_chunked(problem, X, d, disc, inv, dx0, ck, first):
-    """Forward pass (Eqs. 11-12) recomputing each later chunk's gains from its checkpoint."""
+    """Forward pass (Eqs. 11-12) with the kept gains, recomputing those of any later chunk
+    from its checkpoint."""
     N = problem.N
     dX = np.empty((N, problem.n))
     dd = np.zeros((N - 1, problem.nd))
     dx = np.asarray(dx0, float).copy()
     dX[0] = dx
-    k0 = 0
-    while k0 < N - 1:
-        if k0 == 0:
-            k1, K, kap = first
+    keep, K_kept, kap_kept = first
+    for k0, k1 in reversed(list(_chunks_backward(N))):      # the backward filter's chunks, in time order
+        if k0 >= N - 1:
+            break
+        if k1 <= keep:
+            K, kap = K_kept[k0:k1], kap_kept[k0:k1]
         else:
-            k1 = min(N, k0 + CHUNK)
             K = np.zeros((k1 - k0, problem.nd, problem.n))
             kap = np.zeros((k1 - k0, problem.nd))
             M, a = ck[k1]
             _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, K=K, kappa=kap)
         dx = _forward_steps(problem, disc, inv, dx, d, K, kap, k0, min(k1, N - 1), dX, dd)
-        k0 = k1
     return dX, dd
 
 
@@ -350,8 +332,8 @@ def _forward_steps(problem, disc, inv, dx, d, K, kappa, k0, k1, dX, dd, forcing=
 
     With the feedback ``W_k = -(K_k y_k + kappa_k)`` on ``y_k = Phi_k dx_k - E d_k``, the step is
     the affine map ``dx_{k+1} = (I - E K_k) y_k - E kappa_k = A_k dx_k + c_k``: ``A_k`` and
-    ``c_k`` are built for all steps at once, the loop is one product and one sum per step
-    (this pass is call-overhead bound), and ``dd_k = W_k - d_k`` is batched afterwards."""
+    ``c_k`` are built for all steps at once, the loop is compiled (:func:`.kernels.forward_affine`),
+    and ``dd_k = W_k - d_k`` is batched afterwards."""
     nd, n = problem.nd, problem.n
     m = k1 - k0
     if m <= 0:
@@ -364,12 +346,8 @@ def _forward_steps(problem, disc, inv, dx, d, K, kappa, k0, k1, dX, dd, forcing=
         c[:, :nd] = (Kb[:, :, :nd] @ d[k0:k1, :, None])[:, :, 0] - d[k0:k1] - kappa[:m]
     else:
         A, c = Phi_all, None
-    out = dX[k0 + 1:k1 + 1]
-    matmul = np.matmul
-    for j in range(m):
-        dx = matmul(A[j], dx, out=out[j])
-        if c is not None:
-            dx += c[j]
+    dx = forward_affine(np.ascontiguousarray(A), c if c is not None else np.zeros((0, n)),
+                        np.ascontiguousarray(dx, dtype=float), dX[k0 + 1:k1 + 1], c is not None)
     if forcing:
         Y = (Phi_all @ dX[k0:k1, :, None])[:, :, 0]
         Y[:, :nd] -= d[k0:k1]
@@ -552,6 +530,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
             reindexed += 1
         if forcing:
             disc, inv = _intervals(problem)
+            ck = first = backward_info = None          # the last iteration's gains, freed first
             M0, a0, ck, first = _backward_checkpoints(problem, X, d, disc, inv)
             backward_info = ck.get("info")
         else:
@@ -969,16 +948,8 @@ def _forward_covariance(problem, disc, inv, Y, Mk, S, K):
         return P
     m = N - 1
     A = _closed_loop(_transitions(disc, inv, 0, m), K, nd)
-    At = np.ascontiguousarray(np.swapaxes(A, 1, 2))
-    S_inv = np.linalg.inv(S[:m])
-    W = np.empty((n, n))
-    T = np.empty((n, n))
-    matmul, add = np.matmul, np.add
-    for k in range(m):
-        matmul(matmul(A[k], P[k], out=W), At[k], out=T)
-        T[:nd, :nd] += S_inv[k]
-        add(T, T.T, out=P[k + 1])
-        P[k + 1] *= 0.5
+    if not propagate_covariance(np.ascontiguousarray(A), np.ascontiguousarray(S[:m]), P):
+        return None          # a forcing information not positive definite: the two-filter form
     return P
 
 
