@@ -251,8 +251,9 @@ def _cumtrapz(t, y):
     return out
 
 
-def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, gravity=frames.G0):
-    """Initial Euler angles that make the rotated accelerometers integrate to the velocity."""
+def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, gravity=frames.G0, free_heading=True):
+    """Initial Euler angles that make the rotated accelerometers integrate to the velocity
+    (``free_heading`` False: the initial heading stays at the coarse grid's best)."""
     sel = np.unique(np.linspace(0, len(t) - 1, min(len(t), 600)).astype(int))
     ts = t[sel]
     C_all = _relative_attitude(t, rates)
@@ -290,8 +291,24 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
         r0 = resid(prm)[0]
         return ((resid(prm[None, :] + np.diag(h)) - r0) / h[:, None]).T
 
-    sol = least_squares(lambda p_: resid(p_)[0], x, jac=jac, method="lm", max_nfev=200)
-    L = C_all @ frames.dcm_ned_to_body(*sol.x[:3])
+    if free_heading:
+        sol = least_squares(lambda p_: resid(p_)[0], x, jac=jac, method="lm", max_nfev=200)
+        prm = sol.x
+    else:
+        # the heading left at the grid's: only the wind's variation sees it, the fit creeps
+        # along that valley to its cap (200 evaluations, 40 ms), and wind_aligned_heading
+        # replaces it anyway
+        keep = np.array([0, 1, 3, 4, 5])
+
+        def full(p_):
+            out = x.copy()
+            out[keep] = p_
+            return out
+
+        sol = least_squares(lambda p_: resid(full(p_))[0], x[keep], jac=lambda p_: jac(full(p_))[:, keep],
+                            method="lm", max_nfev=200)
+        prm = full(sol.x)
+    L = C_all @ frames.dcm_ned_to_body(*prm[:3])
     ang = np.stack(frames.euler_from_dcm(L), 1)
     ang[:, 2] = np.unwrap(ang[:, 2])
     return ang
@@ -410,7 +427,9 @@ def initial_guess(problem):
     if ang is None and all(_series(problem, c) is not None for c in ("p", "q", "r")):
         rates = [smooth_series(t, _series(problem, c), derivatives=0)[0] for c in ("p", "q", "r")]
         if f_body is not None and (v_ned is not None or (uvw is not None and wind is not None)):
-            ang = _attitude_from_rates(t, rates, f_body, v_ned=v_ned, uvw=uvw, wind=wind, gravity=g)
+            by_wind = v_ned is None and problem.heading_seen_by_wind_only and WIND_ALIGNED_HEADING
+            ang = _attitude_from_rates(t, rates, f_body, v_ned=v_ned, uvw=uvw, wind=wind, gravity=g,
+                                       free_heading=not by_wind)
             from_rates = True
         else:
             ang = _integrate_euler(t, *rates, np.zeros(3))
