@@ -1092,8 +1092,12 @@ def negative_log_likelihood(problem, sol: SmackSolution) -> float:
     objective of the forcing-weight rule (:func:`testbed.estimation.tuning.tune_forcing`).
     """
     M0, _, _, _, lds = backward_pass(problem, sol.X, sol.d, logdet=True)
-    A = problem.P0_inv + M0
-    lam, _, D = _scaled_eig(A)
+    return _laplace_nll(problem, sol, M0, lds)
+
+
+def _laplace_nll(problem, sol, M0, lds) -> float:
+    """:func:`negative_log_likelihood` from the backward filter's ``M_0`` and ``sum log det S_k``."""
+    lam, _, D = _scaled_eig(problem.P0_inv + M0)
     lam = np.maximum(lam, 1e-300)
     ld_A = float(np.sum(np.log(lam)) + 2.0 * np.sum(np.log(D)))
     disc, inv = _intervals(problem)
@@ -1117,14 +1121,7 @@ def likelihood_with_filter(problem, sol: SmackSolution):
     S_rec = np.empty((N, nd, nd))
     M0, _, lds = _sweep_back(problem, sol.X, sol.d, disc, inv, 0, N, None, None, K=K, kappa=kappa, logdet=True,
                              info=info, record_M=M_rec, record_S=S_rec)
-    A = problem.P0_inv + M0
-    lam, _, D = _scaled_eig(A)
-    lam = np.maximum(lam, 1e-300)
-    ld_A = float(np.sum(np.log(lam)) + 2.0 * np.sum(np.log(D)))
-    counts = np.bincount(inv, minlength=len(disc))
-    ld_Q = sum(c * np.linalg.slogdet(dc[1])[1] for dc, c in zip(disc, counts) if c)
-    nll = float(sol.cost_history[-1] + 0.5 * lds + 0.5 * ld_A + 0.5 * ld_Q)
-    return nll, (info[0], M_rec, S_rec, K)
+    return _laplace_nll(problem, sol, M0, lds), (info[0], M_rec, S_rec, K)
 
 
 def bias_score(problem, X, d, channels, lin=None, backward=None):
