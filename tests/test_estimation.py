@@ -794,3 +794,58 @@ def test_check_report_units_of_states_and_parameters():
               "p": "rad s-1", "q_dot": "rad s-2", "rot_x": "rad", "alpha_bias": "rad", "ax_bias": "m s-2",
               "tas_scale_factor": "1", "beta_delay": "s"}
     assert {k: state_unit(k) for k in expect} == expect
+
+
+def test_wind_aligned_heading_undoes_a_turn_of_the_guess_and_ignores_a_steady_wind():
+    """``init.wind_aligned_heading`` returns the turn about the vertical that puts the
+    attitude on the heading the wind's rate asks for: on the analytic turn's exact series with
+    the attitude turned by +30 deg it returns -30 deg (both sides pass through the same 6-s
+    smoothing, which leaves 0.001 deg on this wind: within 0.05), and 0 on an exactly steady
+    wind (no heading in it; its smoothed rate is rounding, which set a 30-deg turn)."""
+    from testbed import frames
+    from testbed.estimation.init import wind_aligned_heading
+
+    tr = kinematic_truth(rate=1.0)
+    t = tr.time.values
+    ang = np.stack([tr["phi"].values, tr["theta"].values, tr["psi"].values], 1)
+    f = np.stack([tr[c].values for c in ("ax", "ay", "az")], 1)
+    tas, al, be = (tr[c].values for c in ("tas", "alpha", "beta"))
+    uvw = np.stack([tas * np.cos(al) * np.cos(be), tas * np.sin(be), tas * np.sin(al) * np.cos(be)], 1)
+    wind = np.stack([tr[w].values for w in ("wind_n", "wind_e", "wind_d")], 1)
+    turned = ang.copy()
+    turned[:, 2] += np.radians(30.0)
+    delta = wind_aligned_heading(t, turned, f, uvw, wind, frames.G0)
+    assert abs(np.degrees(delta) + 30.0) < 0.05, np.degrees(delta)
+    steady = np.broadcast_to(wind[0], wind.shape).copy()
+    assert wind_aligned_heading(t, turned, f, uvw, steady, frames.G0) == 0.0
+
+
+def test_sweep_of_a_non_finite_linearization_gives_nan_information(meas1):
+    """A linearization that is not finite gives NaN information (the iteration then says no
+    step lowers J'), not a LinAlgError out of the compiled sweep."""
+    pb = build_problem(meas1, example_config(1))
+    x0, d, _ = initial_guess(pb)
+    X = pb.propagate(x0, d)
+    disc, inv = smack._intervals(pb)
+    Y, yv = smack._info_blocks(pb, X, 0, pb.N)
+    Y = Y.copy()
+    Y[100] = np.nan
+    M, a, _ = smack._sweep_back(pb, X, d, disc, inv, 0, pb.N, None, None, info=(Y, yv))
+    assert np.isnan(M).all() and np.isnan(a).all()
+
+
+def test_chunked_passes_on_a_jittered_clock_equal_the_single_block(meas1, monkeypatch):
+    """On a clock with jitter (a discretization per interval) each chunk's sweep takes its own
+    intervals' discretizations: the same iteration as one block."""
+    rng = np.random.default_rng(4)
+    t = meas1.time.values + rng.uniform(-1e-3, 1e-3, meas1.sizes["time"])
+    ds = meas1.assign_coords(time=("time", t, dict(meas1.time.attrs)))
+    pb = build_problem(ds, example_config(1))
+    assert len(smack._intervals(pb)[0]) > 100
+    x0, d, _ = initial_guess(pb)
+    one = smack.solve(pb, x0, d)
+    monkeypatch.setattr(smack, "CHUNK", 16)
+    monkeypatch.setattr(smack, "GAIN_MEMORY", 85 * pb.nd * (pb.n + 1) * 8)
+    many = smack.solve(pb, x0, d)
+    assert one.converged and one.iterations == many.iterations
+    np.testing.assert_allclose(many.cost_history, one.cost_history, rtol=1e-10)

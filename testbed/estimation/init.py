@@ -316,6 +316,11 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
 
 WIND_ALIGNED_HEADING = True
 
+#: An RMS horizontal wind rate below this is a steady wind to :func:`wind_aligned_heading`: no
+#: heading in it (smoothing an exactly constant series leaves ~1e-15, which set a 30-deg turn
+#: by rounding). [m s-2]
+STEADY_WIND_RATE = 1e-6
+
 
 def wind_aligned_heading(t, ang, f_body, uvw, wind, gravity=frames.G0) -> float:
     """The turn about the vertical that puts a heading-free attitude guess on the heading the
@@ -331,7 +336,7 @@ def wind_aligned_heading(t, ang, f_body, uvw, wind, gravity=frames.G0) -> float:
     so ``delta`` is the angle that best turns the left side's bracket ``e`` onto the wind's
     rate, in closed form (the 2-D Procrustes rotation): ``atan2(sum e x w', sum e . w')``,
     the series smoothed and differentiated by :func:`smooth_series`. Measured on the default
-    flight (seeds 1-8): 5-42 deg from the optimum, where the integrated fit of
+    flight (seeds 1-8): 2-41 deg from the optimum, where the integrated fit of
     :func:`_attitude_from_rates` lands 50-180 deg off (the integration's drift over the
     record swamps the wind's few m/s).
 
@@ -352,9 +357,11 @@ def wind_aligned_heading(t, ang, f_body, uvw, wind, gravity=frames.G0) -> float:
     e = np.einsum("nji,nj->ni", L, f_body)[:, :2] - np.stack([smooth_series(t, va[:, i], derivatives=1)[1]
                                                                 for i in range(2)], 1)
     wd = np.stack([smooth_series(t, wind[:, i], derivatives=1)[1] for i in range(2)], 1)
+    if not np.sqrt(np.mean(np.sum(wd * wd, axis=1))) > STEADY_WIND_RATE:
+        return 0.0              # a steady wind says nothing of the heading (its rate is rounding)
     cross = float(np.sum(e[:, 0] * wd[:, 1] - e[:, 1] * wd[:, 0]))
     dot = float(np.sum(e[:, 0] * wd[:, 0] + e[:, 1] * wd[:, 1]))
-    return float(np.arctan2(cross, dot)) if (cross or dot) else 0.0
+    return float(np.arctan2(cross, dot))
 
 
 def align_angle_priors(problem, x0) -> None:

@@ -6,13 +6,24 @@ arithmetic, set its cost (18-22 us a step, of which about 5 us is arithmetic). T
 algebra compiled (numba, calling the same LAPACK and BLAS) takes a third of that. The
 algebra is :mod:`.smack`'s module docstring; the kernels are pure functions of arrays.
 
-Compiled on first use and cached beside this file (``cache=True``), so a process after the
-first loads them in ~0.1 s.
+Compiled on first use (about 10 s) and cached (numba's cache: beside this file, else in the
+user's cache directory, ``NUMBA_CACHE_DIR`` if set), so a later process loads them in ~0.1 s.
+Where no cache can be written (a read-only installation run by a user without a home
+directory) they are compiled in every process instead.
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+
+def _compiled(fn):
+    """``fn`` compiled, cached where numba finds a writable cache (it refuses ``cache=True``
+    at decoration when there is none: the package's import then failed)."""
+    try:
+        return njit(cache=True)(fn)
+    except RuntimeError:
+        return njit(cache=False)(fn)
 
 __all__ = ["backward_sweep", "forward_affine", "propagate_covariance", "sparse_columns"]
 
@@ -33,7 +44,7 @@ def sparse_columns(phis):
     return rows, vals, counts
 
 
-@njit(cache=True)
+@_compiled
 def _cholesky(S, L):  # pragma: no cover - compiled
     """Lower Cholesky factor of ``S`` into ``L``; False if ``S`` is not positive definite."""
     m = S.shape[0]
@@ -55,7 +66,7 @@ def _cholesky(S, L):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@_compiled
 def backward_sweep(M, a, Y, yv, rows, vals, counts, phi_idx, qd_invs, forcing, d, K_out, kappa_out, record_M,
                    record_S, want_gains, want_M, want_S, want_logdet):  # pragma: no cover - compiled
     """Backward information filter over the steps ``j = m-1 ... 0`` of a block.
@@ -156,6 +167,12 @@ def backward_sweep(M, a, Y, yv, rows, vals, counts, phi_idx, qd_invs, forcing, d
                 rhs = np.empty((nd, n + 1))
                 rhs[:, :n] = M[:nd, :]
                 rhs[:, n] = a[:nd]
+                if not (np.all(np.isfinite(S)) and np.all(np.isfinite(rhs))):
+                    # a linearization that is not finite: NaN information, as numpy's algebra
+                    # gave (the iteration then ends saying no step lowers J')
+                    M[:, :] = np.nan
+                    a[:] = np.nan
+                    return np.nan
                 GL = np.linalg.solve(S, rhs)                     # S^-1 [E'M, E'a]
                 if want_gains:
                     K_out[j] = GL[:, :n]
@@ -207,7 +224,7 @@ def backward_sweep(M, a, Y, yv, rows, vals, counts, phi_idx, qd_invs, forcing, d
     return lds
 
 
-@njit(cache=True)
+@_compiled
 def forward_affine(A, c, dx, out, with_c):  # pragma: no cover - compiled
     """``dx_{j+1} = A_j dx_j + c_j`` for ``j = 0 ... m-1`` from ``dx`` (n,), into ``out`` (m, n);
     returns the last."""
@@ -223,7 +240,7 @@ def forward_affine(A, c, dx, out, with_c):  # pragma: no cover - compiled
     return x
 
 
-@njit(cache=True)
+@_compiled
 def propagate_covariance(A, S, P):  # pragma: no cover - compiled
     """``P_{j+1} = A_j P_j A_j' + E S_j^-1 E'`` (symmetrized) for ``j = 0 ... m-1``, in place
     in ``P`` (m+1, n, n) from ``P[0]``; ``S`` (m, nd, nd). False (``P`` partly filled) where

@@ -261,6 +261,12 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, repor
             if not np.isfinite(Jn) or not resn.converged:
                 break
             J, g, res = Jn, gn, resn
+            if bracket is not None:
+                # the bracket's end here takes the confirmed slope (a loose one of the wrong sign
+                # kept the secant creeping toward it: 8 tight solves for 0.4 deg); no bracket if
+                # both ends now fall the same way
+                ends = [(p_, g if p_ == psi else g_) for p_, g_ in bracket]
+                bracket = tuple(ends) if np.sign(ends[0][1]) != np.sign(ends[1][1]) else None
             if J < best[0]:
                 best = (J, res)
                 hist[-1] = min(hist[-1], J)

@@ -219,9 +219,11 @@ def _sweep_back(problem, X, d, disc, inv, k0, k1, M, a, *, forcing=True, K=None,
     if k < k0:
         return M, a, 0.0
     m = k - k0 + 1
-    rows, vals, counts = sparse_columns(np.stack([dc[0] for dc in disc]))
-    qd_invs = np.ascontiguousarray(np.stack([dc[2] for dc in disc]))
-    idx = np.ascontiguousarray(inv[k0:k0 + m], dtype=np.int64)
+    # the block's own discretizations only (a jittered clock has about one per sample)
+    uniq, idx = np.unique(inv[k0:k0 + m], return_inverse=True)
+    rows, vals, counts = sparse_columns(np.stack([disc[i][0] for i in uniq]))
+    qd_invs = np.ascontiguousarray(np.stack([disc[i][2] for i in uniq]))
+    idx = np.ascontiguousarray(np.ravel(idx), dtype=np.int64)
     dk = np.ascontiguousarray(d[k0:k0 + m]) if forcing else np.zeros((m, nd))
     empty3 = np.empty((0, 1, 1))
     want_gains = forcing and K is not None
