@@ -849,3 +849,27 @@ def test_chunked_passes_on_a_jittered_clock_equal_the_single_block(meas1, monkey
     many = smack.solve(pb, x0, d)
     assert one.converged and one.iterations == many.iterations
     np.testing.assert_allclose(many.cost_history, one.cost_history, rtol=1e-10)
+
+
+def test_kernels_compile_uncached_where_numba_cannot_cache(monkeypatch):
+    """numba refuses ``cache=True`` at decoration where it finds no writable cache (a read-only
+    installation, no home directory): the package's import failed. The kernels are then
+    compiled without a cache."""
+    from testbed.estimation import kernels
+
+    real = kernels.njit
+    asked = []
+
+    def refusing(*args, **kwargs):
+        asked.append(kwargs.get("cache"))
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'kernels.py'")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(kernels, "njit", refusing)
+
+    def twice(x):
+        return 2.0 * x
+
+    f = kernels._compiled(twice)
+    assert asked == [True, False] and f(1.5) == 3.0

@@ -505,10 +505,4 @@ def initial_guess(problem):
 
     x0 = Xg[0].copy()
     align_angle_priors(problem, x0)
-    d = np.empty((N - 1, problem.nd))
-    disc_idx = np.unique(np.round(problem.dts, 12), return_inverse=True)
-    for ui, u in enumerate(disc_idx[0]):
-        Phi = problem.model.discretize(u)[0]
-        sel = np.nonzero(disc_idx[1] == ui)[0]
-        d[sel] = (Xg[sel + 1] - Xg[sel] @ Phi.T)[:, :problem.nd]
-    return x0, d, Xg
+    return x0, problem.forcing_of(Xg), Xg

@@ -643,12 +643,25 @@ class RecordProblem:
         """The forcing ``d`` (N-1, nd) whose propagation from ``X[0]`` is the history ``X``
         (constants must be constant in ``X``)."""
         d = np.empty((self.N - 1, self.nd))
-        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
-        for u_i, u in enumerate(uniq):
-            Phi = self.model.discretize(u)[0]
-            sel = np.nonzero(inv == u_i)[0]
-            d[sel] = (X[sel + 1] - X[sel] @ Phi.T)[:, :self.nd]
+        for dc, sel in self.interval_groups():
+            d[sel] = (X[sel + 1] - X[sel] @ dc[0].T)[:, :self.nd]
         return d
+
+    def interval_groups(self) -> list:
+        """``[(discretization, intervals)]``: each distinct interval length's
+        ``model.discretize`` tuple and the indices (into ``dts``) of its intervals. Grouped by
+        one sort (a jittered clock has about one length per interval: a mask per length made
+        the per-interval loops O(N^2)); cached (the record's clock does not change)."""
+        cached = self.__dict__.get("_interval_groups")
+        if cached is not None and cached[0] is self.dts:
+            return cached[1]
+        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
+        order = np.argsort(inv, kind="stable")
+        bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
+        groups = list(zip(self.model.discretize_many(uniq),
+                          (order[bounds[i]:bounds[i + 1]] for i in range(len(uniq)))))
+        self.__dict__["_interval_groups"] = (self.dts, groups)
+        return groups
 
     @property
     def delayed(self) -> list:
@@ -1015,11 +1028,8 @@ class Problem(RecordProblem):
         if self.forcing_scale is not None:
             d = d / np.sqrt(self.forcing_scale)          # Qd_k = D^1/2 Qd D^1/2: C_k^-1 = C^-1 D^-1/2
         out = np.empty_like(d)
-        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
-        for u_i, u in enumerate(uniq):
-            Ci = self.model.discretize(u)[3]
-            sel = inv == u_i
-            out[sel] = d[sel] @ Ci.T
+        for dc, sel in self.interval_groups():
+            out[sel] = d[sel] @ dc[3].T
         return out
 
     def weighted_residuals(self, x0, d) -> np.ndarray:

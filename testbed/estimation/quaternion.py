@@ -272,7 +272,7 @@ class QuaternionProblem(RecordProblem):
             # whitening W = chol(C)^-1, so that |W r|^2 = r' C^-1 r
             self._W = np.linalg.inv(np.linalg.cholesky(C))
         uniq, self._inv = np.unique(np.round(self.dts, 12), return_inverse=True)
-        self._disc = [self.model.discretize(u) for u in uniq]
+        self._disc = self.model.discretize_many(uniq)
 
     # -- dynamics ----------------------------------------------------------------------------
     def propagate(self, q0, x0, d):

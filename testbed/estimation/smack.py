@@ -130,13 +130,25 @@ def _intervals(problem):
     record's intervals and the index of each interval's (N-1,). Intervals differ by their
     length and, where the problem has a ``forcing_scale`` (the heavy-tailed forcing model),
     by their forcing covariance's multipliers."""
-    dts = np.round(problem.dts, 12)
     scale = getattr(problem, "forcing_scale", None)
+    # the record's clock and forcing scales do not change within an iteration's passes:
+    # cached on the problem (a jittered clock has a discretization per interval)
+    cached = getattr(problem, "__dict__", {}).get("_smack_intervals")
+    if cached is not None and cached[0] is problem.dts and cached[1] is scale:
+        return cached[2]
+    out = _intervals_of(problem, scale)
+    if hasattr(problem, "__dict__"):
+        problem.__dict__["_smack_intervals"] = (problem.dts, scale, out)
+    return out
+
+
+def _intervals_of(problem, scale):
+    dts = np.round(problem.dts, 12)
     if scale is None:
         uniq, inv = np.unique(dts, return_inverse=True)
-        return [problem.model.discretize(u) for u in uniq], inv
+        return problem.model.discretize_many(uniq), inv
     uniq, inv = np.unique(np.column_stack([dts, scale]), axis=0, return_inverse=True)
-    disc = [scaled_discretization(problem.model.discretize(row[0]), row[1:]) for row in uniq]
+    disc = [scaled_discretization(dc, row[1:]) for dc, row in zip(problem.model.discretize_many(uniq[:, 0]), uniq)]
     return disc, np.asarray(inv).ravel()
 
 
@@ -990,7 +1002,7 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
     disc, inv = _intervals(problem)
     dt_of = np.empty(len(disc))
     dt_of[inv] = np.round(problem.dts, 12)              # each discretization's interval length
-    Ainv = {i: problem.model.transition(-float(u)) for i, u in enumerate(dt_of)}
+    Ainv = dict(enumerate(problem.model.transitions_at(-dt_of)))
     AinvT = {i: np.ascontiguousarray(A.T) for i, A in Ainv.items()}
     PhiT = {i: np.ascontiguousarray(dc[0].T) for i, dc in enumerate(disc)}
     chunks = [(k0, min(N, k0 + CHUNK)) for k0 in range(0, N, CHUNK)]

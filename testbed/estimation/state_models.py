@@ -184,33 +184,50 @@ class LinearStateModel:
             ``C^-1`` with ``Qd = C C'``: the whitening of the discrete forcing,
             ``d' Qd^-1 d = |C^-1 d|^2``.
         """
-        key = round(float(dt), 12)
-        hit = self._cache.get(key)
-        if hit is not None:
-            return hit
-        n = self.n
-        GQG = self.G @ np.diag(self.q) @ self.G.T
-        Phi = np.zeros((n, n))
-        Qd_full = np.zeros((n, n))
-        # Van Loan (1978): expm([[-F, G Q G'], [0, F']] dt) = [[., Phi^-1 Qd], [0, Phi']],
-        # chain by chain (F and G Q G' are block diagonal over the chains).
-        for b in self._blocks():
-            m = len(b)
-            A = np.zeros((2 * m, 2 * m))
-            A[:m, :m] = -self.F[np.ix_(b, b)]
-            A[:m, m:] = GQG[np.ix_(b, b)]
-            A[m:, m:] = self.F[np.ix_(b, b)].T
-            B = expm(A * key)
-            Pb = B[m:, m:].T
-            Phi[np.ix_(b, b)] = Pb
-            Qd_full[np.ix_(b, b)] = Pb @ B[:m, m:]
-        Qd = 0.5 * (Qd_full + Qd_full.T)[np.ix_(self.dyn, self.dyn)]
-        C = np.linalg.cholesky(Qd)
-        C_inv = np.linalg.solve(C, np.eye(self.nd))
-        Qd_inv = C_inv.T @ C_inv
-        out = (Phi, Qd, 0.5 * (Qd_inv + Qd_inv.T), C_inv)
-        self._cache[key] = out
-        return out
+        return self.discretize_many([dt])[0]
+
+    def discretize_many(self, dts) -> list:
+        """:meth:`discretize` of many intervals: ``[(Phi, Qd, Qd_inv, C_inv)]``, one per
+        ``dts`` entry. The Van Loan matrix of each chain is nilpotent, so its exponential is a
+        finite power series, evaluated for all the intervals not cached yet at once (a
+        jittered clock has about one distinct interval per sample: scipy's ``expm`` one by
+        one took 0.8 ms each, 36 s for 40,000)."""
+        keys = [round(float(u), 12) for u in np.atleast_1d(dts)]
+        todo = sorted({k for k in keys if k not in self._cache})
+        if todo:
+            n, nd = self.n, self.nd
+            tv = np.array(todo)
+            B = len(tv)
+            GQG = self.G @ np.diag(self.q) @ self.G.T
+            Phi = np.zeros((B, n, n))
+            Qd_full = np.zeros((B, n, n))
+            for b in self._blocks():
+                m = len(b)
+                A = np.zeros((2 * m, 2 * m))
+                A[:m, :m] = -self.F[np.ix_(b, b)]
+                A[:m, m:] = GQG[np.ix_(b, b)]
+                A[m:, m:] = self.F[np.ix_(b, b)].T
+                # A is nilpotent (F strictly upper triangular in the chain's order, F' lower):
+                # expm(A dt) = sum_k (A dt)^k / k! ends exactly at its first vanishing power,
+                # which batches (scipy's expm loops over a stack one matrix at a time)
+                powers, P = [], np.eye(2 * m)
+                while np.any(P) and len(powers) <= 2 * m:
+                    powers.append(P)
+                    P = P @ A
+                coef = np.stack([tv ** k / math.factorial(k) for k in range(len(powers))], axis=1)
+                E = np.einsum("bk,kij->bij", coef, np.stack(powers))          # (B, 2m, 2m)
+                Pb = np.swapaxes(E[:, m:, m:], 1, 2)
+                Phi[:, b[:, None], b[None, :]] = Pb
+                Qd_full[:, b[:, None], b[None, :]] = Pb @ E[:, :m, m:]
+            dyn = np.asarray(self.dyn)
+            Qd = 0.5 * (Qd_full + np.swapaxes(Qd_full, 1, 2))[:, dyn[:, None], dyn[None, :]]
+            C = np.linalg.cholesky(Qd)
+            C_inv = np.linalg.solve(C, np.broadcast_to(np.eye(nd), C.shape))
+            Qd_inv = np.swapaxes(C_inv, 1, 2) @ C_inv
+            Qd_inv = 0.5 * (Qd_inv + np.swapaxes(Qd_inv, 1, 2))
+            for i, k in enumerate(todo):
+                self._cache[k] = (Phi[i].copy(), Qd[i].copy(), Qd_inv[i].copy(), C_inv[i].copy())
+        return [self._cache[k] for k in keys]
 
     def propagate(self, x0: np.ndarray, d: np.ndarray, dts: np.ndarray) -> np.ndarray:
         """Nominal solution ``x_{k+1} = Phi_k x_k + E d_k`` (Eq. 1, discrete, exact).
@@ -253,7 +270,7 @@ class LinearStateModel:
         if plan is not None:
             return plan
         uniq, inv = np.unique(np.round(dts, 12), return_inverse=True)
-        Phis = np.stack([self.discretize(u)[0] for u in uniq])
+        Phis = np.stack([dc[0] for dc in self.discretize_many(uniq)])
         plan = []
         for i in range(self.n - 1, -1, -1):
             cols = np.nonzero(np.any(Phis[:, i, i + 1:] != 0.0, axis=0))[0] + i + 1
