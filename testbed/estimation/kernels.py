@@ -169,9 +169,18 @@ def backward_sweep(M, a, Y, yv, rows, vals, counts, phi_idx, qd_invs, forcing, d
                 rhs[:, n] = a[:nd]
                 if not (np.all(np.isfinite(S)) and np.all(np.isfinite(rhs))):
                     # a linearization that is not finite: NaN information, as numpy's algebra
-                    # gave (the iteration then ends saying no step lowers J')
+                    # gave (the iteration then ends saying no step lowers J'), and NaN in every
+                    # output row not reached (not the previous iteration's values)
                     M[:, :] = np.nan
                     a[:] = np.nan
+                    for r in range(j + 1):
+                        if want_M:
+                            record_M[r] = np.nan
+                        if want_S:
+                            record_S[r] = np.nan
+                        if want_gains:
+                            K_out[r] = np.nan
+                            kappa_out[r] = np.nan
                     return np.nan
                 GL = np.linalg.solve(S, rhs)                     # S^-1 [E'M, E'a]
                 if want_gains:

@@ -651,16 +651,17 @@ class RecordProblem:
         """``[(discretization, intervals)]``: each distinct interval length's
         ``model.discretize`` tuple and the indices (into ``dts``) of its intervals. Grouped by
         one sort (a jittered clock has about one length per interval: a mask per length made
-        the per-interval loops O(N^2)); cached (the record's clock does not change)."""
+        the per-interval loops O(N^2)); cached for the problem's clock and model (replaced,
+        never changed in place)."""
         cached = self.__dict__.get("_interval_groups")
-        if cached is not None and cached[0] is self.dts:
+        if cached is not None and cached[0] is self.dts and cached[2] is self.model:
             return cached[1]
         uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
         order = np.argsort(inv, kind="stable")
         bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
         groups = list(zip(self.model.discretize_many(uniq),
                           (order[bounds[i]:bounds[i + 1]] for i in range(len(uniq)))))
-        self.__dict__["_interval_groups"] = (self.dts, groups)
+        self.__dict__["_interval_groups"] = (self.dts, groups, self.model)
         return groups
 
     @property

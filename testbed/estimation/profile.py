@@ -317,6 +317,14 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, repor
     final = solve(problem, res.x0, res.d, max_iterations=max(max_iterations - used, 0), rel_tol=rel_tol,
                   check=check)
     final.iterations += used
+    # a search along a flat profile can walk a whole turn (a 30-s record, profile sigma 53 deg:
+    # 55 -> 415 deg): the heading is the same, and is put back within half a turn of the guess's
+    # (without a heading or bearing channel, psi enters the model through its trigonometric
+    # functions only; a constant offset of its chain is a solution of the same forcing)
+    turns = np.round((final.x0[ip] - float(x0[ip])) / (2.0 * np.pi))
+    if turns and not {"psi", "bearing"} & set(problem.channels):
+        final.x0[ip] -= 2.0 * np.pi * turns
+        final.X[:, ip] -= 2.0 * np.pi * turns
     final.heading_search = points
     final.profile_direction = direction
     final.cost_history = hist + list(final.cost_history)[1:]

@@ -131,14 +131,16 @@ def _intervals(problem):
     length and, where the problem has a ``forcing_scale`` (the heavy-tailed forcing model),
     by their forcing covariance's multipliers."""
     scale = getattr(problem, "forcing_scale", None)
-    # the record's clock and forcing scales do not change within an iteration's passes:
-    # cached on the problem (a jittered clock has a discretization per interval)
+    # cached on the problem, for its clock, forcing scales and model (a jittered clock has a
+    # discretization per interval); these are replaced, never changed in place (robust.py's EM
+    # assigns new scales)
+    key = (problem.dts, scale, problem.model)
     cached = getattr(problem, "__dict__", {}).get("_smack_intervals")
-    if cached is not None and cached[0] is problem.dts and cached[1] is scale:
-        return cached[2]
+    if cached is not None and all(a is b for a, b in zip(cached[0], key)):
+        return cached[1]
     out = _intervals_of(problem, scale)
     if hasattr(problem, "__dict__"):
-        problem.__dict__["_smack_intervals"] = (problem.dts, scale, out)
+        problem.__dict__["_smack_intervals"] = (key, out)
     return out
 
 

@@ -149,6 +149,9 @@ class LinearStateModel:
             while np.any(P) and len(powers) <= self.n:
                 powers.append(P)
                 P = P @ self.F
+            if np.any(P):
+                raise ValueError("transitions_at: F is not nilpotent (not strictly upper triangular in the "
+                                 "chains' order); its exponential is not a finite power series")
             self._cache["F_powers"] = powers = np.stack(powers)
         coef = np.stack([dts ** k / math.factorial(k) for k in range(len(powers))], axis=1)   # (B, K)
         return np.einsum("bk,kij->bij", coef, powers)
@@ -194,6 +197,12 @@ class LinearStateModel:
         one took 0.8 ms each, 36 s for 40,000)."""
         keys = [round(float(u), 12) for u in np.atleast_1d(dts)]
         todo = sorted({k for k in keys if k not in self._cache})
+        for b0 in range(0, len(todo), DISCRETIZE_BLOCK):     # the batch's arrays bounded in memory
+            self._discretize_batch(todo[b0:b0 + DISCRETIZE_BLOCK])
+        return [self._cache[k] for k in keys]
+
+    def _discretize_batch(self, todo) -> None:
+        """Cache :meth:`discretize` of the interval lengths ``todo`` (rounded, not cached)."""
         if todo:
             n, nd = self.n, self.nd
             tv = np.array(todo)
@@ -214,6 +223,9 @@ class LinearStateModel:
                 while np.any(P) and len(powers) <= 2 * m:
                     powers.append(P)
                     P = P @ A
+                if np.any(P):
+                    raise ValueError("discretize: F is not nilpotent (not strictly upper triangular in the "
+                                     "chains' order); its Van Loan exponential is not a finite power series")
                 coef = np.stack([tv ** k / math.factorial(k) for k in range(len(powers))], axis=1)
                 E = np.einsum("bk,kij->bij", coef, np.stack(powers))          # (B, 2m, 2m)
                 Pb = np.swapaxes(E[:, m:, m:], 1, 2)
@@ -227,7 +239,6 @@ class LinearStateModel:
             Qd_inv = 0.5 * (Qd_inv + np.swapaxes(Qd_inv, 1, 2))
             for i, k in enumerate(todo):
                 self._cache[k] = (Phi[i].copy(), Qd[i].copy(), Qd_inv[i].copy(), C_inv[i].copy())
-        return [self._cache[k] for k in keys]
 
     def propagate(self, x0: np.ndarray, d: np.ndarray, dts: np.ndarray) -> np.ndarray:
         """Nominal solution ``x_{k+1} = Phi_k x_k + E d_k`` (Eq. 1, discrete, exact).
@@ -285,6 +296,10 @@ class LinearStateModel:
             del self._cache[k]
         self._cache[key] = plan
         return plan
+
+
+#: Interval lengths discretized in one batch by :meth:`LinearStateModel.discretize_many`.
+DISCRETIZE_BLOCK = 2048
 
 
 def build_euler_model(keep: set, params: list, q: dict) -> LinearStateModel:
