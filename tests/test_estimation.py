@@ -289,9 +289,13 @@ def test_chunked_passes_equal_the_single_block(meas1, monkeypatch):
     x0, d, _ = initial_guess(pb)
     one = smack.solve(pb, x0, d)
     P1 = smack.smoothed_covariance(pb, one.X)
+    widen = (np.random.default_rng(0).normal(0.0, 1e-3, one.X.shape), 0.5)   # a heading profile's
+    P1w = smack.smoothed_covariance(pb, one.X, widen=widen)
     monkeypatch.setattr(smack, "CHUNK", 16)   # 181 samples: 12 chunks, a short last one
     many = smack.solve(pb, x0, d)               # every chunk's gains kept (GAIN_MEMORY)
-    Pm = smack.smoothed_covariance(pb, one.X)
+    Pm = smack.smoothed_covariance(pb, one.X)   # propagated forward chunk by chunk
+    np.testing.assert_allclose(smack.smoothed_covariance(pb, one.X, widen=widen), P1w, rtol=1e-7,
+                               atol=1e-12 * np.abs(P1w).max())
     # gains kept for the first 5 chunks only (21 + 4 x 16 steps): the later ones are recomputed
     # from their checkpoints, crossing from kept to recomputed gains mid-record
     monkeypatch.setattr(smack, "GAIN_MEMORY", 85 * pb.nd * (pb.n + 1) * 8)

@@ -969,12 +969,59 @@ def _forward_covariance(problem, disc, inv, Y, Mk, S, K):
     return P
 
 
+def _forward_covariance_chunked(problem, X, disc, inv, widen, consumer):
+    """:func:`_forward_covariance` on a record of several chunks, at ``X``: one backward sweep
+    keeps the filter's information at the chunk starts, then chunk by chunk in time order the
+    sweep is run again from its checkpoint for the gains and forcing informations, and the
+    covariance is propagated through the chunk. Memory O(CHUNK n^2). Returns the covariances
+    (None when a ``consumer`` takes them), or False where ``P0^-1 + M_0`` is ill conditioned or
+    a forcing information is not positive definite (the caller then runs the two-filter form).
+    The two-filter form ran three per-step loops in numpy and an inversion per instant: it made
+    a record of several chunks 1.3x slower per sample than a record of one."""
+    N, n, nd = problem.N, problem.n, problem.nd
+    d0 = np.zeros((N - 1, nd))                   # the information and gains do not depend on d
+    ck = {}
+    M = a = None
+    for k0, k1 in _chunks_backward(N):
+        ck[k1] = (M, a)
+        M, a, _ = _sweep_back(problem, X, d0, disc, inv, k0, k1, M, a)
+    A0 = problem.P0_inv + M
+    lam, _, _ = _scaled_eig(A0)
+    if not lam.min() > lam.max() / FORWARD_COVARIANCE_MAX_COND:
+        return False
+    out = np.empty((N, n, n)) if consumer is None else None
+    Pk = _robust_inv(A0)
+    for k0, k1 in reversed(list(_chunks_backward(N))):
+        m = k1 - k0
+        K = np.zeros((m, nd, n))
+        S = np.empty((m, nd, nd))
+        Mc, ac = ck[k1]
+        _sweep_back(problem, X, d0, disc, inv, k0, k1, Mc, ac, K=K, kappa=np.zeros((m, nd)), record_S=S)
+        steps = m if k1 < N else m - 1          # the intervals k0 ... k1-1 (none after N-1)
+        P = np.empty((steps + 1, n, n))
+        P[0] = Pk
+        if steps:
+            A = _closed_loop(_transitions(disc, inv, k0, k0 + steps), K[:steps], nd)
+            if not propagate_covariance(np.ascontiguousarray(A), np.ascontiguousarray(S[:steps]), P):
+                return False
+        if k1 < N:
+            Pk = P[m].copy()
+        block = _widen(P[:m], widen, k0, k1)
+        if consumer is None:
+            out[k0:k1] = block
+        else:
+            consumer(k0, k1, block)
+    return out
+
+
 def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, backward=None):
     """Covariance of the smoothed states, ``P_k = (Lambda_k + M_k)^-1``, at a solution ``X``.
 
-    Memory is O(CHUNK n^2) whatever N when a ``consumer`` is given: the forward filter keeps
-    its information only at chunk starts and is re-run over each chunk as the backward
-    filter reaches it; the inversions are batched per chunk.
+    Memory is O(CHUNK n^2) whatever N when a ``consumer`` is given. A record of several
+    chunks propagates the covariance forward chunk by chunk (:func:`_forward_covariance_chunked`)
+    where ``P0^-1 + M_0`` is well conditioned; else (and for the one-chunk two-filter form) the
+    forward filter keeps its information only at chunk starts and is re-run over each chunk as
+    the backward filter reaches it, the inversions batched per chunk.
 
     Parameters
     ----------
@@ -1049,6 +1096,10 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
             return P
         consumer(0, N, P)
         return None
+    if forcing and len(chunks) > 1:
+        done = _forward_covariance_chunked(problem, X, disc, inv, widen, consumer)
+        if done is not False:
+            return done
     starts = {}
     Lm = problem.P0_inv.copy()
     last_Lam = None
