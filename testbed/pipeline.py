@@ -260,7 +260,7 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
     run_dir = Path(out_dir) if out_dir is not None else default_out_dir(name)
     check_output(run_dir, "out_dir (-o)", directory=True, expected="a run directory to create or write into",
                  source="<run_pipeline>")
-    bar = _Progress(1 + len(examples) * (1 + len(methods)) + int(report), progress)
+    bar = _Progress(2 + len(examples) * (1 + len(methods)) + int(report), progress)
 
     # 1. truth: flown before the directory is touched (a trim that fails, a stall or the
     # ground end the flight with a FlightError and leave an earlier run in place)
@@ -319,6 +319,15 @@ def run_pipeline(maneuver=None, out_dir=None, seed: int = 0, methods=DEFAULT_MET
                              "samples": int(truth_ds.sizes["time"])}
         bar.done(t0)
         stage("truth", t0)
+
+        # the estimator's compiled kernels first (about 10 s on first use, then numba's cache):
+        # each estimate's wall time is then its own
+        current = "load the estimator's compiled kernels"
+        t0 = bar.start(current)
+        from .estimation.kernels import warm_up
+        warm_up()
+        bar.done(t0)
+        stage("kernels", t0)
 
         # 2-3. measurements, estimates
         for n in examples:

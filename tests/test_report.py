@@ -95,7 +95,8 @@ def test_run_directory_holds_every_stage(run_dir):
         assert pipeline.estimate_path(run_dir, n, "smack").is_file()
     assert (run_dir / "report.html").stat().st_size > 0 and (run_dir / "report.pdf").stat().st_size > 0
     stages = [s["stage"] for s in man["stages"]]
-    assert stages[0] == "truth" and stages[-1] == "report" and len(stages) == 1 + 5 * 3 + 1
+    # truth, the estimator's kernels, per example its measurements and three methods, the report
+    assert stages[:2] == ["truth", "kernels"] and stages[-1] == "report" and len(stages) == 2 + 5 * 3 + 1
 
 
 def test_report_reads_only_files(run_dir, tmp_path, monkeypatch):

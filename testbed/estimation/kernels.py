@@ -25,7 +25,7 @@ def _compiled(fn):
     except RuntimeError:
         return njit(cache=False)(fn)
 
-__all__ = ["backward_sweep", "forward_affine", "propagate_covariance", "sparse_columns"]
+__all__ = ["backward_sweep", "forward_affine", "propagate_covariance", "sparse_columns", "warm_up"]
 
 
 def sparse_columns(phis):
@@ -298,3 +298,25 @@ def propagate_covariance(A, S, P):  # pragma: no cover - compiled
                 P[j + 1, r, c] = t
                 P[j + 1, c, r] = t
     return True
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel with the argument types the passes
+    use, on tiny arrays: a long job calls it first, so that its first estimate's wall time is
+    the estimate's, not the one-time compilation's (about 10 s)."""
+    n, nd, m = 3, 2, 2
+    e3, e2 = np.empty((0, 1, 1)), np.empty((0, 1))
+    M = np.eye(n)
+    Y = np.broadcast_to(np.eye(n), (m, n, n)).copy()
+    rows, vals, counts = sparse_columns(np.eye(n)[None])
+    qd = np.broadcast_to(np.eye(nd), (1, nd, nd)).copy()
+    idx = np.zeros(m, np.int64)
+    K, kap = np.zeros((m, nd, n)), np.zeros((m, nd))
+    backward_sweep(M.copy(), np.zeros(n), Y, np.zeros((m, n)), rows, vals, counts, idx, qd, True, np.zeros((m, nd)),
+                   K, kap, Y.copy(), np.zeros((m, nd, nd)), True, True, True, True)
+    backward_sweep(M.copy(), np.zeros(n), Y, np.zeros((m, n)), rows, vals, counts, idx, qd, False, np.zeros((m, nd)),
+                   e3, e2, e3, e3, False, False, False, False)
+    forward_affine(Y, np.zeros((m, n)), np.zeros(n), np.zeros((m, n)), True)
+    P = np.zeros((m + 1, n, n))
+    P[0] = np.eye(n)
+    propagate_covariance(Y, np.broadcast_to(np.eye(nd), (m, nd, nd)).copy(), P)
