@@ -137,7 +137,6 @@ def _pinned_solve(problem, X, target, weight, rel_tol, max_iterations, check=Non
     prior[ip] = target
     pinned = problem.with_prior(P0, prior)
     pinned.freeze_delay_shifts = True     # J' is compared under the solution's indexing
-    pinned.heading_pinned = True          # no bending of the steps along the (pinned) heading
     res = solve(pinned, Xr[0].copy(), problem.forcing_of(Xr), max_iterations=max_iterations, rel_tol=rel_tol,
                 check=check)
     return problem.cost_at(res.X, res.x0, res.d), float(-weight * (res.x0[ip] - target)), res

@@ -524,10 +524,7 @@ def solve(problem, x0, d, *, max_iterations=50, rel_tol=1e-9, forcing=True, chec
     converged, message, it = False, "", 0
     unresolved = []
     reindexed = 0
-    # (not where the heading is pinned, as by the profile's solves: the valley is then fixed, and
-    # its bending and the step's extension along it only cost a J' each)
-    bend = forcing and getattr(problem, "has_heading_retraction", False) and not getattr(problem, "heading_pinned",
-                                                                                        False)
+    bend = forcing and getattr(problem, "has_heading_retraction", False)
     backward_info = None
     if getattr(problem, "reset_delay_history", None) is not None:
         problem.reset_delay_history()
