@@ -14,8 +14,9 @@ by a stiff a-priori term), and read how much J' rose::
     sigma_profile = h / sqrt(J'_p(+h) - J'_min + J'_p(-h) - J'_min)
 
 (the symmetric second difference; a quadratic profile rises by 1/2 at +-1 sigma). ``h`` is
-``width`` Gauss-Newton sigmas. Each side is a warm-started solve from the solution rotated
-by ``delta`` along the valley (:meth:`Problem.retract`), a handful of iterations.
+``width`` Gauss-Newton sigmas. Each side is a warm-started solve from the solution moved by
+``delta`` along the search's last secant (``profile_direction``; else only its heading turned)
+and bent along the valley (:meth:`Problem.retract`): 2-4 iterations.
 
 The covariance of every state is then widened along the profile's direction, the states'
 change per unit heading ``U_k = (X_k(+h) - X_k(-h)) / 2h``, so that psi0's variance becomes
@@ -200,7 +201,9 @@ def heading_search(problem, x0, d, *, max_iterations, rel_tol, check=None, repor
     Measured on example 2 (24 records: the default flight's seeds 1-12, the C172 and MD-11
     turns and the tuning turn, seeds 1-4): 870 SMACK iterations in all against 2582 for
     plain SMACK (the C172's 146-461 became 36-51), every J' within 3e-9 relative or lower;
-    on 14 others, 440 against 1413 (docs/estimation.md).
+    on 14 others, 440 against 1413 (docs/estimation.md). With the wind-aligned guess
+    (:func:`.init.wind_aligned_heading`), the secant warm starts and the end at ``rel_tol``:
+    search and profile 935 -> 516 iterations on 20 of those records, 590 -> 349 on the 14.
     """
     ip = problem.names.index("psi")
 
