@@ -1029,7 +1029,11 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
     X : ndarray, shape (N, n)
         The converged state history (linearization point).
     consumer : callable(k0, k1, P), optional
-        Called with each block of covariances ``P`` (k1-k0, n, n), last block first; when
+        Called with each block of covariances ``P`` (k1-k0, n, n), in no set order (the
+        forward propagation delivers the first block first, the two-filter form the last),
+        and a block may be delivered again (where the forward propagation meets a forcing
+        information that is not positive definite part way, the two-filter form delivers
+        every block): a consumer writes by ``k0:k1``, as the estimate's output does. When
         absent, all covariances are returned.
     widen : tuple (U, gain), optional
         A rank-one widening ``P_k + gain U_k U_k'`` (U shape (N, n)): the heading profile's
