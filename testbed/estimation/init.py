@@ -314,8 +314,6 @@ def _attitude_from_rates(t, rates, f_body, v_ned=None, uvw=None, wind=None, grav
     return ang
 
 
-WIND_ALIGNED_HEADING = True
-
 #: An RMS horizontal wind rate below this is a steady wind to :func:`wind_aligned_heading`: no
 #: heading in it (smoothing an exactly constant series leaves ~1e-15, which set a 30-deg turn
 #: by rounding). [m s-2]
@@ -430,14 +428,15 @@ def initial_guess(problem):
     v_ned = None
     if all(a in vel for a in ("north", "east", "h")):
         v_ned = np.stack([vel["north"], vel["east"], -vel["h"]], 1)
-    from_rates = False
+    # attitude from the rates with nothing but the wind's variation to see the heading: the fit
+    # leaves the heading, wind_aligned_heading sets it
+    by_wind = False
     if ang is None and all(_series(problem, c) is not None for c in ("p", "q", "r")):
         rates = [smooth_series(t, _series(problem, c), derivatives=0)[0] for c in ("p", "q", "r")]
         if f_body is not None and (v_ned is not None or (uvw is not None and wind is not None)):
-            by_wind = v_ned is None and problem.heading_seen_by_wind_only and WIND_ALIGNED_HEADING
+            by_wind = v_ned is None and problem.heading_seen_by_wind_only
             ang = _attitude_from_rates(t, rates, f_body, v_ned=v_ned, uvw=uvw, wind=wind, gravity=g,
                                        free_heading=not by_wind)
-            from_rates = True
         else:
             ang = _integrate_euler(t, *rates, np.zeros(3))
     if ang is None:
@@ -452,8 +451,7 @@ def initial_guess(problem):
             ang = np.stack([np.arctan(V * psid / g), gam + al, psi], 1)
         else:
             ang = np.zeros((N, 3))
-    if from_rates and v_ned is None and problem.heading_seen_by_wind_only and WIND_ALIGNED_HEADING:
-        # integrated from the rates with nothing but the wind's variation to see the heading
+    if by_wind:
         ang[:, 2] += wind_aligned_heading(t, ang, f_body, uvw, wind, g)
     for i, a in enumerate(("phi", "theta", "psi")):
         s = smooth_series(t, ang[:, i])

@@ -647,21 +647,31 @@ class RecordProblem:
             d[sel] = (X[sel + 1] - X[sel] @ dc[0].T)[:, :self.nd]
         return d
 
+    def interval_discretizations(self) -> tuple:
+        """``(disc, inv)``: the ``model.discretize`` tuple of each distinct interval length and
+        each interval's index into them (N-1,); cached for the problem's clock and model
+        (replaced, never changed in place: a jittered clock has a length per interval)."""
+        cached = self.__dict__.get("_interval_disc")
+        if cached is not None and cached[0] is self.dts and cached[1] is self.model:
+            return cached[2]
+        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
+        out = (self.model.discretize_many(uniq), np.asarray(inv).ravel())
+        self.__dict__["_interval_disc"] = (self.dts, self.model, out)
+        return out
+
     def interval_groups(self) -> list:
         """``[(discretization, intervals)]``: each distinct interval length's
-        ``model.discretize`` tuple and the indices (into ``dts``) of its intervals. Grouped by
-        one sort (a jittered clock has about one length per interval: a mask per length made
-        the per-interval loops O(N^2)); cached for the problem's clock and model (replaced,
-        never changed in place)."""
+        ``model.discretize`` tuple and the indices (into ``dts``) of its intervals, grouped by
+        one sort (a mask per length made the per-interval loops O(N^2) on a jittered clock);
+        cached with :meth:`interval_discretizations`."""
+        disc, inv = self.interval_discretizations()
         cached = self.__dict__.get("_interval_groups")
-        if cached is not None and cached[0] is self.dts and cached[2] is self.model:
+        if cached is not None and cached[0] is disc:
             return cached[1]
-        uniq, inv = np.unique(np.round(self.dts, 12), return_inverse=True)
         order = np.argsort(inv, kind="stable")
-        bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
-        groups = list(zip(self.model.discretize_many(uniq),
-                          (order[bounds[i]:bounds[i + 1]] for i in range(len(uniq)))))
-        self.__dict__["_interval_groups"] = (self.dts, groups, self.model)
+        bounds = np.searchsorted(inv[order], np.arange(len(disc) + 1))
+        groups = [(dc, order[bounds[i]:bounds[i + 1]]) for i, dc in enumerate(disc)]
+        self.__dict__["_interval_groups"] = (disc, groups)
         return groups
 
     @property

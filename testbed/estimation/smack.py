@@ -131,6 +131,8 @@ def _intervals(problem):
     length and, where the problem has a ``forcing_scale`` (the heavy-tailed forcing model),
     by their forcing covariance's multipliers."""
     scale = getattr(problem, "forcing_scale", None)
+    if scale is None and hasattr(problem, "interval_discretizations"):
+        return problem.interval_discretizations()
     # cached on the problem, for its clock, forcing scales and model (a jittered clock has a
     # discretization per interval); these are replaced, never changed in place (robust.py's EM
     # assigns new scales)
@@ -1053,11 +1055,6 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
     """
     N, n, nd = problem.N, problem.n, problem.nd
     disc, inv = _intervals(problem)
-    dt_of = np.empty(len(disc))
-    dt_of[inv] = np.round(problem.dts, 12)              # each discretization's interval length
-    Ainv = dict(enumerate(problem.model.transitions_at(-dt_of)))
-    AinvT = {i: np.ascontiguousarray(A.T) for i, A in Ainv.items()}
-    PhiT = {i: np.ascontiguousarray(dc[0].T) for i, dc in enumerate(disc)}
     chunks = [(k0, min(N, k0 + CHUNK)) for k0 in range(0, N, CHUNK)]
     infos = {}
 
@@ -1091,6 +1088,17 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
                 return P
             consumer(0, N, P)
             return None
+    if forcing and len(chunks) > 1:
+        done = _forward_covariance_chunked(problem, X, disc, inv, widen, consumer)
+        if done is not False:
+            return done
+    # the two-filter form: its backward-in-time transitions (built only here: a jittered clock
+    # has one per interval)
+    dt_of = np.empty(len(disc))
+    dt_of[inv] = np.round(problem.dts, 12)              # each discretization's interval length
+    Ainv = dict(enumerate(problem.model.transitions_at(-dt_of)))
+    AinvT = {i: np.ascontiguousarray(A.T) for i, A in Ainv.items()}
+    PhiT = {i: np.ascontiguousarray(dc[0].T) for i, dc in enumerate(disc)}
     if backward is not None and forcing and len(chunks) == 1:
         Y, Mk = backward[:2]
         Lam = np.empty((N, n, n))
@@ -1100,10 +1108,6 @@ def smoothed_covariance(problem, X, *, consumer=None, forcing=True, widen=None, 
             return P
         consumer(0, N, P)
         return None
-    if forcing and len(chunks) > 1:
-        done = _forward_covariance_chunked(problem, X, disc, inv, widen, consumer)
-        if done is not False:
-            return done
     starts = {}
     Lm = problem.P0_inv.copy()
     last_Lam = None

@@ -27,7 +27,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
 
 __all__ = [
     "ATTITUDE_AXES",
@@ -155,17 +154,6 @@ class LinearStateModel:
             self._cache["F_powers"] = powers = np.stack(powers)
         coef = np.stack([dts ** k / math.factorial(k) for k in range(len(powers))], axis=1)   # (B, K)
         return np.einsum("bk,kij->bij", coef, powers)
-
-    def transition(self, dt: float) -> np.ndarray:
-        """``Phi = expm(F dt)`` (any sign of ``dt``; ``dt < 0`` propagates backward). [1]"""
-        key = ("Phi", round(float(dt), 12))
-        hit = self._cache.get(key)
-        if hit is None:
-            hit = np.zeros((self.n, self.n))
-            for b in self._blocks():
-                hit[np.ix_(b, b)] = expm(self.F[np.ix_(b, b)] * float(dt)) if len(b) > 1 else 1.0
-            self._cache[key] = hit
-        return hit.copy()
 
     def discretize(self, dt: float):
         """Exact discretization over one interval, cached per ``dt``.
